@@ -1,0 +1,56 @@
+# jaxrace — every target builds .venv from pyproject.toml first if it is missing or stale.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PRESET ?= paper
+ARGS ?=
+
+.PHONY: help venv test test-slow lint format train eval bench tracks clean
+
+help:
+	@echo "make test       default test tier (minutes on 2 cores)"
+	@echo "make test-slow  the slow tier (long closed loops, big generator sweeps)"
+	@echo "make lint       ruff check + format check"
+	@echo "make eval       closed-loop MPC duel benchmark on Thunderhill West -> results/eval/"
+	@echo "make train      batched SAC training (PRESET=paper|quick) -> results/train/"
+	@echo "make bench      speed and fidelity benchmarks -> results/bench/"
+	@echo "make tracks     rebuild tracks/*.csv from ../shared/data (needs the raw data)"
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(ARGS)
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow $(ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+train: $(STAMP)
+	$(PY) -m train --preset $(PRESET) $(ARGS)
+
+eval: $(STAMP)
+	$(PY) -m eval $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m benchmarks $(ARGS)
+
+tracks: $(STAMP)
+	$(PY) -m tracks.convert_thunderhill
+	$(PY) -m tracks.convert_tumftm
+
+clean:
+	rm -rf $(VENV) results build *.egg-info
