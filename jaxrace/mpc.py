@@ -1,0 +1,319 @@
+"""The Spatial Envelope MPC problem — one definition for the exact CasADi/IPOPT solver (``eval``) and the
+fixed-iteration JAX solver (training) — seed eq. (15)–(16).
+
+The optimal control problem over ``N`` intervals of ``dt`` seconds, states ``x_0..x_N`` and inputs
+``u_0..u_{N-1}``::
+
+    min  J_prog + J_safe + J_avoid + J_input + J_smooth + lambda_ref J_ref
+    s.t. x_0 = x_init,  x_{k+1} = RK4(x_k, u_k)                         (single-track + Fiala, eq. (3))
+         |alpha_j(x_k)| <= alpha_sl,j(x_k),  |Fx_j(x_k)| <= mu_j Fz_j(x_k)   j in {f, r}   (friction, eq. (16))
+         v_min <= vx_k <= v_max, |delta_k| <= delta_max, ax_min <= ax_k <= ax_max          (state bounds)
+         |delta_dot_k| <= 0.15 rad/s, |jx_k| <= 30 m/s^3                                    (input bounds)
+
+**Friction.** With the derated Fiala law ``Fy <= sqrt((mu Fz)^2 - Fx^2)`` the combined force lies inside the
+friction circle by construction, so eq. (16)'s circle is *equivalent* to keeping ``|Fx| <= mu Fz`` — but the
+literal constraint ``(Fx/mu Fz)^2 + (Fy/mu Fz)^2 <= 1`` is degenerate wherever a tyre saturates (its gradient
+in the slip angle vanishes), which made IPOPT hit its iteration limit in a prototype. We impose the
+well-posed equivalent: the slip angle stays on the rising part of the curve (``|alpha| <= alpha_sl``) and Fx
+inside the circle. At ``|alpha| = alpha_sl`` the tyre delivers exactly its full (derated) capacity.
+
+**Track envelope without a reference path.** Each node ``k`` carries a local track frame computed outside the
+NLP from the warm start (``s_bar_k`` = projection of the previous plan onto the centre line): centre point
+``C_k``, heading ``psi_k``, curvature ``kappa_k`` and half-widths. Node positions are mapped to Frenet
+coordinates by the osculating-circle approximation of :func:`local_frenet` (second order in the along-track
+offset), smooth and cheap on every backend. ``J_prog = -w_progress (s_N - s_0)`` rewards arc-length progress;
+``J_safe`` is the soft tube ``w_tube * max(0, |d| - d_lim)^2`` with ``d_lim`` the half-width less the body's
+half width and a margin; ``J_avoid`` is ``w_avoid * max(0, 1 - e)^2`` with ``e`` the normalised elliptic
+distance to the other car's predicted pose. ``J_input`` is ``u^T R u`` on inputs normalised by their bounds
+(Table I's R = diag(0.01, 0.01)), ``J_smooth`` penalises input changes.
+
+**J_ref (eq. (15)).** Reference points ``(X_i, Y_i)`` with tangent heading ``psi_i`` and weight ``w_i`` are
+attached to nodes ``k_i``; the error ``P_{k_i} - P_i`` is split into its tangential part (weight ``Q_s``) and
+normal part (``Q_d``), scaled by ``lambda_ref``. The benchmark is the same problem with ``lambda_ref = 0``.
+
+Everything below is written against :mod:`jaxrace.backend` and evaluates on JAX arrays and CasADi symbols.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxrace import backend, vehicle
+from jaxrace import track as track_lib
+
+LIN_DIM = 7  # xc, yc, psi_c, kappa, s_bar, w_left, w_right
+OTHER_DIM = 4  # x, y, psi, active (0/1)
+REF_DIM = 5  # X, Y, psi_c, weight, active (0/1)
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    """Horizon, weights and margins of one car's MPC (hashable: a static argument of ``jax.jit``).
+
+    Attributes:
+      horizon: number of intervals N (Table I: 30).
+      dt: interval length [s] (Table I: 0.1).
+      substeps: RK4 sub-steps per interval in the prediction model (2 keeps RK4 stable down to ~6 m/s).
+      w_progress: weight of terminal arc-length progress [1/m].
+      w_tube: soft track-envelope weight [1/m^2] (Table I: 10).
+      w_avoid: collision-avoidance weight [-] (Table I: 1500).
+      r_input: input weights on (delta_dot / bound, jx / bound) (Table I: R = diag(0.01, 0.01)).
+      w_smooth: weight on squared normalised input changes between intervals [-].
+      tube_margin: clearance kept between the body's side and the track edge [m].
+      avoid_long, avoid_lat: semi-axes of the avoidance ellipse around the other car, along and across its
+        heading [m] (body length 4.77 m and width 1.92 m, each enlarged by ~50 %).
+      v_min: lower speed bound [m/s] (keeps the slip model away from standstill).
+      alpha_margin: fraction of the sliding angle the slip angle may use [-].
+      fx_margin: fraction of mu Fz the longitudinal force may use [-].
+      lambda_ref: weight of J_ref (0 gives the benchmark controller).
+      q_s, q_d: weights of the tangential and normal reference errors [1/m^2].
+      ref_nodes: collocation nodes k_i that carry the policy's reference points (1..N).
+      ref_weights: fixed weights w_i of the reference points.
+      avoid_nodes: how many nodes (from k = 1) carry the avoidance term; None for all.
+    """
+
+    horizon: int = 30
+    dt: float = 0.1
+    substeps: int = 2
+    w_progress: float = 1.0
+    w_tube: float = 10.0
+    w_avoid: float = 1500.0
+    r_input: tuple[float, float] = (0.01, 0.01)
+    w_smooth: float = 0.1
+    tube_margin: float = 0.3
+    avoid_long: float = 7.0
+    avoid_lat: float = 2.9
+    v_min: float = 3.0
+    alpha_margin: float = 1.0
+    fx_margin: float = 0.98
+    lambda_ref: float = 1.0
+    q_s: float = 0.5
+    q_d: float = 2.0
+    ref_nodes: tuple[int, ...] = (10, 20, 30)
+    ref_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
+    avoid_nodes: int | None = None
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise ValueError(f"MPCConfig.horizon must be >= 1, got {self.horizon}")
+        if self.dt <= 0:
+            raise ValueError(f"MPCConfig.dt must be > 0 s, got {self.dt}")
+        if self.substeps < 1:
+            raise ValueError(f"MPCConfig.substeps must be >= 1, got {self.substeps}")
+        if len(self.ref_nodes) != len(self.ref_weights):
+            raise ValueError(
+                f"MPCConfig.ref_nodes {self.ref_nodes} and ref_weights {self.ref_weights} differ in length"
+            )
+        bad = [k for k in self.ref_nodes if not 1 <= k <= self.horizon]
+        if bad:
+            raise ValueError(
+                f"MPCConfig.ref_nodes {self.ref_nodes}: nodes {bad} lie outside the horizon 1..{self.horizon}"
+            )
+        for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"MPCConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def num_refs(self) -> int:
+        """N_p, the number of reference points."""
+        return len(self.ref_nodes)
+
+
+def ego_config(**overrides) -> MPCConfig:
+    """The defender's MPC (Table I weights)."""
+    return MPCConfig(**overrides)
+
+
+def opponent_config(**overrides) -> MPCConfig:
+    """The attacker's MPC: same model and weights, no J_ref; the avoidance term sees the ego's plan for the
+    1.0 s preview (10 nodes) the seed gives it and a constant-speed extrapolation beyond."""
+    return MPCConfig(**{"lambda_ref": 0.0, **overrides})
+
+
+@struct.dataclass
+class MPCParams:
+    """Everything one solve depends on besides the decision variables (a pytree of arrays).
+
+    Attributes:
+      x0: initial state (8,).
+      u_prev: input applied in the previous interval (2,), for J_smooth.
+      lin: local track frames per node (N+1, 7): xc, yc, psi_c, kappa, s_bar, w_left, w_right.
+      other: the other car's predicted pose per node (N+1, 4): x, y, psi, active.
+      ref: reference points (N_p, 5): X, Y, psi_c, weight, active.
+    """
+
+    x0: jax.Array
+    u_prev: jax.Array
+    lin: jax.Array
+    other: jax.Array
+    ref: jax.Array
+
+
+# --------------------------------------------------------------------------------------------------------
+# Cost and constraint terms (backend-agnostic)
+# --------------------------------------------------------------------------------------------------------
+
+
+def local_frenet(px, py, lin_k, xp):
+    """Frenet coordinates ``(s, d)`` of a point from the local frame ``lin_k`` of its node.
+
+    With ``a``, ``l`` the offsets of the point from ``C_k`` along the tangent and the left normal, the
+    osculating circle of curvature ``kappa`` gives ``s = s_bar + a / (1 - kappa l)`` and
+    ``d = l - kappa a^2 / (2 (1 - kappa l))`` — exact to second order in ``a``, exact for ``a = 0``.
+    """
+    xc, yc, psi_c, kappa, s_bar = lin_k[0], lin_k[1], lin_k[2], lin_k[3], lin_k[4]
+    ex, ey = px - xc, py - yc
+    c, s = xp.cos(psi_c), xp.sin(psi_c)
+    a = ex * c + ey * s
+    lat = -ex * s + ey * c
+    denom = xp.fmax(1.0 - kappa * lat, 0.2)
+    return s_bar + a / denom, lat - kappa * a * a / (2.0 * denom)
+
+
+def tube_violation(d, lin_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):
+    """Distances [m] by which the body passes the left / right limits ``w - width/2 - margin`` (>= 0)."""
+    half = 0.5 * vp.width + cfg.tube_margin
+    left = xp.fmax(d - (lin_k[5] - half), 0.0)
+    right = xp.fmax(-d - (lin_k[6] - half), 0.0)
+    return left, right
+
+
+def avoidance_penalty(px, py, other_k, cfg: MPCConfig, xp):
+    """``max(0, 1 - e)^2`` with ``e = (a/A)^2 + (b/B)^2`` the elliptic distance in the other car's frame."""
+    ex, ey = px - other_k[0], py - other_k[1]
+    c, s = xp.cos(other_k[2]), xp.sin(other_k[2])
+    a = (ex * c + ey * s) / cfg.avoid_long
+    b = (-ex * s + ey * c) / cfg.avoid_lat
+    return other_k[3] * xp.fmax(1.0 - a * a - b * b, 0.0) ** 2
+
+
+def input_cost(u_k, u_prev, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):
+    """``J_input + J_smooth`` of one interval on inputs normalised by their bounds."""
+    du, jx = u_k[0] / vp.steer_rate_max, u_k[1] / vp.jerk_max
+    ddu = (u_k[0] - u_prev[0]) / vp.steer_rate_max
+    djx = (u_k[1] - u_prev[1]) / vp.jerk_max
+    return cfg.r_input[0] * du * du + cfg.r_input[1] * jx * jx + cfg.w_smooth * (ddu * ddu + djx * djx)
+
+
+def node_cost(x_k, lin_k, other_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp, avoid: bool = True):
+    """State cost at one node: soft track envelope and avoidance (``J_safe + J_avoid``)."""
+    _, d = local_frenet(x_k[0], x_k[1], lin_k, xp)
+    left, right = tube_violation(d, lin_k, vp, cfg, xp)
+    cost = cfg.w_tube * (left * left + right * right)
+    if avoid:
+        cost = cost + cfg.w_avoid * avoidance_penalty(x_k[0], x_k[1], other_k, cfg, xp)
+    return cost
+
+
+def progress_cost(x_N, lin_N, x_0, lin_0, cfg: MPCConfig, xp):
+    """``J_prog = -w_progress (s_N - s_0)`` [-]."""
+    s_N, _ = local_frenet(x_N[0], x_N[1], lin_N, xp)
+    s_0, _ = local_frenet(x_0[0], x_0[1], lin_0, xp)
+    return -cfg.w_progress * (s_N - s_0)
+
+
+def reference_cost(x_k, ref_i, weight_i, cfg: MPCConfig, xp):
+    """One term of eq. (15): ``w_i (Q_s e_s^2 + Q_d e_d^2)`` with the error split along / across the track
+    tangent at the reference point; ``ref_i[4]`` switches it off (0) for absent points."""
+    ex, ey = x_k[0] - ref_i[0], x_k[1] - ref_i[1]
+    c, s = xp.cos(ref_i[2]), xp.sin(ref_i[2])
+    e_s = ex * c + ey * s
+    e_d = -ex * s + ey * c
+    return ref_i[4] * weight_i * ref_i[3] * (cfg.q_s * e_s * e_s + cfg.q_d * e_d * e_d)
+
+
+def path_constraints(x_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp) -> list:
+    """Inequalities ``g(x_k) <= 0`` of one node: slip angles inside the sliding angle and Fx inside the
+    friction circle, per axle (the well-posed form of eq. (16)'s friction circle; see module docstring)."""
+    t = vehicle.tire_state(x_k, vp, xp)
+    return [
+        t.alpha_f - cfg.alpha_margin * t.alpha_sl_f,
+        -t.alpha_f - cfg.alpha_margin * t.alpha_sl_f,
+        t.alpha_r - cfg.alpha_margin * t.alpha_sl_r,
+        -t.alpha_r - cfg.alpha_margin * t.alpha_sl_r,
+        (xp.abs(t.fx_f) - cfg.fx_margin * vp.mu_f * t.fz_f) / (vp.m * vehicle.GRAVITY),
+        (xp.abs(t.fx_r) - cfg.fx_margin * vp.mu_r * t.fz_r) / (vp.m * vehicle.GRAVITY),
+    ]
+
+
+def state_bounds(vp: vehicle.VehicleParams, cfg: MPCConfig):
+    """``(lower, upper)`` bounds of the 8 states (inf where unbounded)."""
+    inf = math.inf
+    lo = [-inf, -inf, -inf, cfg.v_min, -inf, -inf, -vp.steer_max, vp.ax_min]
+    hi = [inf, inf, inf, vp.v_max, inf, inf, vp.steer_max, vp.ax_max]
+    return lo, hi
+
+
+def input_bounds(vp: vehicle.VehicleParams):
+    """``(lower, upper)`` bounds of the 2 inputs (Table I)."""
+    return [-vp.steer_rate_max, -vp.jerk_max], [vp.steer_rate_max, vp.jerk_max]
+
+
+def total_cost(X, U, params: MPCParams, vp: vehicle.VehicleParams, cfg: MPCConfig, xp=None):
+    """The full objective of one trajectory, for either backend (used by the JAX solver and to evaluate an
+    IPOPT solution on equal terms). ``X``: (N+1, 8), ``U``: (N, 2) as arrays (JAX/NumPy only)."""
+    xp = xp or backend.of(X)
+    N = cfg.horizon
+    n_avoid = N if cfg.avoid_nodes is None else cfg.avoid_nodes
+    cost = progress_cost(X[N], params.lin[N], X[0], params.lin[0], cfg, xp)
+    u_prev = params.u_prev
+    for k in range(N):
+        cost = cost + input_cost(U[k], u_prev, vp, cfg, xp)
+        u_prev = U[k]
+        cost = cost + node_cost(X[k + 1], params.lin[k + 1], params.other[k + 1], vp, cfg, xp, k < n_avoid)
+    for i, (k, w) in enumerate(zip(cfg.ref_nodes, cfg.ref_weights)):
+        cost = cost + cfg.lambda_ref * reference_cost(X[k], params.ref[i], w, cfg, xp)
+    return cost
+
+
+# --------------------------------------------------------------------------------------------------------
+# Parameters from the world (JAX; the eval loop calls the same functions in float64)
+# --------------------------------------------------------------------------------------------------------
+
+
+def track_frames(track: track_lib.Track, X_guess, s_guess):
+    """Local track frames (N+1, 7) at the projections of a guessed trajectory ``X_guess`` (N+1, 8).
+
+    ``s_guess`` (N+1,) seeds the windowed projection (e.g. the previous solve's ``s_bar`` shifted by one).
+    """
+    s, _ = track_lib.cartesian_to_frenet(track, X_guess[:, 0], X_guess[:, 1], s_guess, window=40)
+    c = track_lib.interp(track, s)
+    return jnp.stack([c["x"], c["y"], c["psi"], c["kappa"], s, c["w_left"], c["w_right"]], axis=-1)
+
+
+def predict_constant_speed(track: track_lib.Track, fr: dict, horizon: int, dt: float, start: int = 0):
+    """Pose prediction (horizon+1, 3) of a car that keeps its Frenet speed ``v_s``, its lateral offset and
+    heading error — the ego's model of the opponent. ``fr`` is :func:`jaxrace.track.frenet_state` output."""
+    t = (jnp.arange(horizon + 1) - start) * dt
+    s = fr["s"] + jnp.maximum(fr["v_s"], 0.0) * jnp.maximum(t, 0.0)
+    d = jnp.broadcast_to(fr["d"], s.shape)
+    x, y = track_lib.frenet_to_cartesian(track, s, d)
+    psi = track_lib.interp(track, s)["psi"] + fr["dpsi"]
+    return jnp.stack([x, y, psi], axis=-1)
+
+
+def preview_prediction(track: track_lib.Track, plan_X, horizon: int, dt: float, preview_steps: int):
+    """Pose prediction (horizon+1, 3) from another car's latest plan: its first ``preview_steps`` intervals
+    (the seed's 1.0 s preview), then constant Frenet speed from the last previewed node."""
+    plan_X = plan_X[: horizon + 1]
+    k = min(preview_steps, horizon)
+    last = track_lib.frenet_state(track, plan_X[k], None, None)
+    tail = predict_constant_speed(track, last, horizon, dt, start=k)
+    head = plan_X[:, [0, 1, 2]]
+    idx = jnp.arange(horizon + 1)[:, None]
+    return jnp.where(idx <= k, head, tail)
+
+
+def with_activity(poses, active=1.0):
+    """Append the activity column to a (N+1, 3) pose prediction → (N+1, 4)."""
+    return jnp.concatenate([poses, jnp.full(poses[:, :1].shape, active, poses.dtype)], axis=-1)
+
+
+def shift(seq):
+    """Shift a plan by one interval for warm starting: drop the first entry, repeat the last."""
+    return jnp.concatenate([seq[1:], seq[-1:]], axis=0)

@@ -1,0 +1,90 @@
+"""The strategic layer's output: policy action -> spatial reference points (seed eq. (7) and Sec. III-C).
+
+One mapping, used by the training env and by ``eval``'s ``proposed`` controller alike::
+
+    mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np] in [-1, 1]^(2 Np)      (SAC's tanh-squashed action)
+    s_i  = s_bar_i + ds_max * mu_i,     s_bar_i = s_e + max(v_s^e, 0) * k_i * dt   (nominal node)
+    d_i  = clip(d_e + dd_max * mu_{Np+i}, track limits)
+    R    = {(s_i, d_i, w_i)},  i = 1..Np,  attached to MPC nodes k_i (``MPCConfig.ref_nodes``)
+
+``s_bar_i`` is where the ego would be at node ``k_i`` if it held its current arc-length speed, so
+``mu = 0`` asks for "carry on at this pace on this line"; negative ``ds`` pulls the point back and makes the MPC
+brake, ``dd`` moves the car across the track. Reference points never lie behind the car, nor beyond the
+usable track width. The weights ``w_i`` are fixed (``MPCConfig.ref_weights``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from jaxrace import mpc, vehicle
+from jaxrace import track as track_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceConfig:
+    """Scaling of the policy action into reference points.
+
+    Attributes:
+      ds_max: largest longitudinal shift of a reference point from its nominal node [m].
+      dd_max: largest lateral shift of a reference point from the ego's current offset [m].
+      edge_margin: clearance between the body's side and the track edge kept by every point [m].
+      min_ahead: smallest distance of a reference point ahead of the ego [m].
+    """
+
+    ds_max: float = 25.0
+    dd_max: float = 6.0
+    edge_margin: float = 0.3
+    min_ahead: float = 2.0
+
+    def __post_init__(self):
+        for name in ("ds_max", "dd_max"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ReferenceConfig.{name} must be > 0 m, got {getattr(self, name)}")
+        if self.edge_margin < 0 or self.min_ahead < 0:
+            raise ValueError("ReferenceConfig.edge_margin and min_ahead must be >= 0 m")
+
+
+def action_dim(mpc_cfg: mpc.MPCConfig) -> int:
+    """Size of the policy action, 2 N_p."""
+    return 2 * mpc_cfg.num_refs
+
+
+def action_to_references(
+    action,
+    ego_frenet: dict,
+    track: track_lib.Track,
+    mpc_cfg: mpc.MPCConfig,
+    ref_cfg: ReferenceConfig,
+    vp: vehicle.VehicleParams,
+) -> dict:
+    """Map one action (2 N_p,) in [-1, 1] to reference points.
+
+    Args:
+      action: ``[ds_1..ds_Np, dd_1..dd_Np]``, clipped to [-1, 1].
+      ego_frenet: the ego's :func:`jaxrace.track.frenet_state` (scalars ``s, d, v_s``).
+    Returns:
+      dict with ``ref`` (N_p, 5) ``[X, Y, psi_c, w, active]`` for :class:`jaxrace.mpc.MPCParams`, and the
+      Frenet points ``s`` (N_p,) [m] (unwrapped, ahead of ``s_e``) and ``d`` (N_p,) [m] for plots and tests.
+    """
+    npts = mpc_cfg.num_refs
+    a = jnp.clip(jnp.asarray(action), -1.0, 1.0)
+    if a.shape[-1] != 2 * npts:
+        raise ValueError(f"action has {a.shape[-1]} entries, expected 2 * N_p = {2 * npts}")
+    k = jnp.asarray(mpc_cfg.ref_nodes, a.dtype)
+    s_nominal = ego_frenet["s"] + jnp.maximum(ego_frenet["v_s"], 0.0) * k * mpc_cfg.dt
+    s_ref = jnp.maximum(s_nominal + ref_cfg.ds_max * a[:npts], ego_frenet["s"] + ref_cfg.min_ahead)
+    c = track_lib.interp(track, s_ref)
+    half = 0.5 * vp.width + ref_cfg.edge_margin
+    d_ref = jnp.clip(ego_frenet["d"] + ref_cfg.dd_max * a[npts:], -(c["w_right"] - half), c["w_left"] - half)
+    x, y = track_lib.frenet_to_cartesian(track, s_ref, d_ref)
+    ones = jnp.ones_like(x)
+    ref = jnp.stack([x, y, c["psi"], ones, ones], axis=-1)
+    return {"ref": ref, "s": s_ref, "d": d_ref}
+
+
+def no_references(mpc_cfg: mpc.MPCConfig, dtype=jnp.float32):
+    """An inactive reference block (N_p, 5) for controllers without J_ref."""
+    return jnp.zeros((mpc_cfg.num_refs, mpc.REF_DIM), dtype)
