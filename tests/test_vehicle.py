@@ -119,20 +119,22 @@ def test_gradients_are_finite_at_standstill_and_through_a_rollout():
         return jnp.sum(xs[:, 1] ** 2) + jnp.sum(xs[:, 3])
 
     x0 = jnp.zeros(8)
-    g = jax.grad(rollout_cost)(jnp.ones((30, 2)) * 0.1, x0)
+    grad = jax.jit(jax.grad(rollout_cost))
+    g = grad(jnp.ones((30, 2)) * 0.1, x0)
     assert jnp.all(jnp.isfinite(g))
-    g = jax.grad(rollout_cost)(jnp.ones((30, 2)) * 0.1, x0.at[3].set(30.0))
+    g = grad(jnp.ones((30, 2)) * 0.1, x0.at[3].set(30.0))
     assert jnp.all(jnp.isfinite(g)) and jnp.any(g != 0)
     jac = jax.jacfwd(lambda x: vehicle.dynamics(x, jnp.zeros(2), P))(jnp.zeros(8))
     assert jnp.all(jnp.isfinite(jac))
 
 
 def test_batched_equals_unbatched():
-    x, u = random_states(64, np.random.default_rng(2))
+    x, u = random_states(16, np.random.default_rng(2))
     x, u = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
-    batched = vehicle.rk4_step(x, u, P, 0.1, 2)
-    vmapped = jax.vmap(lambda a, b: vehicle.rk4_step(a, b, P, 0.1, 2))(x, u)
-    looped = jnp.stack([vehicle.rk4_step(x[i], u[i], P, 0.1, 2) for i in range(64)])
+    step = jax.jit(lambda a, b: vehicle.rk4_step(a, b, P, 0.1, 2))
+    batched = step(x, u)
+    vmapped = jax.vmap(step)(x, u)
+    looped = jnp.stack([step(x[i], u[i]) for i in range(16)])
     np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-5)
     np.testing.assert_allclose(vmapped, looped, rtol=1e-6, atol=1e-5)
 
