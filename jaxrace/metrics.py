@@ -105,3 +105,68 @@ def solve_time_stats(ms) -> dict:
         "max": float(ms.max()),
         "p99": float(np.percentile(ms, 99)),
     }
+
+
+def overtaken(rel_progress, dt: float, cfg: MetricConfig = MetricConfig()) -> bool:
+    """Whether :func:`overtake_time` finds an overtake (NumPy): ``rel_progress`` exceeds ``ds_pass`` for at
+    least ``t_hold`` somewhere in the record."""
+    return overtake_time(rel_progress, dt, cfg, window=float("inf")) != float("inf")
+
+
+def duel_summary(
+    *,
+    s_ego,
+    s_opp,
+    x_ego,
+    x_opp,
+    d_ego,
+    wl_ego,
+    wr_ego,
+    solve_ms_ego,
+    solve_ms_opp,
+    fallbacks_ego,
+    fallbacks_opp,
+    vp_ego: vehicle.VehicleParams,
+    vp_opp: vehicle.VehicleParams,
+    dt: float,
+    window_s: float,
+    cfg: MetricConfig = MetricConfig(),
+) -> dict:
+    """The seed's Table II metrics of one duel, plus safety and real-time counts (NumPy).
+
+    Args:
+      s_ego, s_opp: (T+1,) unwrapped Frenet progress [m] at t = 0, dt, ..., T dt.
+      x_ego, x_opp: (T+1, 8) states.
+      d_ego, wl_ego, wr_ego: (T+1,) the ego's lateral offset and the half-widths at its position [m].
+      solve_ms_ego, solve_ms_opp: per-step MPC solve times [ms] (the steps to be counted).
+      fallbacks_ego, fallbacks_opp: (T,) booleans, one per control interval.
+      window_s: the simulated window [s] (reported as the overtake time when no overtake happens).
+    Returns:
+      ``overtake_time_s`` (:func:`overtake_time` of ``s_opp - s_ego``), ``overtaken`` (bool),
+      ``opponent_distance_m`` (``s_opp[T] - s_opp[0]``), ``front_tire_utilization_pct`` (mean over the T+1
+      states of :func:`front_tire_utilization`, %), ``solve_ms`` and ``solve_ms_opponent``
+      (:func:`solve_time_stats`), ``collisions`` (states with :func:`body_overlap`), ``off_track_steps``
+      (ego states with :func:`off_track`), ``fallbacks`` / ``fallbacks_opponent`` (counts), ``min_gap_m``
+      (smallest centre distance), ``ego_distance_m``, ``final_gap_m`` (``s_ego[T] - s_opp[T]``).
+    """
+    s_ego, s_opp = np.asarray(s_ego, np.float64), np.asarray(s_opp, np.float64)
+    x_ego, x_opp = np.asarray(x_ego, np.float64), np.asarray(x_opp, np.float64)
+    rel = s_opp - s_ego
+    util = np.asarray(front_tire_utilization(x_ego, vp_ego))
+    overlap = np.asarray(body_overlap(x_ego, x_opp, vp_ego, vp_opp, cfg.collision_inflation))
+    off = np.asarray(off_track(np.asarray(d_ego), np.asarray(wl_ego), np.asarray(wr_ego)))
+    return {
+        "overtake_time_s": overtake_time(rel, dt, cfg, window_s),
+        "overtaken": overtaken(rel, dt, cfg),
+        "opponent_distance_m": float(s_opp[-1] - s_opp[0]),
+        "ego_distance_m": float(s_ego[-1] - s_ego[0]),
+        "front_tire_utilization_pct": float(100.0 * util.mean()),
+        "solve_ms": solve_time_stats(solve_ms_ego),
+        "solve_ms_opponent": solve_time_stats(solve_ms_opp),
+        "collisions": int(overlap.sum()),
+        "off_track_steps": int(off.sum()),
+        "fallbacks": int(np.sum(fallbacks_ego)),
+        "fallbacks_opponent": int(np.sum(fallbacks_opp)),
+        "min_gap_m": float(np.min(gap(x_ego, x_opp))),
+        "final_gap_m": float(s_ego[-1] - s_opp[-1]),
+    }

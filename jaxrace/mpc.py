@@ -280,8 +280,14 @@ def track_frames(track: track_lib.Track, X_guess, s_guess):
     """Local track frames (N+1, 7) at the projections of a guessed trajectory ``X_guess`` (N+1, 8).
 
     ``s_guess`` (N+1,) seeds the windowed projection (e.g. the previous solve's ``s_bar`` shifted by one).
+    The returned ``s_bar`` column starts in the track's domain and is unwrapped along the horizon (it may
+    exceed ``length`` on a closed track), so arc-length differences between nodes are always continuous.
     """
     s, _ = track_lib.cartesian_to_frenet(track, X_guess[:, 0], X_guess[:, 1], s_guess, window=40)
+    # Unwrap along the horizon so s_bar is continuous across the start/finish line of a closed track;
+    # otherwise J_prog = -(s_N - s_0) would jump by the lap length there.
+    steps = track_lib.delta_s(track, s[1:], s[:-1])
+    s = s[0] + jnp.concatenate([jnp.zeros_like(s[:1]), jnp.cumsum(steps)])
     c = track_lib.interp(track, s)
     return jnp.stack([c["x"], c["y"], c["psi"], c["kappa"], s, c["w_left"], c["w_right"]], axis=-1)
 

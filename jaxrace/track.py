@@ -152,7 +152,6 @@ def _nearest_sample(track: Track, px, py, s_guess, window: int | None):
     """Index of the sample nearest to (px, py): among all samples, or among ``2 * window + 1`` around
     ``s_guess`` (O(window), so a track that passes near itself is never confused)."""
     if s_guess is None or window is None:
-        idx = jnp.arange(track.n)
         d2 = (track.x - px[..., None]) ** 2 + (track.y - py[..., None]) ** 2
         return jnp.argmin(d2, axis=-1)
     i0 = jnp.round(wrap_s(track, s_guess) / track.ds).astype(jnp.int32)
@@ -179,8 +178,8 @@ def cartesian_to_frenet(track: Track, px, py, s_guess=None, window: int | None =
       ``(s, d)`` shaped like ``px``: arc length in the track's domain and left-positive lateral offset [m].
     """
     with jax.named_scope("cartesian_to_frenet"):
-        px = jnp.asarray(px)
-        py = jnp.asarray(py)
+        px = jnp.asarray(px, dtype=track.x.dtype)
+        py = jnp.asarray(py, dtype=track.x.dtype)
         if s_guess is not None:
             s_guess = jnp.broadcast_to(jnp.asarray(s_guess, px.dtype), px.shape)
         k = _nearest_sample(track, px, py, s_guess, window)
