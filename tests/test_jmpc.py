@@ -1,0 +1,253 @@
+"""Fixed-iteration JAX MPC (jaxrace.jmpc): the problem it solves, its invariants and closed-loop behaviour.
+
+Every test compares against a reference with a tolerance: mpc.total_cost, jax.jacfwd of vehicle.rk4_step,
+the bounds of the problem, the friction-limited speed sqrt(mu g R), the unbatched solve.
+All solves share one compiled real-time configuration (3 iterations); a cold start is that solver called
+repeatedly, so the module compiles the solver twice (unbatched and batched).
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrace import jmpc, mpc, vehicle
+from jaxrace import track as track_lib
+
+VP = vehicle.ego_params()
+CFG = mpc.ego_config()
+SOLVER = jmpc.realtime_config()
+N = CFG.horizon
+HALF_WIDTH = 6.0
+R_CIRCLE = 80.0
+COLD_CALLS = 8  # solver calls (3 iterations each) for a cold start, re-projecting the frames in between
+plant = jax.jit(vehicle.rk4_step, static_argnums=(3, 4))
+
+
+def straight_track():
+    return track_lib.from_curvature(jnp.zeros(3001), 1.0, HALF_WIDTH, HALF_WIDTH, name="straight")
+
+
+def circle_track():
+    th = np.linspace(0.0, 2.0 * np.pi, 400, endpoint=False)
+    w = np.full(th.shape, HALF_WIDTH)
+    return track_lib.from_centerline(R_CIRCLE * np.cos(th), R_CIRCLE * np.sin(th), w, w, closed=True)
+
+
+@jax.jit
+def make_params(track, x0, u_prev, X_guess, s_guess, ref):
+    lin = mpc.track_frames(track, X_guess, s_guess)
+    other = jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32)
+    return mpc.MPCParams(x0=x0, u_prev=u_prev, lin=lin, other=other, ref=ref)
+
+
+NO_REF = jnp.zeros((CFG.num_refs, mpc.REF_DIM), jnp.float32)
+
+
+def state(x, y, psi, v):
+    return jnp.array([x, y, psi, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+
+
+def cold_start(track, x0, ref=NO_REF):
+    """Zero inputs, then COLD_CALLS solver calls, each with frames re-projected from the last plan."""
+    U = jnp.zeros((N, 2), jnp.float32)
+    X = jmpc.rollout(x0, U, VP, CFG)
+    s0, _ = track_lib.cartesian_to_frenet(track, x0[0], x0[1], None, None)
+    s_guess = s0 + jnp.arange(N + 1) * CFG.dt * x0[3]
+    sols = []
+    for _ in range(COLD_CALLS):
+        p = make_params(track, x0, jnp.zeros(2, jnp.float32), X, s_guess, ref)
+        sol = jmpc.solve_jit(p, U, VP, CFG, SOLVER)
+        U, X, s_guess = sol.U, sol.X, p.lin[:, 4]
+        sols.append(sol)
+    return p, sols
+
+
+def closed_loop(track, x0, steps):
+    """Receding horizon: apply U[0] through the RK4 plant, warm start by mpc.shift."""
+    p, sols = cold_start(track, x0)
+    sol = sols[-1]
+    xs, sol_log, param_log = [], [], []
+    x, u_applied = x0, jnp.zeros(2, jnp.float32)
+    for t in range(steps):
+        if t > 0:
+            X_guess, s_guess = mpc.shift(sol.X), mpc.shift(p.lin[:, 4])
+            p = make_params(track, x, u_applied, X_guess, s_guess, NO_REF)
+            sol = jmpc.solve_jit(p, mpc.shift(sol.U), VP, CFG, SOLVER)
+        u_applied = sol.U[0]
+        x = plant(x, u_applied, VP, CFG.dt, CFG.substeps)
+        xs.append(x)
+        sol_log.append(sol)
+        param_log.append(p)
+    return jnp.stack(xs), sol_log, param_log
+
+
+@pytest.fixture(scope="module")
+def circle_run():
+    track = circle_track()
+    xs, sols, params = closed_loop(track, state(R_CIRCLE, 0.0, math.pi / 2, 20.0), 60)
+    return track, xs, sols, params
+
+
+@pytest.fixture(scope="module")
+def straight_run():
+    track = straight_track()
+    xs, sols, params = closed_loop(track, state(10.0, 0.0, 0.0, 20.0), 60)
+    return track, xs, sols, params
+
+
+# --- the problem ------------------------------------------------------------------------------------------
+
+
+def test_merit_equals_total_cost_with_every_term_active():
+    cfg = mpc.ego_config(avoid_nodes=12)
+    track = circle_track()
+    rng = np.random.default_rng(0)
+    x0 = state(R_CIRCLE - 1.0, 2.0, math.pi / 2, 24.0)
+    U = jnp.asarray(rng.uniform(-1, 1, (N, 2)) * [0.15, 30.0], jnp.float32)
+    X = jmpc.rollout(x0, U, VP, cfg)
+    lin = mpc.track_frames(track, X, jnp.linspace(0.0, 70.0, N + 1))
+    # The other car sits on the plan (avoidance active at early and late nodes; only <= 12 count).
+    other = jnp.concatenate([X[:, :3] + jnp.array([1.0, 0.5, 0.0]), jnp.ones((N + 1, 1))], axis=1)
+    ref = jnp.stack([jnp.array([X[k, 0] + 2.0, X[k, 1] - 1.0, 1.0, 1.0, 1.0]) for k in cfg.ref_nodes])
+    p = mpc.MPCParams(x0=x0, u_prev=jnp.array([0.05, -3.0]), lin=lin, other=other, ref=ref)
+    J, P = jax.jit(jmpc.merit_terms, static_argnums=(4, 5))(X, U / jmpc.input_scale(VP), p, VP, cfg, SOLVER)
+    expected = jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p, VP, cfg)
+    assert float(J) == pytest.approx(float(expected), rel=1e-5, abs=1e-3)
+    # ... and the avoidance and reference terms really contributed.
+    p_off = p.replace(other=other.at[:, 3].set(0.0), ref=ref.at[:, 4].set(0.0))
+    assert (
+        abs(float(expected) - float(jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p_off, VP, cfg))) > 1.0
+    )
+    assert float(P) >= 0.0
+
+
+def test_rk4_jacobian_matches_finite_differences_of_rk4_step():
+    """Chain-rule Jacobian (float32 JAX) against central differences of vehicle.rk4_step in float64 NumPy."""
+    rng = np.random.default_rng(1)
+    jac = jax.jit(lambda x, u: jmpc.rk4_jacobian(x, u, VP, CFG))
+    stages = jax.jit(lambda x, u: jmpc._rk4_stages(x, u, VP, CFG)[0])
+    h = 1e-6
+    for _ in range(4):
+        x = np.array([0.0, 0.0, 0.3, rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.4, 0.4),
+                      rng.uniform(-0.1, 0.1), rng.uniform(-8, 3)])  # fmt: skip
+        u = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-30, 30)])
+        w = np.concatenate([x, u])
+
+        def step(w):
+            return vehicle.rk4_step(w[:8], w[8:], VP, CFG.dt, CFG.substeps)
+
+        fd = np.stack([(step(w + h * e) - step(w - h * e)) / (2 * h) for e in np.eye(10)], axis=1)
+        A, B = jac(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32))
+        np.testing.assert_allclose(np.concatenate([A, B], axis=1), fd, rtol=2e-3, atol=2e-4)
+        # The stage-point integrator is vehicle.rk4_step.
+        np.testing.assert_allclose(stages(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)),
+                                   step(w), rtol=1e-5, atol=1e-4)  # fmt: skip
+
+
+# --- solver invariants ------------------------------------------------------------------------------------
+
+
+def test_cold_start_lowers_merit_monotonically_and_respects_input_bounds():
+    _, sols = cold_start(circle_track(), state(R_CIRCLE, 0.0, math.pi / 2, 20.0))
+    history = np.concatenate([np.asarray(s.merit_history) for s in sols])
+    merits = [float(s.cost + s.penalty) for s in sols]
+    for s in sols:
+        h = np.asarray(s.merit_history)
+        assert np.all(np.diff(h) <= 0.0), h
+        assert float(h[-1]) == pytest.approx(float(s.cost + s.penalty), rel=1e-6)
+    assert merits[-1] < history[0] - 10.0  # progress gained from a zero-input start
+    for s in sols:
+        U, X = np.asarray(s.U), np.asarray(s.X)
+        assert np.all(np.abs(U[:, 0]) <= VP.steer_rate_max) and np.all(np.abs(U[:, 1]) <= VP.jerk_max)
+        # The integrator states are kept in bounds exactly by the input projection.
+        assert np.all(np.abs(X[:, 6]) <= VP.steer_max + 1e-6)
+        assert np.all((X[:, 7] >= VP.ax_min - 1e-5) & (X[:, 7] <= VP.ax_max + 1e-5))
+        assert bool(s.finite)
+
+
+def test_non_finite_inputs_are_contained():
+    track = straight_track()
+    x0 = state(10.0, 0.0, 0.0, 20.0)
+    X = jmpc.rollout(x0, jnp.zeros((N, 2)), VP, CFG)
+    p = make_params(track, x0, jnp.zeros(2), X, 10.0 + 2.0 * jnp.arange(N + 1), NO_REF)
+    U_bad = jnp.zeros((N, 2)).at[3, 0].set(jnp.nan).at[7, 1].set(jnp.inf)
+    sol = jmpc.solve_jit(p, U_bad, VP, CFG, SOLVER)
+    assert bool(sol.finite) and np.all(np.isfinite(sol.U))
+    sol = jmpc.solve_jit(p.replace(x0=x0.at[4].set(jnp.nan)), jnp.zeros((N, 2)), VP, CFG, SOLVER)
+    assert not bool(sol.finite)
+    assert np.all(np.isfinite(sol.U)) and np.all(
+        np.abs(np.asarray(sol.U)) <= [VP.steer_rate_max, VP.jerk_max]
+    )
+
+
+def test_compiles_once_for_different_params(straight_run):
+    track, xs, sols, params = straight_run
+    jmpc.solve_jit(params[0], sols[0].U, VP, CFG, SOLVER)
+    size = jmpc.solve_jit._cache_size()
+    for p, s in zip(params[1:4], sols[1:4]):
+        p2 = p.replace(x0=p.x0 + 0.1, ref=p.ref.at[:, 4].set(1.0))
+        jmpc.solve_jit(p2, s.U, vehicle.ego_params(mu_f=1.2), CFG, SOLVER)
+    assert jmpc.solve_jit._cache_size() == size
+
+
+def test_vmap_equals_unbatched(circle_run):
+    _, _, sols, params = circle_run
+    picks = [5, 20, 40]
+    P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[params[i] for i in picks])
+    Uw = jnp.stack([mpc.shift(sols[i - 1].U) for i in picks])
+    batched = jax.jit(jax.vmap(jmpc.solve, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4))
+    out = batched(P, Uw, VP, CFG, SOLVER)
+    for b, i in enumerate(picks):
+        single = jmpc.solve_jit(params[i], Uw[b], VP, CFG, SOLVER)
+        np.testing.assert_allclose(out.U[b], single.U, rtol=1e-3, atol=1e-4 * 30.0)
+        assert float(out.cost[b] + out.penalty[b]) == pytest.approx(
+            float(single.cost + single.penalty), abs=1e-3
+        )
+
+
+# --- closed loop -------------------------------------------------------------------------------------------
+
+
+def test_straight_accelerates_to_v_max_inside_the_tube(straight_run):
+    track, xs, sols, _ = straight_run
+    fr = track_lib.frenet_state(track, xs)
+    v = np.asarray(xs[:, 3])
+    assert v[-1] > 0.97 * VP.v_max and np.all(v <= VP.v_max * 1.01)
+    assert np.all(np.abs(np.asarray(fr["d"])) + 0.5 * VP.width <= HALF_WIDTH)
+    assert all(bool(s.finite) for s in sols)
+
+
+def test_circle_runs_at_the_friction_limited_speed(circle_run):
+    track, xs, sols, _ = circle_run
+    fr = track_lib.frenet_state(track, xs)
+    v_limit = math.sqrt(min(VP.mu_f, VP.mu_r) * vehicle.GRAVITY * R_CIRCLE)  # 28.4 m/s
+    speed = np.hypot(np.asarray(xs[:, 3]), np.asarray(xs[:, 4]))
+    v_steady = speed[-20:].mean()
+    # Measured: ~27.7 m/s (0.97 v_limit): the car moves towards the inner edge, which maximises progress.
+    assert abs(v_steady / v_limit - 1.0) < 0.10, (v_steady, v_limit)
+    assert np.all(np.abs(np.asarray(fr["d"])) + 0.5 * VP.width <= HALF_WIDTH)
+    util_f, util_r = vehicle.friction_utilization(xs, VP)
+    assert float(jnp.max(util_f)) <= 1.0 + 1e-3 and float(jnp.max(util_r)) <= 1.0 + 1e-3
+    assert float(jnp.max(util_f)) > 0.9  # the limit is really used
+    assert max(float(s.max_violation) for s in sols) < 0.05
+    assert all(bool(s.finite) for s in sols)
+
+
+def test_reference_points_pull_the_car_sideways():
+    track = straight_track()
+    x0 = state(10.0, 0.0, 0.0, 25.0)
+    d_ref = 3.0
+    s_ref = 10.0 + 25.0 * CFG.dt * jnp.asarray(CFG.ref_nodes, jnp.float32)
+    px, py = track_lib.frenet_to_cartesian(track, s_ref, jnp.full(s_ref.shape, d_ref))
+    ref = jnp.stack([px, py, jnp.zeros_like(px), jnp.ones_like(px), jnp.ones_like(px)], axis=-1)
+    # Active references with lambda_ref > 0 versus the same problem with them switched off (= lambda_ref 0).
+    _, with_ref = cold_start(track, x0, ref)
+    _, without = cold_start(track, x0, ref.at[:, 4].set(0.0))
+    nodes = np.asarray(CFG.ref_nodes)
+    y_with = np.asarray(with_ref[-1].X[nodes, 1])
+    y_without = np.asarray(without[-1].X[nodes, 1])
+    assert np.all(np.abs(y_without) < 0.3)
+    assert np.all(np.abs(y_with - d_ref) < 0.5 * np.abs(y_without - d_ref)), (y_with, y_without)
