@@ -75,6 +75,11 @@ class MPCConfig:
       ref_nodes: collocation nodes k_i that carry the policy's reference points (1..N).
       ref_weights: fixed weights w_i of the reference points.
       avoid_nodes: how many nodes (from k = 1) carry the avoidance term; None for all.
+      w_terminal: weight of the terminal speed penalty ``w_terminal max(0, vx_N - v_term)^2`` [s^2/m^2]
+        (:func:`terminal_cost`); it applies only when ``MPCParams.v_term`` is given.
+      terminal_grip: fraction of the front friction ``mu_f g`` assumed for cornering and braking beyond the
+        horizon when computing ``v_term`` (:func:`terminal_speed_limit`) [-].
+      terminal_preview_m: how far beyond the horizon's end the road is checked for ``v_term`` [m].
     """
 
     horizon: int = 30
@@ -97,6 +102,9 @@ class MPCConfig:
     ref_nodes: tuple[int, ...] = (10, 20, 30)
     ref_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     avoid_nodes: int | None = None
+    w_terminal: float = 50.0
+    terminal_grip: float = 0.85
+    terminal_preview_m: float = 150.0
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -114,7 +122,7 @@ class MPCConfig:
             raise ValueError(
                 f"MPCConfig.ref_nodes {self.ref_nodes}: nodes {bad} lie outside the horizon 1..{self.horizon}"
             )
-        for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d"):
+        for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d", "w_terminal"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MPCConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -145,6 +153,8 @@ class MPCParams:
       lin: local track frames per node (N+1, 7): xc, yc, psi_c, kappa, s_bar, w_left, w_right.
       other: the other car's predicted pose per node (N+1, 4): x, y, psi, active.
       ref: reference points (N_p, 5): X, Y, psi_c, weight, active.
+      v_term: speed the horizon's last node may reach [m/s], () — :func:`terminal_speed_limit`; None
+        leaves the terminal penalty out.
     """
 
     x0: jax.Array
@@ -152,6 +162,7 @@ class MPCParams:
     lin: jax.Array
     other: jax.Array
     ref: jax.Array
+    v_term: jax.Array | None = None
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -227,6 +238,15 @@ def reference_cost(x_k, ref_i, weight_i, cfg: MPCConfig, xp):
     return ref_i[4] * weight_i * ref_i[3] * (cfg.q_s * e_s * e_s + cfg.q_d * e_d * e_d)
 
 
+def terminal_cost(x_N, v_term, cfg: MPCConfig, xp):
+    """``w_terminal max(0, vx_N - v_term)^2``: the horizon must end at a speed from which the road beyond it
+    can still be driven (a soft terminal set). Without it a 3 s horizon meets a hairpin after a long straight
+    only with its last few nodes, whose track violation costs less than the progress braking would give up,
+    and the car arrives too fast to make the corner."""
+    over = xp.fmax(x_N[3] - v_term, 0.0)
+    return cfg.w_terminal * over * over
+
+
 def path_constraints(x_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp) -> list:
     """Inequalities ``g(x_k) <= 0`` of one node: slip angles inside the sliding angle and Fx inside the
     friction circle, per axle (the well-posed form of eq. (16)'s friction circle; see module docstring)."""
@@ -268,6 +288,8 @@ def total_cost(X, U, params: MPCParams, vp: vehicle.VehicleParams, cfg: MPCConfi
         cost = cost + node_cost(X[k + 1], params.lin[k + 1], params.other[k + 1], vp, cfg, xp, k < n_avoid)
     for i, (k, w) in enumerate(zip(cfg.ref_nodes, cfg.ref_weights)):
         cost = cost + cfg.lambda_ref * reference_cost(X[k], params.ref[i], w, cfg, xp)
+    if params.v_term is not None:
+        cost = cost + terminal_cost(X[N], params.v_term, cfg, xp)
     return cost
 
 
@@ -276,20 +298,45 @@ def total_cost(X, U, params: MPCParams, vp: vehicle.VehicleParams, cfg: MPCConfi
 # --------------------------------------------------------------------------------------------------------
 
 
-def track_frames(track: track_lib.Track, X_guess, s_guess):
+def track_frames(track: track_lib.Track, X_guess, s_guess, window: int = 40, max_step: float | None = None):
     """Local track frames (N+1, 7) at the projections of a guessed trajectory ``X_guess`` (N+1, 8).
 
-    ``s_guess`` (N+1,) seeds the windowed projection (e.g. the previous solve's ``s_bar`` shifted by one).
-    The returned ``s_bar`` column starts in the track's domain and is unwrapped along the horizon (it may
-    exceed ``length`` on a closed track), so arc-length differences between nodes are always continuous.
+    ``s_guess`` (N+1,) seeds the windowed projection (e.g. the previous solve's ``s_bar`` shifted by one);
+    ``window`` is the search half-width in samples. The returned ``s_bar`` column starts in the track's domain
+    and is unwrapped along the horizon (it may exceed ``length`` on a closed track), so arc-length differences
+    between nodes are always continuous.
+
+    ``max_step`` [m], if given, bounds the arc-length advance between consecutive nodes to ``[0, max_step]``
+    (e.g. 1.5 v_max dt). Without it, a guess that runs wide of a hairpin projects onto the hairpin's *exit*
+    leg: the frames then reward the short cut across the infield with progress and see no track violation,
+    and the MPC drives straight off. With it, the frames lag behind such a guess, so the tube term sees the
+    violation.
     """
-    s, _ = track_lib.cartesian_to_frenet(track, X_guess[:, 0], X_guess[:, 1], s_guess, window=40)
+    s, _ = track_lib.cartesian_to_frenet(track, X_guess[:, 0], X_guess[:, 1], s_guess, window=window)
     # Unwrap along the horizon so s_bar is continuous across the start/finish line of a closed track;
     # otherwise J_prog = -(s_N - s_0) would jump by the lap length there.
     steps = track_lib.delta_s(track, s[1:], s[:-1])
+    if max_step is not None:
+        steps = jnp.clip(steps, 0.0, max_step)
     s = s[0] + jnp.concatenate([jnp.zeros_like(s[:1]), jnp.cumsum(steps)])
     c = track_lib.interp(track, s)
     return jnp.stack([c["x"], c["y"], c["psi"], c["kappa"], s, c["w_left"], c["w_right"]], axis=-1)
+
+
+def terminal_speed_limit(
+    track: track_lib.Track, s_N, vp: vehicle.VehicleParams, cfg: MPCConfig, samples: int = 76
+):
+    """``v_term`` [m/s]: the highest speed at arc length ``s_N`` from which every bend within
+    ``terminal_preview_m`` beyond it can be taken, braking at ``a = terminal_grip mu_f g`` and cornering at
+    the same lateral acceleration::
+
+        v_term = min(v_max, min_{s in [s_N, s_N + D]} sqrt(a / |kappa(s)| + 2 a (s - s_N)))
+    """
+    a = cfg.terminal_grip * vp.mu_f * vehicle.GRAVITY
+    ds = jnp.linspace(0.0, cfg.terminal_preview_m, samples)
+    kappa = jnp.abs(track_lib.interp(track, s_N + ds)["kappa"])
+    v2 = a / jnp.maximum(kappa, 1e-6) + 2.0 * a * ds
+    return jnp.minimum(jnp.sqrt(jnp.min(v2)), vp.v_max)
 
 
 def predict_constant_speed(track: track_lib.Track, fr: dict, horizon: int, dt: float, start: int = 0):

@@ -1,0 +1,478 @@
+"""Closed-loop simulator of the duel: both cars on jaxrace's dynamics, each driven by its MPC.
+
+Per control interval ``dt = 0.1 s`` (zero-order hold), in this order:
+
+1. Frenet states of both cars (:func:`jaxrace.track.frenet_state`, float64).
+2. The ego's controller gives its reference points (or none); the ego MPC solves with the opponent's
+   constant-speed prediction (:func:`jaxrace.mpc.predict_constant_speed`) in its avoidance term.
+3. The opponent MPC solves with the ego's **latest** plan (the one just computed) as its 1.0 s preview
+   (:func:`jaxrace.mpc.preview_prediction`): the attacker reacts to the defender's current intent.
+4. Both inputs are applied for ``dt`` and the plant — :func:`jaxrace.vehicle.rk4_step` on NumPy float64 with
+   ``sim_substeps`` = 10 RK4 sub-steps, i.e. integrated at 0.01 s, 5x finer than the MPC's model — advances.
+
+Start states (:class:`StartConfig`, identical for every controller): the ego at the segment's ``start_s`` on
+the centre line, the opponent ``gap_m`` = 15 m of arc length behind it at lateral offset ``opp_offset_m``,
+both at ``speed`` = 25 m/s — or less where the start lies in a bend: at most ``sqrt(lat_accel_max / |kappa|)``
+with the peak |kappa| from the opponent's start to ``lookahead_m`` beyond the ego's — aligned with the track and in steady-state cornering of the local curvature
+(yaw rate ``v kappa``, lateral velocity and steering angle solving ``vy' = r' = 0``), ``ax = 0``.
+
+Progress ``s`` is unwrapped arc length measured from the ego's start (the opponent starts at ``-gap_m``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import optimize
+
+from eval import controllers as controllers_lib
+from eval import ocp as ocp_lib
+from eval import opponent as opponent_lib
+from jaxrace import backend, metrics, mpc, vehicle
+from jaxrace import track as track_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class StartConfig:
+    """Initial conditions of every run (seed Sec. IV leaves them open; these are the documented choice).
+
+    Attributes:
+      speed: initial speed of both cars [m/s].
+      gap_m: arc length by which the ego leads [m] (about three car lengths: close enough to interact at
+        once, far enough that neither car starts inside the other's avoidance ellipse).
+      ego_offset_m: the ego's initial lateral offset [m] (0: centre line).
+      opp_offset_m: the opponent's initial lateral offset [m] (0: right behind the ego).
+      lat_accel_max: lateral acceleration the start speed may ask for in a bend [m/s^2] (8.0: about 80 % of
+        the ego's grip mu_f g = 10.1 m/s^2, so neither car starts beyond its limit; segments 2 and 5 of
+        Thunderhill West start in bends of R ~ 35 m and get ~ 17 m/s).
+      lookahead_m: how far beyond the ego's start the curvature is checked [m].
+    """
+
+    speed: float = 25.0
+    gap_m: float = 15.0
+    ego_offset_m: float = 0.0
+    opp_offset_m: float = 0.0
+    lat_accel_max: float = 8.0
+    lookahead_m: float = 40.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Closed-loop timing.
+
+    Attributes:
+      duration_s: simulated time per run [s] (seed: 200 steps = 20 s).
+      dt: control interval [s] (seed Table I: 0.1).
+      sim_substeps: RK4 sub-steps of the plant per interval (10: 0.01 s).
+    """
+
+    duration_s: float = 20.0
+    dt: float = 0.1
+    sim_substeps: int = 10
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Jitted helpers (float64 under jax.enable_x64)
+# --------------------------------------------------------------------------------------------------------
+
+_frenet = jax.jit(track_lib.frenet_state, static_argnames=("window",))
+_predict = jax.jit(mpc.predict_constant_speed, static_argnames=("horizon", "dt", "start"))
+_preview = jax.jit(mpc.preview_prediction, static_argnames=("horizon", "dt", "preview_steps"))
+_f2c = jax.jit(track_lib.frenet_to_cartesian)
+_interp = jax.jit(track_lib.interp)
+
+
+def _np(d: dict) -> dict:
+    return {k: float(v) for k, v in d.items()}
+
+
+def frenet(track, x, s_guess=None) -> dict:
+    """:func:`jaxrace.track.frenet_state` of one state (8,) as Python floats."""
+    if s_guess is None:
+        return _np(_frenet(track, jnp.asarray(x), None, window=None))
+    return _np(_frenet(track, jnp.asarray(x), jnp.asarray(s_guess), window=40))
+
+
+def steady_state(track, s: float, d: float, speed: float, vp: vehicle.VehicleParams) -> np.ndarray:
+    """State (8,) at Frenet ``(s, d)``, heading along the track, ``vx = speed``, in steady cornering of the
+    local curvature: ``r = v kappa / (1 - kappa d)`` and ``(vy, delta)`` solving ``vy' = r' = 0``."""
+    c = _np(_interp(track, jnp.asarray(s)))
+    x, y = (float(v) for v in _f2c(track, jnp.asarray(s), jnp.asarray(d)))
+    kappa = c["kappa"] / max(1.0 - c["kappa"] * d, 0.1)
+    r = speed * kappa
+
+    def residual(z):
+        st = np.array([x, y, c["psi"], speed, z[0], r, z[1], 0.0])
+        f = vehicle.dynamics(st, np.zeros(2), vp, backend.NUMPY)
+        return [f[4], f[5]]
+
+    z, _, ok, _ = optimize.fsolve(residual, [0.0, vp.wheelbase * kappa], full_output=True)
+    if ok != 1:
+        z = [0.0, vp.wheelbase * kappa]
+    return np.array([x, y, c["psi"], speed, z[0], r, float(np.clip(z[1], -vp.steer_max, vp.steer_max)), 0.0])
+
+
+def start_states(track, start_s: float, vp_ego, vp_opp, cfg: StartConfig = StartConfig()):
+    """``(x_ego, x_opp)`` (8,) each, per :class:`StartConfig`."""
+    s_opp = float(track_lib.wrap_s(track, jnp.asarray(start_s - cfg.gap_m)))
+    speed = start_speed(track, start_s, cfg)
+    return (
+        steady_state(track, start_s, cfg.ego_offset_m, speed, vp_ego),
+        steady_state(track, s_opp, cfg.opp_offset_m, speed, vp_opp),
+    )
+
+
+def start_speed(track, start_s: float, cfg: StartConfig = StartConfig()) -> float:
+    """``min(speed, sqrt(lat_accel_max / max |kappa|))`` over ``[start_s - gap_m, start_s + lookahead_m]``."""
+    s = jnp.arange(start_s - cfg.gap_m, start_s + cfg.lookahead_m + 0.5, 1.0)
+    kappa = float(jnp.max(jnp.abs(_interp(track, s)["kappa"])))
+    return float(min(cfg.speed, np.sqrt(cfg.lat_accel_max / max(kappa, 1e-9))))
+
+
+def plant_step(x, u, vp, sim: SimConfig):
+    """The plant: one control interval of RK4 at ``dt / sim_substeps`` (NumPy float64), with actuators that
+    saturate: the input is clipped to its bounds (Table I) and, after every sub-step, the steering angle to
+    ``|delta| <= steer_max`` and the acceleration command to ``[ax_min, ax_max]`` (the MPC keeps inside these
+    bounds itself; the clip only matters for the inputs of an exhausted fallback plan)."""
+    lo, hi = mpc.input_bounds(vp)
+    u = np.clip(np.asarray(u, np.float64), lo, hi)
+    x = np.asarray(x, np.float64)
+    h = sim.dt / sim.sim_substeps
+    for _ in range(sim.sim_substeps):
+        x = vehicle.rk4_step(x, u, vp, h, 1, backend.NUMPY)
+        x[6] = min(max(x[6], -vp.steer_max), vp.steer_max)
+        x[7] = min(max(x[7], vp.ax_min), vp.ax_max)
+    return x
+
+
+# --------------------------------------------------------------------------------------------------------
+# The duel
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Cars:
+    """Everything a run needs that is built once per process (solvers compile in seconds)."""
+
+    track: track_lib.Track
+    vp_ego: vehicle.VehicleParams
+    vp_opp: vehicle.VehicleParams
+    cfg_ego: mpc.MPCConfig
+    cfg_opp: mpc.MPCConfig
+    ocp_ego: ocp_lib.Ocp
+    ocp_opp: ocp_lib.Ocp
+    opp_cfg: opponent_lib.OpponentConfig
+
+
+def build_cars(
+    track,
+    solver_opts: ocp_lib.SolverOptions | None = None,
+    opp_cfg: opponent_lib.OpponentConfig | None = None,
+    cfg_ego: mpc.MPCConfig | None = None,
+    cfg_opp: mpc.MPCConfig | None = None,
+) -> Cars:
+    """Both cars' parameters and compiled MPCs (Table I)."""
+    vp_e, vp_o = vehicle.ego_params(), vehicle.opponent_params()
+    cfg_e, cfg_o = cfg_ego or mpc.ego_config(), cfg_opp or mpc.opponent_config()
+    return Cars(
+        track=track,
+        vp_ego=vp_e,
+        vp_opp=vp_o,
+        cfg_ego=cfg_e,
+        cfg_opp=cfg_o,
+        ocp_ego=ocp_lib.build_ocp(vp_e, cfg_e, solver_opts),
+        ocp_opp=ocp_lib.build_ocp(vp_o, cfg_o, solver_opts),
+        opp_cfg=opp_cfg or opponent_lib.OpponentConfig(),
+    )
+
+
+def _unwrap_step(track, s_new, s_old):
+    return float(track_lib.delta_s(track, jnp.asarray(s_new), jnp.asarray(s_old)))
+
+
+def run_duel(
+    cars: Cars,
+    controller,
+    start_s: float,
+    sim: SimConfig = SimConfig(),
+    start: StartConfig = StartConfig(),
+    progress=None,
+) -> dict:
+    """Simulate one duel from segment start ``start_s`` [m].
+
+    Args:
+      cars: solvers and parameters (:func:`build_cars`).
+      controller: an :mod:`eval.controllers` object (``references``, ``lambda_ref``).
+      progress: optional callable ``progress(step)`` called after every control interval.
+    Returns:
+      a record of NumPy arrays: ``t`` (T+1,) [s]; ``x_ego``, ``x_opp`` (T+1, 8); ``s_ego``, ``s_opp``
+      (T+1,) unwrapped progress [m]; ``d_ego``, ``d_opp``, ``wl_ego``, ``wr_ego``, ``wl_opp``, ``wr_opp``
+      (T+1,) [m]; ``u_ego``, ``u_opp`` (T, 2); ``plan_ego``, ``plan_opp`` (T, N+1, 2) planned XY [m];
+      ``ref_xy`` (T, N_p, 2) (NaN without references); ``ref_sd`` (T, N_p, 2); ``solve_ms_*``, ``cpu_ms_*``,
+      ``iters_*`` (T,), ``fallback_*``, ``success_*`` (T,) bool, ``init_*`` (T,) bool (the
+      initialisation solve of step 0), ``opp_choice`` (T,) (0 follow, +-1 passing side), ``status_*`` lists.
+    """
+    track = cars.track
+    T = sim.steps
+    N = cars.cfg_ego.horizon
+    npts = cars.cfg_ego.num_refs
+    x_e, x_o = start_states(track, start_s, cars.vp_ego, cars.vp_opp, start)
+    ego = ocp_lib.Planner(cars.ocp_ego, track)
+    opp = opponent_lib.Opponent(cars.ocp_opp, track, cars.opp_cfg)
+    preview = opp.preview_steps
+    u_e, u_o = np.zeros(2), np.zeros(2)
+    fr_e, fr_o = frenet(track, x_e, start_s), frenet(track, x_o, start_s - start.gap_m)
+    s_e, s_o = 0.0, _unwrap_step(track, fr_o["s"], fr_e["s"])
+
+    rec = {
+        k: []
+        for k in (
+            "x_ego",
+            "x_opp",
+            "s_ego",
+            "s_opp",
+            "d_ego",
+            "d_opp",
+            "wl_ego",
+            "wr_ego",
+            "wl_opp",
+            "wr_opp",
+        )
+    }
+    steprec = {
+        k: []
+        for k in (
+            "u_ego",
+            "u_opp",
+            "plan_ego",
+            "plan_opp",
+            "ref_xy",
+            "ref_sd",
+            "solve_ms_ego",
+            "solve_ms_opp",
+            "cpu_ms_ego",
+            "cpu_ms_opp",
+            "iters_ego",
+            "iters_opp",
+            "fallback_ego",
+            "fallback_opp",
+            "success_ego",
+            "success_opp",
+            "status_ego",
+            "status_opp",
+            "opp_choice",
+        )
+    }
+
+    def record_state():
+        rec["x_ego"].append(x_e.copy())
+        rec["x_opp"].append(x_o.copy())
+        rec["s_ego"].append(s_e)
+        rec["s_opp"].append(s_o)
+        for tag, fr in (("ego", fr_e), ("opp", fr_o)):
+            rec[f"d_{tag}"].append(fr["d"])
+            rec[f"wl_{tag}"].append(fr["w_left"])
+            rec[f"wr_{tag}"].append(fr["w_right"])
+
+    record_state()
+    for t in range(T):
+        # --- ego: references, then its MPC against the opponent's constant-speed prediction ---
+        refs = controller.references(x_e, fr_e, fr_o)
+        if refs is None:
+            ref = np.zeros((npts, mpc.REF_DIM))
+            ref_xy = np.full((npts, 2), np.nan)
+            ref_sd = np.full((npts, 2), np.nan)
+        else:
+            ref = refs["ref"]
+            ref_xy = ref[:, :2]
+            ref_sd = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
+        fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
+        other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
+        sol_e = ego.step(x_e, u_e, other_e, ref, controller.lambda_ref)
+        # --- opponent: its MPC against the ego's latest plan (1.0 s preview) ---
+        other_o = np.asarray(
+            mpc.with_activity(
+                _preview(
+                    track,
+                    jnp.asarray(sol_e.X),
+                    horizon=cars.cfg_opp.horizon,
+                    dt=cars.cfg_opp.dt,
+                    preview_steps=preview,
+                )
+            )
+        )
+        sol_o, info = opp.step(x_o, u_o, other_o, s_e - s_o)
+        # --- plant ---
+        u_e, u_o = np.array(sol_e.U[0]), np.array(sol_o.U[0])
+        for tag, sol, u in (("ego", sol_e, u_e), ("opp", sol_o, u_o)):
+            steprec[f"u_{tag}"].append(u)
+            steprec[f"plan_{tag}"].append(np.array(sol.X[:, :2]))
+            steprec[f"solve_ms_{tag}"].append(sol.solve_ms)
+            steprec[f"cpu_ms_{tag}"].append(sol.cpu_ms)
+            steprec[f"iters_{tag}"].append(sol.iters)
+            steprec[f"fallback_{tag}"].append(sol.fallback)
+            steprec[f"success_{tag}"].append(sol.success)
+            steprec[f"status_{tag}"].append(sol.status)
+        steprec["ref_xy"].append(ref_xy)
+        steprec["ref_sd"].append(ref_sd)
+        steprec["opp_choice"].append(info["choice"])
+        x_e = plant_step(x_e, u_e, cars.vp_ego, sim)
+        x_o = plant_step(x_o, u_o, cars.vp_opp, sim)
+        fr_e_new = frenet(track, x_e, fr_e["s"])
+        fr_o_new = frenet(track, x_o, fr_o["s"])
+        s_e += _unwrap_step(track, fr_e_new["s"], fr_e["s"])
+        s_o += _unwrap_step(track, fr_o_new["s"], fr_o["s"])
+        fr_e, fr_o = fr_e_new, fr_o_new
+        record_state()
+        if progress is not None:
+            progress(t)
+
+    out = {k: np.asarray(v) for k, v in rec.items()}
+    for k, v in steprec.items():
+        out[k] = list(v) if k.startswith("status") else np.asarray(v)
+    out["t"] = np.arange(T + 1) * sim.dt
+    out["init_ego"] = np.arange(T) == 0
+    out["init_opp"] = np.arange(T) == 0
+    return out
+
+
+def summarize(record: dict, cars: Cars, sim: SimConfig, mcfg: metrics.MetricConfig | None = None) -> dict:
+    """The Table II metrics of one run (:func:`jaxrace.metrics.duel_summary`)."""
+    return metrics.duel_summary(
+        s_ego=record["s_ego"],
+        s_opp=record["s_opp"],
+        x_ego=record["x_ego"],
+        x_opp=record["x_opp"],
+        d_ego=record["d_ego"],
+        wl_ego=record["wl_ego"],
+        wr_ego=record["wr_ego"],
+        solve_ms_ego=record["solve_ms_ego"][1:],  # step 0 is the initialisation solve (before the clock)
+        solve_ms_opp=record["solve_ms_opp"][1:],
+        fallbacks_ego=record["fallback_ego"],
+        fallbacks_opp=record["fallback_opp"],
+        vp_ego=cars.vp_ego,
+        vp_opp=cars.vp_opp,
+        dt=sim.dt,
+        window_s=sim.duration_s,
+        cfg=mcfg or metrics.MetricConfig(),
+    )
+
+
+# --------------------------------------------------------------------------------------------------------
+# Solo laps (calibration)
+# --------------------------------------------------------------------------------------------------------
+
+
+def solo_lap(
+    cars: Cars,
+    which: str,
+    start: StartConfig = StartConfig(),
+    sim: SimConfig = SimConfig(),
+    max_time_s: float = 300.0,
+    progress=None,
+) -> dict:
+    """One car alone around the track with its MPC, from the start/finish line at :func:`start_speed`.
+
+    Returns ``{"lap_time_s", "solve_ms" (stats), "fallbacks", "off_track_steps", "mean_iters"}``; the
+    crossing of ``s = length`` is interpolated linearly between control intervals.
+    """
+    track = cars.track
+    vp, ocp = (cars.vp_ego, cars.ocp_ego) if which == "ego" else (cars.vp_opp, cars.ocp_opp)
+    cfg = ocp.cfg
+    planner = ocp_lib.Planner(ocp, track)
+    length = float(track.length)
+    x = steady_state(track, 0.0, 0.0, start_speed(track, 0.0, start), vp)
+    u = np.zeros(2)
+    fr = frenet(track, x, 0.0)
+    s = 0.0
+    other = np.zeros((cfg.horizon + 1, mpc.OTHER_DIM))
+    ref = np.zeros((cfg.num_refs, mpc.REF_DIM))
+    ms, iters, fb, off = [], [], 0, 0
+    t = 0
+    t0 = time.perf_counter()
+    while t * sim.dt < max_time_s:
+        sol = planner.step(x, u, other, ref, 0.0)
+        if t > 0:
+            ms.append(sol.solve_ms)
+            iters.append(sol.iters)
+        fb += int(sol.fallback)
+        u = np.array(sol.U[0])
+        x = plant_step(x, u, vp, sim)
+        fr_new = frenet(track, x, fr["s"])
+        s_new = s + _unwrap_step(track, fr_new["s"], fr["s"])
+        off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
+        t += 1
+        if progress is not None:
+            progress(t)
+        if s_new >= length:
+            lap = (t - 1 + (length - s) / max(s_new - s, 1e-9)) * sim.dt
+            break
+        s, fr = s_new, fr_new
+    else:
+        lap = float("nan")
+    return {
+        "lap_time_s": float(lap),
+        "solve_ms": metrics.solve_time_stats(ms),
+        "mean_iters": float(np.mean(iters)) if iters else float("nan"),
+        "fallbacks": fb,
+        "off_track_steps": off,
+        "steps": t,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def make_controller(name, cars: Cars, policy_path=controllers_lib.DEFAULT_POLICY, s_origin=0.0):
+    """:func:`eval.controllers.make` with the ego's parameters."""
+    return controllers_lib.make(name, cars.track, cars.vp_ego, cars.cfg_ego, policy_path, s_origin)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Worker processes of ``python -m eval`` (module level so that spawned processes can import them)
+# --------------------------------------------------------------------------------------------------------
+
+WORKER_STATE: dict = {}
+
+
+def init_worker(track_name: str):
+    """Process initialiser: float64 JAX, the track, both cars' solvers (compiled once per process)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxrace import trackio
+
+    track = trackio.load(track_name)
+    WORKER_STATE["cars"] = build_cars(track)
+    WORKER_STATE["segments"] = {g.id: g for g in trackio.load_segments(track_name)}
+
+
+def run_task(task: dict, progress=None) -> dict:
+    """One unit of ``python -m eval``: a duel ``{"kind": "duel", "segment", "controller", "duration",
+    "policy"}`` or a solo lap ``{"kind": "lap", "car"}``, in a process set up by :func:`init_worker`."""
+    cars = WORKER_STATE["cars"]
+    sim = SimConfig(duration_s=task["duration"])
+    t0 = time.perf_counter()
+    if task["kind"] == "lap":
+        out = solo_lap(cars, task["car"], sim=sim, progress=progress)
+        return {"task": task, "result": out}
+    seg = WORKER_STATE["segments"][task["segment"]]
+    ctrl = make_controller(task["controller"], cars, task["policy"], s_origin=seg.start_s)
+    rec = run_duel(cars, ctrl, seg.start_s, sim, progress=progress)
+    summary = summarize(rec, cars, sim)
+    summary["mean_iters"] = float(np.mean(rec["iters_ego"][1:]))
+    summary["mean_iters_opponent"] = float(np.mean(rec["iters_opp"][1:]))
+    summary["cpu_ms"] = _stats(rec["cpu_ms_ego"][1:])
+    summary["cpu_ms_opponent"] = _stats(rec["cpu_ms_opp"][1:])
+    summary["wall_s"] = time.perf_counter() - t0
+    return {"task": task, "result": summary, "record": rec}
+
+
+def _stats(v):
+    return metrics.solve_time_stats(v)

@@ -1,0 +1,183 @@
+"""The ego's controllers: what reference points (if any) each gives the one shared ego MPC.
+
+* ``benchmark`` — Spatial Envelope MPC without J_ref (``lambda_ref = 0``): the seed's ablation (Sec. III-F).
+* ``proposed`` — J_ref from the trained policy: ``obs -> action -> reference points`` through
+  :func:`jaxrace.observation.build` and :func:`jaxrace.references.action_to_references`, the very mapping
+  training uses. Available only when :mod:`jaxrace.policy` and a policy file exist.
+* ``hold_inside`` — a hand-written heuristic policy (not learned): every reference point sits on the inside
+  line of the next corner at the nominal pace, mapped through the same ``action_to_references``. It shows what
+  J_ref does with a plausible but naive strategy; it is never reported as ``proposed``.
+
+Each controller is ``references(x_ego, fr_ego, fr_opp) -> (ref (N_p, 5), s (N_p,), d (N_p,)) or None`` plus
+its ``lambda_ref``; :mod:`eval.closed_loop` calls the ego MPC with them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace import mpc, references, vehicle
+from jaxrace import track as track_lib
+
+CONTROLLERS = ("benchmark", "proposed", "hold_inside")
+DEFAULT_POLICY = os.path.join("policies", "proposed.npz")
+
+
+class ControllerUnavailable(RuntimeError):
+    """A controller that cannot run here (e.g. no trained policy yet); the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class HoldInsideConfig:
+    """The ``hold_inside`` heuristic.
+
+    Attributes:
+      lookahead_m: the "next corner" is the peak |kappa| within this distance ahead of the ego [m].
+      kappa_min: curvature below which the road counts as straight [1/m] (R = 250 m); on a straight the
+        points stay on the ego's current line.
+      inside_fraction: fraction of the usable inside half-width the points move to [-].
+    """
+
+    lookahead_m: float = 150.0
+    kappa_min: float = 0.004
+    inside_fraction: float = 0.8
+
+
+@jax.jit
+def _next_corner_sign(track, s, lookahead, kappa_min):
+    ds = jnp.linspace(0.0, 1.0, 151) * lookahead
+    k = track_lib.interp(track, s + ds)["kappa"]
+    peak = k[jnp.argmax(jnp.abs(k))]
+    return jnp.where(jnp.abs(peak) > kappa_min, jnp.sign(peak), 0.0), peak
+
+
+def _refs_fn():
+    return jax.jit(references.action_to_references, static_argnames=("mpc_cfg", "ref_cfg"))
+
+
+class Benchmark:
+    """No reference points, ``lambda_ref = 0``."""
+
+    name = "benchmark"
+    lambda_ref = 0.0
+
+    def references(self, x_ego, fr_ego, fr_opp):
+        return None
+
+
+class HoldInside:
+    """Heuristic policy: all points at the nominal pace (``ds = 0``) on the inside of the next corner."""
+
+    name = "hold_inside"
+
+    def __init__(self, track, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, ref_cfg=None, hcfg=None):
+        self.track, self.vp, self.cfg = track, vp, cfg
+        self.ref_cfg = ref_cfg or references.ReferenceConfig()
+        self.hcfg = hcfg or HoldInsideConfig()
+        self.lambda_ref = cfg.lambda_ref
+        self._refs = _refs_fn()
+
+    def action(self, fr_ego):
+        """Action (2 N_p,) in [-1, 1]: ``ds_i = 0``, ``dd_i`` moving the points to the inside line."""
+        npts = self.cfg.num_refs
+        sign, _ = _next_corner_sign(self.track, fr_ego["s"], self.hcfg.lookahead_m, self.hcfg.kappa_min)
+        sign = float(sign)
+        half = 0.5 * self.vp.width + self.ref_cfg.edge_margin
+        if sign > 0:  # left bend: inside is the left edge
+            target = self.hcfg.inside_fraction * (float(fr_ego["w_left"]) - half)
+        elif sign < 0:
+            target = -self.hcfg.inside_fraction * (float(fr_ego["w_right"]) - half)
+        else:
+            target = float(fr_ego["d"])
+        dd = np.clip((target - float(fr_ego["d"])) / self.ref_cfg.dd_max, -1.0, 1.0)
+        return np.concatenate([np.zeros(npts), np.full(npts, dd)])
+
+    def references(self, x_ego, fr_ego, fr_opp):
+        out = self._refs(
+            jnp.asarray(self.action(fr_ego)), fr_ego, self.track, self.cfg, self.ref_cfg, self.vp
+        )
+        return {k: np.asarray(v, np.float64) for k, v in out.items()}
+
+
+class Proposed:
+    """J_ref from the trained policy file (``jaxrace.policy``)."""
+
+    name = "proposed"
+
+    def __init__(self, track, vp, cfg: mpc.MPCConfig, policy_path: str, s_origin: float = 0.0):
+        policy_mod, obs_mod = load_policy_modules()
+        if not os.path.isfile(policy_path):
+            raise ControllerUnavailable(
+                f"controller 'proposed' is unavailable: no trained policy file at {policy_path!r} "
+                "(train one with `make train`, or pass --policy PATH)"
+            )
+        try:
+            # load() checks that the file's reference nodes/weights and horizon match this ego MPC.
+            self.policy = policy_mod.load(policy_path, mpc_cfg=cfg)
+        except Exception as e:  # a corrupt or mismatched file: say which and why
+            raise PolicyFileError(f"cannot load policy file {policy_path!r}: {type(e).__name__}: {e}") from e
+        self.track, self.vp, self.cfg = track, vp, cfg
+        self.obs_mod = obs_mod
+        self.obs_cfg = getattr(self.policy, "obs_config", None) or obs_mod.ObsConfig()
+        self.ref_cfg = getattr(self.policy, "ref_config", None) or references.ReferenceConfig()
+        # J_ref's weight as in training (the shared solver takes it as a parameter).
+        trained = getattr(self.policy, "mpc_config", None)
+        self.lambda_ref = float(trained.lambda_ref) if trained is not None else cfg.lambda_ref
+        self.s_origin = s_origin
+        self._refs = _refs_fn()
+
+    def references(self, x_ego, fr_ego, fr_opp):
+        obs = self.obs_mod.build(self.track, fr_ego, fr_opp, self.obs_cfg, self.s_origin)
+        action = np.asarray(self.policy.act(obs), np.float64)
+        out = self._refs(jnp.asarray(action), fr_ego, self.track, self.cfg, self.ref_cfg, self.vp)
+        return {k: np.asarray(v, np.float64) for k, v in out.items()}
+
+
+class PolicyFileError(ValueError):
+    """A policy file that exists but cannot be loaded."""
+
+
+def load_policy_modules():
+    """``(jaxrace.policy, jaxrace.observation)`` or :class:`ControllerUnavailable` naming what is missing."""
+    try:
+        policy_mod = importlib.import_module("jaxrace.policy")
+        obs_mod = importlib.import_module("jaxrace.observation")
+    except ImportError as e:
+        raise ControllerUnavailable(
+            f"controller 'proposed' is unavailable: {e} (the policy module comes with the training issue)"
+        ) from e
+    if not hasattr(policy_mod, "load"):
+        raise ControllerUnavailable("controller 'proposed' is unavailable: jaxrace.policy has no load(path)")
+    return policy_mod, obs_mod
+
+
+def check_available(name: str, policy_path: str) -> str | None:
+    """None if controller ``name`` can run here, else the reason it cannot (without building anything)."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
+    if name != "proposed":
+        return None
+    try:
+        load_policy_modules()
+    except ControllerUnavailable as e:
+        return str(e)
+    if not os.path.isfile(policy_path):
+        return f"controller 'proposed' is unavailable: no trained policy file at {policy_path!r}"
+    return None
+
+
+def make(name: str, track, vp, cfg: mpc.MPCConfig, policy_path: str = DEFAULT_POLICY, s_origin: float = 0.0):
+    """Build controller ``name`` (one of :data:`CONTROLLERS`)."""
+    if name == "benchmark":
+        return Benchmark()
+    if name == "hold_inside":
+        return HoldInside(track, vp, cfg)
+    if name == "proposed":
+        return Proposed(track, vp, cfg, policy_path, s_origin)
+    raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")

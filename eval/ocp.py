@@ -1,0 +1,737 @@
+"""The exact Spatial Envelope MPC as a CasADi NLP solved by IPOPT — seed eq. (15)–(16).
+
+Built from :mod:`jaxrace.mpc`'s backend-agnostic terms evaluated on CasADi ``SX`` symbols, so the exact solver
+and the JAX solver optimise the identical problem.
+
+Layout (stage-ordered, the order FATROP would also need)::
+
+    w = [x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N]              (8 (N+1) + 2 N,)
+    g = [x_0 - x_init,                                                 (8,)     == 0
+         x_1 - F(x_0, u_0), h(x_1),                                    (8 + 6,) == 0, <= 0
+         ...,
+         x_N - F(x_{N-1}, u_{N-1}), h(x_N)]
+    p = [x_init (8), u_prev (2), lin (N+1, 7), other (N+1, 4), ref (N_p, 5), lambda_ref, v_term]   (row-major)
+
+``F`` is :func:`jaxrace.vehicle.rk4_step` with ``cfg.substeps`` sub-steps, ``h`` is
+:func:`jaxrace.mpc.path_constraints` (slip angles inside the sliding angle, Fx inside the friction circle),
+the objective is ``J_prog + sum_k (J_input + J_smooth)(u_k) + sum_{k>=1} (J_safe + J_avoid)(x_k) +
+lambda_ref J_ref`` exactly as :func:`jaxrace.mpc.total_cost` sums it. ``lambda_ref`` is a parameter, so the
+benchmark (0) and the proposed controller share one compiled solver.
+
+Real-time rules (seed Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and
+dual) and bounded to ``SolverOptions.max_wall_time_s``; when IPOPT fails, times out or returns a non-finite
+point, the shifted previous plan is kept and its next input applied (a *fallback*); with no plan at all the
+neutral input ``u = 0`` is applied.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import time
+
+import casadi as ca
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace import backend, mpc, vehicle
+from jaxrace import track as track_lib
+
+NX = vehicle.STATE_DIM
+NU = vehicle.INPUT_DIM
+NH = 6  # path constraints per node (jaxrace.mpc.path_constraints)
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """IPOPT settings of one MPC.
+
+    Attributes:
+      max_wall_time_s: time limit of one solve [s] (the seed's 0.1 s control interval), on ``limit_clock``.
+      limit_clock: ``"cpu"`` bounds each solve by its process CPU time (IPOPT ``max_cpu_time``), ``"wall"``
+        by wall-clock time (``max_wall_time``). On a dedicated core the two agree; on a shared machine CPU
+        time keeps the closed loop independent of what else runs there, so ``"cpu"`` is the default. Both
+        clocks are recorded for every solve.
+      max_iter: IPOPT iteration limit per solve.
+      tol: IPOPT's convergence tolerance on the scaled KKT error.
+      acceptable_tol: IPOPT's "acceptable" tolerance (a solve that stalls there still counts as solved).
+      acceptable_iter: consecutive acceptable iterations before IPOPT stops there.
+      mu_init: initial barrier parameter of the warm-started solves; small because the shifted primal-dual
+        warm start is already near-optimal. Measured on 150 solo steps of Thunderhill West: 1e-3 -> 15.3
+        iterations (mean), 1e-4 -> 8.2, 1e-5 -> 6.2 (median 5), with the identical closed loop. The
+        initialisation solve (cold) uses IPOPT's default 0.1.
+      warm_start: primal-dual warm start (``warm_start_init_point``); False gives cold starts.
+      bound_push: IPOPT's ``warm_start_bound_push`` / ``warm_start_mult_bound_push`` [-].
+      init_wall_time_s: wall-clock limit of the initialisation solve [s]: the first solve of a run, made
+        before the clock starts (a car on the grid has its first plan ready), so it is not bound to the
+        control interval. It is recorded but kept out of the per-step solve-time statistics.
+      init_max_iter: iteration limit of the initialisation solve.
+      soft_nodes: the friction constraints of nodes 1..soft_nodes get slacks ``sigma >= 0`` with the exact
+        penalty ``soft_weight (sum sigma + sum sigma^2)``: the current state alone may violate them after a
+        disturbance (the first node can hardly move away from it), and a hard constraint would make the NLP
+        infeasible. With a feasible problem the slacks are 0 and the solution is that of the hard one.
+      soft_weight: the slacks' penalty weight [-] (well above the constraints' multipliers).
+      codegen: compile the NLP's functions to C (once per vehicle/MPC configuration, cached in
+        ``cache_dir`` by the hash of the generated code) instead of running them in CasADi's SX virtual
+        machine: about 2.5x less time per IPOPT iteration here. Falls back to the virtual machine when
+        ``compiler`` is not installed.
+      compiler, compiler_flags: the C compiler and its flags (``-O1``: ~40 s to build, most of ``-O2``'s
+        speed).
+      cache_dir: folder of the compiled libraries (``build/`` is git-ignored).
+      fail_solves: indices (0-based, counted per :class:`Ocp`) of solves to report as failed without
+        calling IPOPT: the fault injection of the fallback tests. Empty in every real run.
+    """
+
+    max_wall_time_s: float = 0.1
+    limit_clock: str = "cpu"
+    max_iter: int = 100
+    tol: float = 1e-4
+    acceptable_tol: float = 1e-2
+    acceptable_iter: int = 5
+    mu_init: float = 1e-5
+    warm_start: bool = True
+    bound_push: float = 1e-6
+    init_wall_time_s: float = 5.0
+    init_max_iter: int = 500
+    soft_nodes: int = 2
+    soft_weight: float = 1e3
+    codegen: bool = True
+    compiler: str = "gcc"
+    compiler_flags: tuple[str, ...] = ("-O1",)
+    cache_dir: str = os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "build", "casadi"
+    )
+    fail_solves: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        if not self.max_wall_time_s > 0:
+            raise ValueError(f"SolverOptions.max_wall_time_s must be > 0 s, got {self.max_wall_time_s}")
+        if self.limit_clock not in ("cpu", "wall"):
+            raise ValueError(f"SolverOptions.limit_clock must be 'cpu' or 'wall', got {self.limit_clock!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"SolverOptions.max_iter must be >= 1, got {self.max_iter}")
+
+
+@dataclasses.dataclass
+class WarmStart:
+    """Initial guess of one solve.
+
+    Attributes:
+      X: states (N+1, 8); U: inputs (N, 2).
+      lam_x: bound multipliers (n_w,) or None; lam_g: constraint multipliers (n_g,) or None.
+      is_plan: True when ``X, U`` is a (shifted) optimal plan that a fallback may apply; False for the
+        roll-forward guess before the first solve (a fallback then applies the neutral input).
+      s_bar: arc lengths (N+1,) [m] seeding the projection of ``X`` onto the centre line.
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    lam_x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    is_plan: bool = False
+    s_bar: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class Solution:
+    """Result of one MPC step.
+
+    Attributes:
+      X: planned states (N+1, 8); U: planned inputs (N, 2); ``U[0]`` is the input to apply.
+      cost: objective value (NaN on a fallback).
+      success: IPOPT converged (to tolerance or to the acceptable level) with a finite point.
+      status: IPOPT's return status, ``"injected_failure"`` or ``"neutral"``.
+      iters: IPOPT iterations (summed over the solves of this step).
+      solve_ms: wall time of this step's solves [ms].
+      cpu_ms: process CPU time of this step's solves [ms].
+      fallback: the shifted previous plan (or the neutral input) is applied instead of a new solution.
+      lin: the track frames (N+1, 7) the solve used (None on a fallback).
+      guess: primal-dual point to warm-start the next solve from (before shifting): the solution, or on a
+        failure IPOPT's last finite iterate (never applied).
+      has_plan: ``X, U`` is an optimal (possibly shifted) plan; False while only the neutral input exists.
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iters: int
+    solve_ms: float
+    fallback: bool
+    cpu_ms: float = 0.0
+    lin: np.ndarray | None = None
+    guess: WarmStart | None = None
+    has_plan: bool = True
+
+
+# --------------------------------------------------------------------------------------------------------
+# Parameter vector
+# --------------------------------------------------------------------------------------------------------
+
+
+def param_size(cfg: mpc.MPCConfig) -> int:
+    """Length of the flattened parameter vector ``p``."""
+    n1 = cfg.horizon + 1
+    return NX + NU + n1 * mpc.LIN_DIM + n1 * mpc.OTHER_DIM + cfg.num_refs * mpc.REF_DIM + 2
+
+
+def flatten_params(params: mpc.MPCParams, lambda_ref: float, cfg: mpc.MPCConfig) -> np.ndarray:
+    """``MPCParams`` + ``lambda_ref`` -> ``p`` (float64), in the layout of the module docstring."""
+    n1 = cfg.horizon + 1
+    shapes = {
+        "x0": (NX,),
+        "u_prev": (NU,),
+        "lin": (n1, mpc.LIN_DIM),
+        "other": (n1, mpc.OTHER_DIM),
+        "ref": (cfg.num_refs, mpc.REF_DIM),
+    }
+    parts = []
+    for name, shape in shapes.items():
+        v = np.asarray(getattr(params, name), np.float64)
+        if v.shape != shape:
+            raise ValueError(f"MPCParams.{name} has shape {v.shape}, expected {shape}")
+        parts.append(v.reshape(-1))
+    parts.append(np.array([float(lambda_ref)]))
+    # v_term: no terminal limit (the penalty vanishes) when the caller gives none
+    v_term = 1e3 if params.v_term is None else float(params.v_term)
+    parts.append(np.array([v_term]))
+    p = np.concatenate(parts)
+    if not np.all(np.isfinite(p)):
+        bad = [n for n in shapes if not np.all(np.isfinite(np.asarray(getattr(params, n))))]
+        raise ValueError(f"MPCParams fields {bad} contain NaN or inf")
+    return p
+
+
+# --------------------------------------------------------------------------------------------------------
+# NLP
+# --------------------------------------------------------------------------------------------------------
+
+
+class Ocp:
+    """One car's compiled MPC (build it with :func:`build_ocp`). ``solve`` is stateless; the warm-start
+    bookkeeping across steps lives in :class:`Planner`."""
+
+    def __init__(
+        self, vp, cfg, opts, solver, init_solver, n_w, n_g, lbw, ubw, lbg, ubg, x_idx, u_idx, cost_fn
+    ):
+        self.vp = vp
+        self.cfg = cfg
+        self.opts = opts
+        self.solver = solver
+        self.init_solver = init_solver
+        self.n_w, self.n_g = n_w, n_g
+        self.lbw, self.ubw, self.lbg, self.ubg = lbw, ubw, lbg, ubg
+        self.x_idx, self.u_idx = x_idx, u_idx  # (N+1, 8), (N, 2) indices into w
+        self.cost_fn = cost_fn  # CasADi Function (w, p) -> J, for checks
+        self.num_solves = 0
+
+    # -- packing -------------------------------------------------------------------------------------
+    def pack(self, X, U) -> np.ndarray:
+        """``(X (N+1, 8), U (N, 2)) -> w``."""
+        w = np.zeros(self.n_w)  # slacks (after the stage-ordered block) start at 0
+        w[self.x_idx] = X
+        w[self.u_idx] = U
+        return w
+
+    def unpack(self, w):
+        """``w -> (X (N+1, 8), U (N, 2))``."""
+        w = np.asarray(w, np.float64).reshape(-1)
+        return w[self.x_idx], w[self.u_idx]
+
+    # -- one solve -----------------------------------------------------------------------------------
+    def solve(
+        self,
+        params: mpc.MPCParams,
+        warm: WarmStart,
+        lambda_ref: float | None = None,
+        fallback_plan: tuple[np.ndarray, np.ndarray] | None = None,
+        init: bool = False,
+    ) -> Solution:
+        """Solve once from ``warm``; on failure apply ``fallback_plan`` or the neutral input.
+
+        Args:
+          params: this step's parameters (NumPy arrays of the shapes of :class:`jaxrace.mpc.MPCParams`).
+          warm: initial guess (primal, and dual if it has multipliers).
+          lambda_ref: weight of J_ref (default ``cfg.lambda_ref``); 0 is the benchmark.
+          fallback_plan: ``(X, U)`` kept on a failure, its ``U[0]`` applied (the shifted previous plan);
+            default ``(warm.X, warm.U)`` when ``warm.is_plan``, else none (the neutral input ``u = 0``).
+          init: use the initialisation solver (``SolverOptions.init_wall_time_s``), for the first solve of a
+            run, before the clock starts.
+        """
+        lam_ref = self.cfg.lambda_ref if lambda_ref is None else lambda_ref
+        p = flatten_params(params, lam_ref, self.cfg)
+        if fallback_plan is None and warm.is_plan:
+            fallback_plan = (warm.X, warm.U)
+        index = self.num_solves
+        self.num_solves += 1
+        w0 = self.pack(warm.X, warm.U)
+        w0[self.x_idx[0]] = np.asarray(params.x0, np.float64)
+        lin = np.asarray(params.lin, np.float64)
+        if index in self.opts.fail_solves:
+            return self._fallback(fallback_plan, warm, "injected_failure", 0, 0.0, None)
+        args = {"x0": w0, "p": p, "lbx": self.lbw, "ubx": self.ubw, "lbg": self.lbg, "ubg": self.ubg}
+        if self.opts.warm_start and warm.lam_x is not None and warm.lam_g is not None:
+            args["lam_x0"] = warm.lam_x
+            args["lam_g0"] = warm.lam_g
+        solver = self.init_solver if init else self.solver
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = solver(**args)
+        solve_ms = 1e3 * (time.perf_counter() - t0)
+        cpu_ms = 1e3 * (time.process_time() - c0)
+        stats = solver.stats()
+        status = str(stats["return_status"])
+        iters = int(stats["iter_count"])
+        w = np.asarray(res["x"]).reshape(-1)
+        lam_x = np.asarray(res["lam_x"]).reshape(-1)
+        lam_g = np.asarray(res["lam_g"]).reshape(-1)
+        cost = float(res["f"])
+        finite = bool(np.all(np.isfinite(w)) and np.isfinite(cost))
+        X, U = self.unpack(w)
+        # The latest iterate warm-starts the next solve even when it is not applied (it is usually closer to
+        # the optimum than the shifted old plan); a non-finite one is discarded.
+        iterate = (
+            WarmStart(X=X, U=U, lam_x=lam_x, lam_g=lam_g, is_plan=False, s_bar=lin[:, 4]) if finite else None
+        )
+        if status not in SUCCESS_STATUSES or not finite:
+            return self._fallback(fallback_plan, warm, status, iters, solve_ms, iterate, cpu_ms)
+        iterate.is_plan = True
+        return Solution(
+            X=X,
+            U=U,
+            cost=cost,
+            success=True,
+            status=status,
+            iters=iters,
+            solve_ms=solve_ms,
+            cpu_ms=cpu_ms,
+            fallback=False,
+            lin=lin,
+            guess=iterate,
+        )
+
+    def _fallback(self, plan, warm: WarmStart, status, iters, solve_ms, iterate, cpu_ms=0.0) -> Solution:
+        if plan is not None:
+            X, U = np.array(plan[0]), np.array(plan[1])
+            has_plan = True
+        else:
+            # No plan exists: the neutral input, and the guess as the nominal prediction.
+            X, U = np.array(warm.X), np.zeros_like(warm.U)
+            has_plan = False
+            status = f"{status}/neutral"
+        return Solution(
+            X=X,
+            U=U,
+            cost=float("nan"),
+            success=False,
+            status=status,
+            iters=iters,
+            solve_ms=solve_ms,
+            cpu_ms=cpu_ms,
+            fallback=True,
+            lin=None,
+            guess=iterate if iterate is not None else dataclasses.replace(warm, is_plan=False),
+            has_plan=has_plan,
+        )
+
+    # -- checks --------------------------------------------------------------------------------------
+    def constraint_residuals(self, X, U, params: mpc.MPCParams) -> dict:
+        """Violations of every constraint at ``(X, U)`` (all >= 0; 0 means satisfied).
+
+        Returns ``{"dynamics": (N, 8) |x_{k+1} - F(x_k, u_k)|, "initial": (8,), "path": (N, 6)
+        max(h, 0), "state_bounds": (N+1, 8), "input_bounds": (N, 2)}``.
+        """
+        N = self.cfg.horizon
+        X, U = np.asarray(X, np.float64), np.asarray(U, np.float64)
+        x_next = np.stack(
+            [vehicle.rk4_step(X[k], U[k], self.vp, self.cfg.dt, self.cfg.substeps) for k in range(N)]
+        )
+        path = np.array(
+            [
+                [float(h) for h in mpc.path_constraints(X[k], self.vp, self.cfg, backend.NUMPY)]
+                for k in range(1, N + 1)
+            ]
+        )
+        lo, hi = mpc.state_bounds(self.vp, self.cfg)
+        ulo, uhi = mpc.input_bounds(self.vp)
+        lo, hi, ulo, uhi = map(np.asarray, (lo, hi, ulo, uhi))
+        return {
+            "dynamics": np.abs(X[1:] - x_next),
+            "initial": np.abs(X[0] - np.asarray(params.x0)),
+            "path": np.maximum(path, 0.0),
+            "state_bounds": np.maximum(np.maximum(lo - X[1:], X[1:] - hi), 0.0),
+            "input_bounds": np.maximum(np.maximum(ulo - U, U - uhi), 0.0),
+        }
+
+
+def _stage_function(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig) -> ca.Function:
+    """One interval of the NLP as an SX Function (so the NLP is N calls of it, mapped):
+
+    ``(x_k, u_k, x_{k+1}, u_{k-1}, lin_{k+1}, other_{k+1}) -> (gap (8,), h(x_{k+1}) (6,), cost)`` with
+    ``gap = x_{k+1} - RK4(x_k, u_k)`` (``cfg.substeps`` sub-steps of eq. (3)), ``h`` the friction path
+    constraints and ``cost = (J_input + J_smooth)(u_k) + (J_safe + J_avoid)(x_{k+1})``.
+    """
+    xp = backend.CASADI
+    x, u, xn = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("xn", NX)
+    ul, ln, on = ca.SX.sym("ul", NU), ca.SX.sym("lin", mpc.LIN_DIM), ca.SX.sym("other", mpc.OTHER_DIM)
+    gap = xn - vehicle.rk4_step(x, u, vp, cfg.dt, cfg.substeps, xp)  # multiple-shooting gap
+    h = ca.vertcat(*mpc.path_constraints(xn, vp, cfg, xp))  # friction (eq. (16))
+    cost = mpc.input_cost(u, ul, vp, cfg, xp) + mpc.node_cost(xn, ln, on, vp, cfg, xp, True)
+    return ca.Function("stage", [x, u, xn, ul, ln, on], [gap, h, cost])
+
+
+def _compiled_library(nlp: dict, name: str, opts: SolverOptions) -> str | None:
+    """Generate C code for the NLP's functions, compile it once (cached by the hash of the code) and return
+    the shared library's path; None where no C compiler is available."""
+    import hashlib
+    import shutil
+    import subprocess
+    import tempfile
+
+    cc = shutil.which(opts.compiler)
+    if cc is None:
+        return None
+    cache = os.path.abspath(opts.cache_dir)
+    os.makedirs(cache, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        probe = ca.nlpsol(name, "ipopt", nlp, {"print_time": False})
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            probe.generate_dependencies(f"{name}.c")
+        finally:
+            os.chdir(cwd)
+        src = os.path.join(tmp, f"{name}.c")
+        with open(src, "rb") as f:
+            digest = hashlib.sha256(f.read() + " ".join(opts.compiler_flags).encode()).hexdigest()[:16]
+        lib = os.path.join(cache, f"{name}_{digest}.so")
+        if not os.path.isfile(lib):
+            out = os.path.join(tmp, "lib.so")
+            subprocess.run([cc, "-fPIC", "-shared", *opts.compiler_flags, src, "-o", out], check=True)
+            os.replace(out, lib)  # atomic: parallel workers never load a half-written library
+            for stale in os.listdir(cache):  # older builds of this configuration (unlinking is safe on POSIX)
+                if stale.startswith(f"{name}_") and stale.endswith(".so") and stale != os.path.basename(lib):
+                    with contextlib.suppress(OSError):
+                        os.remove(os.path.join(cache, stale))
+    return lib
+
+
+def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: SolverOptions | None = None) -> Ocp:
+    """Build one car's NLP (module docstring) and its IPOPT solvers.
+
+    The NLP is written in CasADi MX as ``N`` mapped calls of one SX stage function (:func:`_stage_function`)
+    plus the progress and reference terms; with ``solver_opts.codegen`` its functions (objective,
+    constraints, Jacobian, Hessian of the Lagrangian) are compiled to C once and cached, otherwise they are
+    expanded to SX (``expand=True``) and run in CasADi's virtual machine. Both evaluate the same expressions.
+
+    Args:
+      vp: vehicle parameters of the car (Python floats).
+      cfg: its MPC configuration (horizon, weights, margins).
+      solver_opts: IPOPT settings; default :class:`SolverOptions`.
+    """
+    opts = solver_opts or SolverOptions()
+    xp = backend.CASADI
+    N = cfg.horizon
+    n_avoid = N if cfg.avoid_nodes is None else cfg.avoid_nodes
+    stage = NX + NU
+
+    # ---- decision variables, stage-ordered: w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N] ----
+    n_soft = min(opts.soft_nodes, N)
+    w = ca.MX.sym("w", N * stage + NX + n_soft * NH)
+    body = ca.reshape(w[: N * stage], stage, N)
+    X = ca.horzcat(body[:NX, :], w[N * stage : N * stage + NX])  # (8, N+1)
+    slack = ca.reshape(w[N * stage + NX :], NH, n_soft)  # (6, n_soft) >= 0, after the stage-ordered block
+    U = body[NX:, :]  # (2, N)
+    x_idx = np.array([[k * stage + i for i in range(NX)] for k in range(N + 1)])
+    u_idx = np.array([[k * stage + NX + i for i in range(NU)] for k in range(N)])
+
+    # ---- parameters p = [x_init, u_prev, lin, other, ref, lambda_ref] ----
+    P = ca.MX.sym("p", param_size(cfg))
+    n1 = N + 1
+    i0 = NX + NU
+    x_init, u_prev = P[:NX], P[NX:i0]
+    lin = ca.reshape(P[i0 : i0 + n1 * mpc.LIN_DIM], mpc.LIN_DIM, n1)  # column k = lin_k (row-major input)
+    i1 = i0 + n1 * mpc.LIN_DIM
+    other = ca.reshape(P[i1 : i1 + n1 * mpc.OTHER_DIM], mpc.OTHER_DIM, n1)
+    i2 = i1 + n1 * mpc.OTHER_DIM
+    ref = ca.reshape(P[i2 : i2 + cfg.num_refs * mpc.REF_DIM], mpc.REF_DIM, cfg.num_refs)
+    lam_ref = P[i2 + cfg.num_refs * mpc.REF_DIM]
+    v_term = P[i2 + cfg.num_refs * mpc.REF_DIM + 1]
+    # Avoidance only on nodes 1..n_avoid: the activity column of `other`, masked.
+    mask = ca.DM([[1.0 if k < n_avoid else 0.0 for k in range(N)]])
+    other_next = ca.vertcat(other[:3, 1:], other[3, 1:] * mask)
+
+    # ---- the N intervals: gaps, friction constraints, J_input + J_smooth + J_safe + J_avoid ----
+    u_last = ca.horzcat(u_prev, U[:, : N - 1])
+    gaps, hs, costs = _stage_function(vp, cfg).map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
+    J = ca.sum2(costs)
+    if n_soft:
+        # Friction constraints of the first nodes are soft (exact L1 penalty): the current state alone may
+        # violate them after a disturbance, which would make the NLP infeasible.
+        hs = ca.horzcat(hs[:, :n_soft] - slack, hs[:, n_soft:])
+        J += opts.soft_weight * ca.sum1(ca.sum2(slack)) + opts.soft_weight * ca.sum1(ca.sum2(slack * slack))
+    J += mpc.progress_cost(X[:, N], lin[:, N], X[:, 0], lin[:, 0], cfg, xp)  # J_prog
+    for i, (k, wt) in enumerate(zip(cfg.ref_nodes, cfg.ref_weights)):
+        J += lam_ref * mpc.reference_cost(X[:, k], ref[:, i], wt, cfg, xp)  # lambda_ref J_ref, eq. (15)
+    J += mpc.terminal_cost(X[:, N], v_term, cfg, xp)  # soft terminal speed limit
+
+    # ---- constraints, stage-ordered: [x_0 - x_init, gap_0, h_1, gap_1, h_2, ...] ----
+    g = ca.vertcat(X[:, 0] - x_init, ca.vec(ca.vertcat(gaps, hs)))
+    lbg = np.concatenate([np.zeros(NX), np.tile(np.concatenate([np.zeros(NX), np.full(NH, -np.inf)]), N)])
+    ubg = np.zeros(NX + N * (NX + NH))
+
+    # ---- bounds: state bounds on x_1..x_N (x_0 is fixed by its equality), input bounds on every u_k ----
+    xlo, xhi = mpc.state_bounds(vp, cfg)
+    ulo, uhi = mpc.input_bounds(vp)
+    lbw, ubw = np.full(w.shape[0], -np.inf), np.full(w.shape[0], np.inf)
+    for k in range(1, N + 1):
+        lbw[x_idx[k]], ubw[x_idx[k]] = xlo, xhi
+    for k in range(N):
+        lbw[u_idx[k]], ubw[u_idx[k]] = ulo, uhi
+    lbw[N * stage + NX :] = 0.0  # slacks
+
+    ipopt = {
+        "print_level": 0,
+        "sb": "yes",
+        "tol": opts.tol,
+        "acceptable_tol": opts.acceptable_tol,
+        "acceptable_iter": opts.acceptable_iter,
+        "mu_init": opts.mu_init,
+        "linear_solver": "mumps",
+    }
+    if opts.warm_start:
+        ipopt.update(
+            {
+                "warm_start_init_point": "yes",
+                "warm_start_bound_push": opts.bound_push,
+                "warm_start_mult_bound_push": opts.bound_push,
+                "warm_start_slack_bound_push": opts.bound_push,
+            }
+        )
+    nlp = {"x": w, "p": P, "f": J, "g": g}
+    tag = f"mpc_{_fingerprint(vp, cfg)}"
+    lib = _compiled_library(nlp, tag, opts) if opts.codegen else None
+
+    def make(name, limit_s, iters, warm_start):
+        limit = "max_cpu_time" if opts.limit_clock == "cpu" else "max_wall_time"
+        o = dict(ipopt, max_iter=iters, **{limit: limit_s})
+        if not warm_start:
+            for key in [k for k in o if k.startswith("warm_start")]:
+                del o[key]
+            del o["mu_init"]  # a cold start: IPOPT's default barrier start
+        common = {"print_time": False, "error_on_fail": False, "ipopt": o}
+        if lib is not None:
+            return ca.nlpsol(name, "ipopt", lib, common)
+        return ca.nlpsol(name, "ipopt", nlp, {**common, "expand": True})
+
+    solver = make("mpc", opts.max_wall_time_s, opts.max_iter, opts.warm_start)
+    # The initialisation solve starts from a guess without multipliers: IPOPT's default (cold) start.
+    init_solver = make("mpc_init", opts.init_wall_time_s, opts.init_max_iter, False)
+    cost_fn = ca.Function("J", [w, P], [J])
+    o = Ocp(
+        vp, cfg, opts, solver, init_solver, w.shape[0], g.shape[0], lbw, ubw, lbg, ubg, x_idx, u_idx, cost_fn
+    )
+    o.compiled = lib
+    return o
+
+
+def _fingerprint(vp, cfg) -> str:
+    import hashlib
+
+    return hashlib.sha256(repr((vp, cfg)).encode()).hexdigest()[:8]
+
+
+# --------------------------------------------------------------------------------------------------------
+# Warm starts across steps
+# --------------------------------------------------------------------------------------------------------
+
+
+def shift_primal(X, U):
+    """Shift a plan by one interval: drop the first node, repeat the last (input and state)."""
+    return np.concatenate([X[1:], X[-1:]]), np.concatenate([U[1:], U[-1:]])
+
+
+def shift_duals(lam_x, lam_g, N: int):
+    """Shift multipliers of the stage-ordered layout by one stage (the last stage is repeated).
+
+    ``lam_x``: blocks ``[x_0 u_0 | x_1 u_1 | ... | x_N | slacks]`` (the slacks' multipliers are kept); ``lam_g``: ``[init | gap_0 h_1 | ... |
+    gap_{N-1} h_N]``; the new initial-state multiplier takes the old first gap's.
+    """
+    if lam_x is None or lam_g is None:
+        return None, None
+    stage = NX + NU
+    lx = np.asarray(lam_x).copy()
+    body = lx[: N * stage].reshape(N, stage)
+    new_body = np.concatenate([body[1:], body[-1:]])
+    new_lx = np.concatenate([new_body.reshape(-1), lx[N * stage :]])  # x_N and the slacks' block kept
+    new_lx[(N - 1) * stage : (N - 1) * stage + NX] = lx[N * stage : N * stage + NX]  # x_{N-1} <- old x_N
+    lg = np.asarray(lam_g)
+    blocks = lg[NX:].reshape(N, NX + NH)
+    new_blocks = np.concatenate([blocks[1:], blocks[-1:]])
+    new_lg = np.concatenate([blocks[0, :NX], new_blocks.reshape(-1)])
+    return new_lx, new_lg
+
+
+_frames = jax.jit(mpc.track_frames, static_argnames=("window", "max_step"))
+_frenet = jax.jit(track_lib.frenet_state, static_argnames=("window",))
+_v_term = jax.jit(mpc.terminal_speed_limit, static_argnames=("cfg", "samples"))
+
+
+@jax.jit
+def _roll_forward(track, s0, d0, v, t):
+    """Centre-line samples ``s0 + v t`` at offset ``d0``: ``(s, x, y, psi_c, kappa)``, each shaped like t."""
+    s = s0 + v * t
+    x, y = track_lib.frenet_to_cartesian(track, s, jnp.broadcast_to(d0, s.shape))
+    c = track_lib.interp(track, s)
+    return s, x, y, c["psi"], c["kappa"]
+
+
+def roll_forward_guess(track: track_lib.Track, x0, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, s0=None):
+    """The warm start before the first solve: constant speed ``vx0`` along the centre line at the current
+    lateral offset, steering on the kinematic curvature ``delta = (lf + lr) kappa``, yaw rate ``v kappa``.
+
+    Returns a :class:`WarmStart` (``is_plan=False``) with ``X`` (N+1, 8), ``U = 0`` (N, 2), ``s_bar`` (N+1,).
+    """
+    x0 = np.asarray(x0, np.float64)
+    fr = _frenet(
+        track, jnp.asarray(x0), None if s0 is None else jnp.asarray(s0), window=None if s0 is None else 40
+    )
+    v = max(float(x0[3]), cfg.v_min)
+    t = np.arange(cfg.horizon + 1) * cfg.dt
+    s, x, y, psi, kappa = (
+        np.asarray(a, np.float64) for a in _roll_forward(track, fr["s"], fr["d"], v, jnp.asarray(t))
+    )
+    X = np.zeros((cfg.horizon + 1, NX))
+    X[:, 0], X[:, 1] = x, y
+    X[:, 2] = x0[2] + np.unwrap(psi - psi[0])  # continuous heading, starting from the car's own
+    X[:, 3] = v
+    X[:, 5] = v * kappa
+    X[:, 6] = np.clip(vp.wheelbase * kappa, -vp.steer_max, vp.steer_max)
+    X[0] = x0
+    return WarmStart(X=X, U=np.zeros((cfg.horizon, NU)), is_plan=False, s_bar=s)
+
+
+class Planner:
+    """The stateful MPC loop of one car.
+
+    Per step: the warm start is the previous step's solution (or, after a failure, IPOPT's last finite
+    iterate) shifted by one interval, primal and dual; the track frames are projected from it; on a failure
+    the previous *plan*, shifted, is kept and its next input applied (a fallback).
+
+    Args:
+      ocp: the compiled NLP.
+      track: the track (JAX pytree; float64 leaves).
+      reproject_first: after the initialisation solve, recompute the frames along its solution and solve
+        once more, so the first plan is not linearised about the crude roll-forward guess.
+      frame_window: projection search half-width around the shifted previous frames [samples].
+      frame_step_factor: frames advance at most ``frame_step_factor * v_max * dt`` per node
+        (:func:`jaxrace.mpc.track_frames`' ``max_step``; 1.5 covers the inside of any bend here).
+    """
+
+    def __init__(
+        self,
+        ocp: Ocp,
+        track: track_lib.Track,
+        reproject_first: bool = True,
+        frame_window: int = 15,
+        frame_step_factor: float = 1.5,
+        warm_from_iterate: bool = True,
+    ):
+        self.warm_from_iterate = warm_from_iterate
+        self.frame_window = frame_window
+        self.frame_step_factor = frame_step_factor
+        self.ocp = ocp
+        self.track = track
+        self.reproject_first = reproject_first
+        self.reset()
+
+    def reset(self):
+        """Forget the previous plan and guess (start of a run)."""
+        self.plan: tuple[np.ndarray, np.ndarray] | None = None  # last applied plan (X, U)
+        self.plan_age = 0  # fallbacks since the plan was computed
+        self.guess: WarmStart | None = None  # point to warm-start from (before shifting)
+        self.num_fallbacks = 0
+        self.num_steps = 0
+
+    def frames(self, X, s_guess) -> np.ndarray:
+        """Local track frames (N+1, 7) along ``X`` (:func:`jaxrace.mpc.track_frames`)."""
+        cfg = self.ocp.cfg
+        max_step = self.frame_step_factor * self.ocp.vp.v_max * cfg.dt
+        lin = _frames(
+            self.track, jnp.asarray(X), jnp.asarray(s_guess), window=self.frame_window, max_step=max_step
+        )
+        return np.asarray(lin, np.float64)
+
+    def terminal_speed(self, s_N) -> float:
+        """:func:`jaxrace.mpc.terminal_speed_limit` at the warm start's last frame [m/s]."""
+        return float(_v_term(self.track, jnp.asarray(s_N), self.ocp.vp, cfg=self.ocp.cfg))
+
+    def _shifted_guess(self, x0) -> WarmStart:
+        N = self.ocp.cfg.horizon
+        if self.guess is None:
+            return roll_forward_guess(self.track, x0, self.ocp.vp, self.ocp.cfg)
+        X, U = shift_primal(self.guess.X, self.guess.U)
+        lam_x, lam_g = shift_duals(self.guess.lam_x, self.guess.lam_g, N)
+        sb = self.guess.s_bar
+        s_bar = np.concatenate([sb[1:], sb[-1:] + (sb[-1] - sb[-2])])
+        return WarmStart(X=X, U=U, lam_x=lam_x, lam_g=lam_g, is_plan=False, s_bar=s_bar)
+
+    def step(self, x0, u_prev, other, ref, lambda_ref: float | None = None) -> Solution:
+        """One MPC step from state ``x0`` (8,); ``Solution.U[0]`` is the input to apply.
+
+        Args:
+          u_prev: input applied in the previous interval (2,).
+          other: the other car's predicted pose per node (N+1, 4).
+          ref: reference points (N_p, 5) (inactive rows for the benchmark).
+          lambda_ref: J_ref weight (None: ``cfg.lambda_ref``).
+        """
+        x0 = np.asarray(x0, np.float64)
+        init = self.num_steps == 0
+        warm = self._shifted_guess(x0)
+        warm.X = np.array(warm.X)
+        warm.X[0] = x0
+        plan = None
+        if self.plan is not None and self.plan_age < self.ocp.cfg.horizon - 1:
+            # The previous plan, shifted; once its inputs are used up (N - 1 fallbacks in a row) there is no
+            # plan left and the neutral input applies.
+            plan = shift_primal(*self.plan)
+        lin = self.frames(warm.X, warm.s_bar)
+        params = mpc.MPCParams(
+            x0=x0,
+            u_prev=np.asarray(u_prev, np.float64),
+            lin=lin,
+            other=np.asarray(other),
+            ref=np.asarray(ref),
+            v_term=self.terminal_speed(lin[-1, 4]),
+        )
+        sol = self.ocp.solve(params, warm, lambda_ref, fallback_plan=plan, init=init)
+        if init and self.reproject_first and sol.success:
+            # Re-linearise the frames about the first solution and solve again (one extra solve per run).
+            lin2 = self.frames(sol.X, lin[:, 4])
+            params2 = dataclasses.replace(params, lin=lin2, v_term=self.terminal_speed(lin2[-1, 4]))
+            sol2 = self.ocp.solve(params2, sol.guess, lambda_ref, init=True)
+            sol2.solve_ms += sol.solve_ms
+            sol2.cpu_ms += sol.cpu_ms
+            sol2.iters += sol.iters
+            if not sol2.success:
+                sol2 = dataclasses.replace(sol, solve_ms=sol2.solve_ms, cpu_ms=sol2.cpu_ms, iters=sol2.iters)
+            sol = sol2
+        self.num_steps += 1
+        self.num_fallbacks += int(sol.fallback)
+        if sol.success:
+            self.plan, self.plan_age = (sol.X, sol.U), 0
+        elif sol.has_plan:
+            self.plan, self.plan_age = (sol.X, sol.U), self.plan_age + 1
+        else:
+            self.plan, self.plan_age = None, 0
+        if sol.success or self.warm_from_iterate or self.plan is None:
+            self.guess = sol.guess
+        else:
+            # Warm-start the next solve from the applied (shifted) plan and its multipliers.
+            self.guess = (
+                dataclasses.replace(self.guess, X=sol.X, U=sol.U) if self.guess is not None else sol.guess
+            )
+        return sol

@@ -1,0 +1,193 @@
+"""The attacking car's MPC (seed Sec. IV-A, last paragraphs).
+
+The same Spatial Envelope MPC (same model, :func:`jaxrace.vehicle.opponent_params` friction mu_f 1.27,
+mu_r 1.34, :func:`jaxrace.mpc.opponent_config`) with the ego's predicted motion in its avoidance term: the
+first ``preview_s`` = 1.0 s of the ego's latest plan, then constant Frenet speed
+(:func:`jaxrace.mpc.preview_prediction`). Its objective "maximises progress relative to the ego": in the
+opponent's problem the ego's motion is a fixed parameter, so ``-(s_N^o - s_N^e)`` and ``J_prog = -(s_N^o -
+s_0^o)`` differ by a constant and have the same minimiser; collision risk (J_avoid, w_avoid = 1500), leaving
+the track (J_safe) and non-smooth control (J_input + J_smooth) are penalised as for the ego.
+
+**Active overtaking (multi-start).** One IPOPT solve only finds the local optimum of its warm start; behind
+the ego that is usually "follow it". Whenever the ego is ahead by less than ``attack_range_m`` (and the
+pass is not yet complete), the opponent also solves from two *passing-side* candidates, one per side, each
+pulled to a line ``side_offset_m`` beside the ego's predicted path by a small J_ref bias
+(``bias_lambda``). Every candidate is then scored by the **unbiased** objective, and the best one is applied:
+the opponent passes when a pass is better for its own progress, never because of the bias. Each candidate
+keeps its own warm-start chain across steps (reset when the attack ends). The reported solve time of a step is
+the sum over its solves (they run one after another here).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eval import ocp as ocp_lib
+from jaxrace import mpc
+from jaxrace import track as track_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class OpponentConfig:
+    """Prediction of the ego and the attack heuristic of the opponent.
+
+    Attributes:
+      preview_s: how much of the ego's latest plan the opponent sees [s] (seed: 1.0 s).
+      multi_start: solve the passing-side candidates when attacking.
+      attack_range_m: attack (multi-start) while ``-attack_behind_m < s_ego - s_opp < attack_range_m`` [m].
+      attack_behind_m: ... and until the opponent is this far ahead [m].
+      side_offset_m: lateral distance of a candidate's bias line from the ego's predicted path [m] (car width
+        1.92 m + the 2.9 m avoidance semi-axis would be ~ 4 m; the usable half-width limits it anyway).
+      lead_m: the bias points sit this far ahead of the ego's predicted arc length [m] (alongside, nose ahead).
+      bias_lambda: J_ref weight of the side bias [-] (small: it only selects the side).
+    """
+
+    preview_s: float = 1.0
+    multi_start: bool = True
+    attack_range_m: float = 40.0
+    attack_behind_m: float = 10.0
+    side_offset_m: float = 4.0
+    lead_m: float = 5.0
+    bias_lambda: float = 0.2
+
+
+@jax.jit
+def _frenet(track, x, s_guess):
+    return track_lib.frenet_state(track, x, s_guess)
+
+
+@jax.jit
+def _side_points(track, s_pts, d_pts):
+    x, y = track_lib.frenet_to_cartesian(track, s_pts, d_pts)
+    c = track_lib.interp(track, s_pts)
+    return x, y, c["psi"], c["w_left"], c["w_right"]
+
+
+class Opponent:
+    """The opponent's MPC with its warm-start chains.
+
+    Args:
+      ocp: the opponent's compiled NLP (:func:`eval.ocp.build_ocp` with opponent parameters).
+      track: the track.
+      cfg: :class:`OpponentConfig`.
+    """
+
+    def __init__(self, ocp: ocp_lib.Ocp, track: track_lib.Track, cfg: OpponentConfig | None = None):
+        self.ocp = ocp
+        self.track = track
+        self.cfg = cfg or OpponentConfig()
+        self.main = ocp_lib.Planner(ocp, track)
+        self.sides = {+1: ocp_lib.Planner(ocp, track), -1: ocp_lib.Planner(ocp, track)}
+        self.reset()
+
+    @property
+    def preview_steps(self) -> int:
+        return int(round(self.cfg.preview_s / self.ocp.cfg.dt))
+
+    def reset(self):
+        self.main.reset()
+        for p in self.sides.values():
+            p.reset()
+        self.attacking = False
+        self.num_fallbacks = 0
+        self.last_choice = 0
+
+    def _bias_refs(self, other, side: int, s_guess):
+        """Reference rows (N_p, 5) beside the ego's predicted poses at the reference nodes."""
+        mcfg = self.ocp.cfg
+        nodes = np.asarray(mcfg.ref_nodes)
+        pts = np.asarray(other)[nodes]
+        fr = _frenet(
+            self.track, jnp.asarray(np.concatenate([pts[:, :3], np.zeros((len(nodes), 5))], 1)), s_guess
+        )
+        s_pts = np.asarray(fr["s"]) + self.cfg.lead_m
+        d_raw = np.asarray(fr["d"]) + side * self.cfg.side_offset_m
+        half = 0.5 * self.ocp.vp.width + mcfg.tube_margin
+        x, y, psi, wl, wr = (
+            np.asarray(a) for a in _side_points(self.track, jnp.asarray(s_pts), jnp.asarray(d_raw))
+        )
+        d_pts = np.clip(d_raw, -(wr - half), wl - half)
+        x, y, psi, _, _ = (
+            np.asarray(a) for a in _side_points(self.track, jnp.asarray(s_pts), jnp.asarray(d_pts))
+        )
+        ones = np.ones_like(x)
+        return np.stack([x, y, psi, ones, ones], axis=-1)
+
+    def step(self, x0, u_prev, other, gap_m: float) -> tuple[ocp_lib.Solution, dict]:
+        """One opponent step.
+
+        Args:
+          x0: opponent state (8,); u_prev: its last input (2,).
+          other: the ego's predicted poses (N+1, 4) (from :func:`jaxrace.mpc.preview_prediction`).
+          gap_m: ``s_ego - s_opp`` [m] (unwrapped progress; > 0 while the ego leads).
+        Returns:
+          the applied solution (solve time and iterations summed over all solves of the step) and a dict
+          ``{"choice": 0 | +1 | -1, "costs": {...}}`` (0 = the follow/main chain, +-1 = the left/right
+          candidate).
+        """
+        mcfg = self.ocp.cfg
+        no_ref = np.zeros((mcfg.num_refs, mpc.REF_DIM))
+        before = (
+            self.main.plan,
+            self.main.guess,
+            self.main.num_steps,
+            self.main.plan_age,
+        )  # the follow chain's state at t - 1
+        main = self.main.step(x0, u_prev, other, no_ref, 0.0)
+        attack = self.cfg.multi_start and (-self.cfg.attack_behind_m < gap_m < self.cfg.attack_range_m)
+        if not attack:
+            if self.attacking:
+                for p in self.sides.values():
+                    p.reset()
+            self.attacking = False
+            self.num_fallbacks += int(main.fallback)
+            self.last_choice = 0
+            return main, {"choice": 0, "costs": {0: main.cost}}
+        if not self.attacking:
+            # Start both chains from the follow chain's state (so they need no initialisation solve).
+            for p in self.sides.values():
+                p.plan, p.guess, p.num_steps, p.plan_age = before
+        self.attacking = True
+        s_guess = None
+        costs = {0: main.cost if main.success else np.inf}
+        sols = {0: main}
+        total_ms, total_cpu, total_it = main.solve_ms, main.cpu_ms, main.iters
+        for side, planner in self.sides.items():
+            ref = self._bias_refs(other, side, s_guess)
+            sol = planner.step(x0, u_prev, other, ref, self.cfg.bias_lambda)
+            total_ms += sol.solve_ms
+            total_cpu += sol.cpu_ms
+            total_it += sol.iters
+            sols[side] = sol
+            if sol.success:
+                params = mpc.MPCParams(
+                    x0=x0,
+                    u_prev=u_prev,
+                    lin=sol.lin,
+                    other=np.asarray(other),
+                    ref=ref,
+                    v_term=planner.terminal_speed(sol.lin[-1, 4]),
+                )
+                p = ocp_lib.flatten_params(params, 0.0, mcfg)
+                costs[side] = float(self.ocp.cost_fn(self.ocp.pack(sol.X, sol.U), p))
+            else:
+                costs[side] = np.inf
+        choice = min(costs, key=lambda k: costs[k])
+        best = sols[choice]
+        if not np.isfinite(costs[choice]):
+            best = main  # every solve failed: the follow chain's fallback applies
+        applied = dataclasses.replace(best, solve_ms=total_ms, cpu_ms=total_cpu, iters=total_it)
+        # The applied plan is what every chain falls back on next time.
+        for p in (self.main, *self.sides.values()):
+            if best.success or best.has_plan:
+                p.plan, p.plan_age = (
+                    (best.X, best.U),
+                    self.sides[choice].plan_age if choice else self.main.plan_age,
+                )
+        self.num_fallbacks += int(applied.fallback)
+        self.last_choice = choice
+        return applied, {"choice": choice, "costs": costs}

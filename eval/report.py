@@ -1,0 +1,323 @@
+"""The evaluation report: ``summary.json``, ``table.md`` (seed Table II), ``runs.csv``, per-run records and the
+figures (seed Fig. 5: track with numbered segments, Fig. 6: solve-time histogram, Fig. 7: duel frames).
+
+Everything is written into a folder the caller then moves into place atomically (:func:`write_atomically`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+METRIC_KEYS = (
+    "overtake_time_s",
+    "opponent_distance_m",
+    "front_tire_utilization_pct",
+    "solve_ms",
+    "collisions",
+    "off_track_steps",
+    "fallbacks",
+    "min_gap_m",
+)
+CTRL_LABEL = {"benchmark": "Bench.", "proposed": "Prop.", "hold_inside": "Inside"}
+EGO_COLOR, OPP_COLOR = "tab:blue", "tab:red"
+
+
+# --------------------------------------------------------------------------------------------------------
+# Numbers
+# --------------------------------------------------------------------------------------------------------
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def average(runs: list[dict], controller: str, segments: list[int]) -> dict:
+    """Mean of every metric of ``controller`` over ``segments`` (``solve_ms`` entry by entry)."""
+    rows = [r for r in runs if r["controller"] == controller and r["segment"] in segments]
+    out = {"num_runs": len(rows)}
+    extra = ("solve_ms_opponent", "cpu_ms", "cpu_ms_opponent", "mean_iters", "mean_iters_opponent")
+    for k in METRIC_KEYS + extra + ("fallbacks_opponent", "overtaken"):
+        if not rows or k not in rows[0]:
+            continue
+        if isinstance(rows[0][k], dict):
+            out[k] = {q: _mean([r[k][q] for r in rows]) for q in rows[0][k]}
+        else:
+            out[k] = _mean([float(r[k]) for r in rows])
+    return out
+
+
+def average_segments(runs: list[dict], all_segments: list[int]) -> tuple[list[int], str]:
+    """The segments the average is taken over: those in which the benchmark is overtaken (seed Sec. IV-B);
+    all evaluated segments if the benchmark was not run or is never overtaken (the rule says which)."""
+    bench = [r for r in runs if r["controller"] == "benchmark"]
+    if not bench:
+        return list(all_segments), "all evaluated segments (the benchmark was not run)"
+    passed = sorted(r["segment"] for r in bench if r["overtaken"])
+    if not passed:
+        return list(all_segments), "all evaluated segments (the benchmark is never overtaken)"
+    return passed, "segments in which the benchmark is overtaken"
+
+
+def table_md(summary: dict) -> str:
+    """Seed Table II: Seg., Ctrl., OT (s), Dist (m), Tire (%), Solve (ms), then the Avg rows; and a second
+    table with the safety and real-time counts."""
+    runs = summary["runs"]
+    ctrls = summary["controllers"]
+    lines = [
+        f"# Closed-loop duel on {summary['track']} ({summary['duration_s']:g} s per run)",
+        "",
+        "| Seg. | Ctrl. | OT (s)↑ | Dist (m)↓ | Tire (%)↑ | Solve (ms)↓ |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+
+    def row(seg, c, r):
+        return (
+            f"| {seg} | {CTRL_LABEL.get(c, c)} | {r['overtake_time_s']:.1f} | {r['opponent_distance_m']:.1f} | "
+            f"{r['front_tire_utilization_pct']:.1f} | {r['solve_ms']['mean']:.1f} |"
+        )
+
+    for seg in summary["segments"]:
+        for c in ctrls:
+            r = next((r for r in runs if r["segment"] == seg and r["controller"] == c), None)
+            if r is not None:
+                lines.append(row(seg, c, r))
+    for c in ctrls:
+        a = summary["average"].get(c)
+        if a and a.get("num_runs"):
+            lines.append(row("Avg", c, a))
+    lines += [
+        "",
+        f"Avg: mean over segments {summary['average_segments']} ({summary['average_rule']}).",
+        "OT: overtake time (opponent ahead by Δs_pass = "
+        f"{summary['metric_config']['ds_pass']:g} m for T_hold = {summary['metric_config']['t_hold']:g} s; "
+        f"{summary['duration_s']:g} s if never). Dist: opponent's distance in the window. Tire: mean front-tyre "
+        "friction utilisation of the ego. Solve: mean ego MPC solve time per step (wall clock; the step-0 "
+        "initialisation solve, made before the clock starts, is excluded). Each solve is bounded to 100 ms of "
+        "CPU time; on a loaded machine wall time exceeds CPU time, both are listed below.",
+        "",
+        "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | min gap (m) | "
+        "ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max (CPU mean) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in runs:
+        s, so = r["solve_ms"], r["solve_ms_opponent"]
+        cpu = r.get("cpu_ms", {}).get("mean", float("nan"))
+        cpu_o = r.get("cpu_ms_opponent", {}).get("mean", float("nan"))
+        lines.append(
+            f"| {r['segment']} | {CTRL_LABEL.get(r['controller'], r['controller'])} | "
+            f"{'yes' if r['overtaken'] else 'no'} | {r['collisions']} | {r['off_track_steps']} | "
+            f"{r['fallbacks']}/{r['fallbacks_opponent']} | {r['min_gap_m']:.2f} | "
+            f"{s['mean']:.1f}/{s['std']:.1f}/{s['max']:.1f}/{s['p99']:.1f} ({cpu:.1f}) | "
+            f"{r.get('mean_iters', float('nan')):.1f} | {so['mean']:.1f}/{so['max']:.1f} ({cpu_o:.1f}) |"
+        )
+    cal = summary.get("calibration", {})
+    lines += ["", "## Calibration", ""]
+    laps = cal.get("solo_lap_s")
+    if laps:
+        lines.append(
+            f"- Solo lap of {summary['track']} with each car's MPC: ego {laps['ego']:.2f} s, opponent "
+            f"{laps['opponent']:.2f} s (opponent faster by {cal['opponent_faster_by_s']:.2f} s)."
+        )
+    else:
+        lines.append("- Solo laps: not run (--no-laps).")
+    if "benchmark_overtaken_segments" in cal:
+        lines.append(
+            f"- Benchmark overtaken in segments {cal['benchmark_overtaken_segments']} "
+            f"({len(cal['benchmark_overtaken_segments'])} of {len(summary['segments'])}; the seed: 5 of 9)."
+        )
+    for note in cal.get("notes", []):
+        lines.append(f"- {note}")
+    for name, why in summary.get("unavailable", {}).items():
+        lines.append(f"- `{name}`: {why}")
+    return "\n".join(lines) + "\n"
+
+
+def runs_csv(runs: list[dict], path: Path):
+    """One row per run, nested solve-time stats flattened (``solve_ms_mean``, ...)."""
+    flat = []
+    for r in runs:
+        row = {}
+        for k, v in r.items():
+            if isinstance(v, dict):
+                for q, x in v.items():
+                    row[f"{k}_{q}"] = x
+            else:
+                row[k] = v
+        flat.append(row)
+    keys = list(dict.fromkeys(k for row in flat for k in row))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(flat)
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_json(obj, path: Path):
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=2, default=_json_default, allow_nan=True)
+        f.write("\n")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------------------
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    return plt
+
+
+def _edges(track):
+    t = track.to_numpy()
+    nx, ny = -np.sin(t.psi), np.cos(t.psi)
+    return (t.x + t.w_left * nx, t.y + t.w_left * ny), (t.x - t.w_right * nx, t.y - t.w_right * ny)
+
+
+def _car(ax, x, vp, color, alpha=1.0):
+    from matplotlib.patches import Polygon
+
+    c, s = math.cos(x[2]), math.sin(x[2])
+    hl, hw = 0.5 * vp.length, 0.5 * vp.width
+    pts = [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
+    xy = [(x[0] + a * c - b * s, x[1] + a * s + b * c) for a, b in pts]
+    ax.add_patch(Polygon(xy, closed=True, fc=color, ec="k", lw=0.5, alpha=alpha, zorder=5))
+
+
+def plot_duel(
+    path: Path,
+    segment: int,
+    records: dict,
+    track,
+    vp_ego,
+    vp_opp,
+    frames_s=(0.0, 5.0, 10.0, 15.0, 20.0),
+    span_m=140.0,
+):
+    """Seed Fig. 7: one row per controller, one column per time frame. Each panel shows the last 5 s of both
+    cars' paths (ego blue, opponent red), both bodies at the frame time, their current plans (dashed) and the
+    ego's reference points (green x), in a window of at least ``span_m`` around the two cars."""
+    plt = _plt()
+    ctrls = list(records)
+    (xl, yl), (xr, yr) = _edges(track)
+    nf = len(frames_s)
+    fig, axes = plt.subplots(len(ctrls), nf, figsize=(3.3 * nf, 3.5 * len(ctrls)), squeeze=False)
+    for i, c in enumerate(ctrls):
+        rec = records[c]
+        t = rec["t"]
+        for j, tf in enumerate(frames_s):
+            ax = axes[i, j]
+            k = int(np.clip(np.searchsorted(t, tf - 1e-9), 0, len(t) - 1))
+            k0 = max(0, k - 50)
+            cars = np.stack([rec["x_ego"][k, :2], rec["x_opp"][k, :2]])
+            mid = 0.5 * (cars.min(0) + cars.max(0))
+            half = 0.5 * max(span_m, float(np.max(np.ptp(cars, axis=0))) + 30.0)
+            ax.plot(xl, yl, color="0.4", lw=0.8)
+            ax.plot(xr, yr, color="0.4", lw=0.8)
+            ax.plot(rec["x_ego"][k0 : k + 1, 0], rec["x_ego"][k0 : k + 1, 1], color=EGO_COLOR, lw=1.5)
+            ax.plot(rec["x_opp"][k0 : k + 1, 0], rec["x_opp"][k0 : k + 1, 1], color=OPP_COLOR, lw=1.5)
+            kp = min(k, len(rec["plan_ego"]) - 1)
+            ax.plot(rec["plan_ego"][kp, :, 0], rec["plan_ego"][kp, :, 1], color=EGO_COLOR, lw=0.7, ls="--")
+            ax.plot(rec["plan_opp"][kp, :, 0], rec["plan_opp"][kp, :, 1], color=OPP_COLOR, lw=0.7, ls="--")
+            if np.all(np.isfinite(rec["ref_xy"][kp])):
+                ax.plot(
+                    rec["ref_xy"][kp, :, 0], rec["ref_xy"][kp, :, 1], "x", color="tab:green", ms=6, mew=1.5
+                )
+            _car(ax, rec["x_ego"][k], vp_ego, EGO_COLOR)
+            _car(ax, rec["x_opp"][k], vp_opp, OPP_COLOR)
+            ax.set_xlim(mid[0] - half, mid[0] + half)
+            ax.set_ylim(mid[1] - half, mid[1] + half)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            gap = rec["s_ego"][k] - rec["s_opp"][k]
+            ax.set_title(f"{CTRL_LABEL.get(c, c)}  t = {t[k]:.1f} s  Δs = {gap:+.1f} m", fontsize=9)
+    fig.suptitle(
+        f"Segment {segment}: ego (blue), opponent (red); dashed: plans; x: reference points", fontsize=10
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_solve_hist(path: Path, solve_ms: dict, cpu_ms: dict | None = None, limit_ms: float = 100.0):
+    """Seed Fig. 6: probability distribution of the per-step solve times, one curve per controller/car;
+    wall-clock time on the left and, if given, the solver process's CPU time (what the limit bounds) on the
+    right."""
+    plt = _plt()
+    panels = [("wall-clock", solve_ms)] + ([("CPU", cpu_ms)] if cpu_ms else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.0), squeeze=False)
+    for ax, (clock, data) in zip(axes[0], panels):
+        allv = np.concatenate([np.asarray(v) for v in data.values() if len(v)]) if data else np.zeros(1)
+        top = max(float(np.percentile(allv, 99.5)) * 1.05, limit_ms * 1.2)
+        bins = np.linspace(0.0, top, 60)
+        for name, v in data.items():
+            v = np.asarray(v)
+            if v.size:
+                ax.hist(
+                    np.minimum(v, top),
+                    bins=bins,
+                    density=True,
+                    histtype="step",
+                    lw=1.5,
+                    label=f"{name} (mean {v.mean():.1f} ms)",
+                )
+        ax.axvline(limit_ms, color="k", ls="--", lw=1.0, label=f"{limit_ms:g} ms control interval")
+        ax.set_xlabel(f"{clock} solve time per step [ms] (last bin: everything beyond)")
+        ax.set_ylabel("probability density [1/ms]")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Atomic output
+# --------------------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def write_atomically(out: Path):
+    """Yield a fresh temporary folder next to ``out``; on success it replaces ``out`` (``os.replace`` of the
+    folder, the old one removed), on any exception it is deleted and ``out`` is left untouched."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

@@ -1,0 +1,785 @@
+"""The two-car defence environment (seed Sec. III-C, IV-A) as a brax ``Env``, and the per-step wiring
+policy action -> reference points -> MPC problems that training and ``eval`` share.
+
+One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
+
+    ξ_t --policy--> μ_t                                             (the action, outside the env)
+    R   = references.action_to_references(μ_t, ego Frenet state)     (N_p points, eq. (7))
+    ego: MPC with J_ref(R), other car = constant-speed prediction of the opponent      -> U^e, X^e
+    opp: its own MPC (no J_ref), other car = 1.0 s preview of X^e, then constant speed -> U^o, X^o
+    both cars: u = U[0] held for dt, integrated with vehicle.rk4_step at sim_dt = 0.01 s
+    reward eq. (12)-(14) (jaxrace.rewards), termination, ξ_{t+1} (jaxrace.observation.build)
+
+Termination (``done = 1``): collision (``metrics.body_overlap``, penalty λ3), the ego's centre off the
+track (``metrics.off_track``, ``off_track_penalty``), a sustained loss of the lead — the opponent ahead by
+more than ``MetricConfig.ds_pass`` for ``t_hold`` (the definition of ``metrics.overtake_time``;
+``overtake_penalty``), the opponent off the track (no penalty), either car at the end of the open track
+(no penalty), and any non-finite value in the state, reward or observation (no reward, counted in
+``metrics["nan"]``; see :class:`FreshResetWrapper` for how such a step is kept out of learning). The
+200-step limit is brax's ``EpisodeWrapper``'s (truncation, not termination).
+
+Every episode runs on a NEW procedurally generated track (:func:`jaxrace.trackgen.generate`) from NEW
+initial conditions (:class:`InitConfig`): brax's ``AutoResetWrapper`` restores each lane's first state
+forever, so :func:`wrap_for_training` uses :class:`FreshResetWrapper` instead.
+
+Everything is pure JAX with fixed shapes (the track is a pytree of fixed-size arrays in ``state.info``),
+so one compiled step serves every track and episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from brax.envs import base as brax_base
+from brax.envs.wrappers import training as brax_training
+from flax import struct
+
+from jaxrace import jmpc, metrics, mpc, observation, references, rewards, vehicle
+from jaxrace import track as track_lib
+from jaxrace import trackgen as trackgen_lib
+
+# --------------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class InitConfig:
+    """Random initial conditions of an episode (seed Sec. IV-A: "arc-length positions of both vehicles are
+    randomly sampled while maintaining a bounded relative distance"). All draws are uniform.
+
+    Attributes:
+      start_s_range: the ego's initial arc length on the generated (open) track [m]; the upper end must
+        leave room for a full episode at top speed plus the MPC horizon and the preview (checked).
+      gap_range: the ego starts this far ahead of the opponent in arc length [m] (> one body length, so
+        the cars never start overlapping; <= 25 m keeps them interacting).
+      ego_speed_range: the ego's initial speed [m/s] before the curvature cap.
+      opp_speed_ratio_range: the opponent's initial speed as a multiple of the ego's [-] (it is the faster
+        car: 23 % more grip).
+      lateral_fraction: lateral offsets are ``U(-1, 1) * lateral_fraction * usable half-width`` with the
+        usable half-width ``w - width/2 - ReferenceConfig.edge_margin`` [-].
+      heading_noise: heading error ``U(-h, h)`` relative to the centre line [rad].
+      corner_speed_factor: initial speeds are capped at ``factor * sqrt(mu_f g / kappa_max)`` with
+        ``kappa_max`` the largest curvature within ``corner_lookahead`` ahead, so no episode starts at a speed
+        no car can take the next bend at [-].
+      corner_lookahead: distance ahead scanned for that cap [m].
+    """
+
+    start_s_range: tuple[float, float] = (60.0, 650.0)
+    gap_range: tuple[float, float] = (8.0, 25.0)
+    ego_speed_range: tuple[float, float] = (12.0, 28.0)
+    opp_speed_ratio_range: tuple[float, float] = (1.0, 1.15)
+    lateral_fraction: float = 0.7
+    heading_noise: float = 0.05
+    corner_speed_factor: float = 0.85
+    corner_lookahead: float = 80.0
+
+    def __post_init__(self):
+        for name in ("start_s_range", "gap_range", "ego_speed_range", "opp_speed_ratio_range"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"InitConfig.{name}={getattr(self, name)!r}: expected 0 < low <= high")
+        if not 0 <= self.lateral_fraction <= 1:
+            raise ValueError(f"InitConfig.lateral_fraction must lie in [0, 1], got {self.lateral_fraction}")
+        if self.heading_noise < 0 or not 0 < self.corner_speed_factor <= 1 or self.corner_lookahead < 0:
+            raise ValueError(
+                "InitConfig: need heading_noise >= 0, 0 < corner_speed_factor <= 1, corner_lookahead >= 0; got "
+                f"{self.heading_noise}, {self.corner_speed_factor}, {self.corner_lookahead}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The duel environment (frozen; one nested config per concern).
+
+    Attributes:
+      episode_steps: control steps per episode (seed Table I: 200 steps = 20 s).
+      sim_dt: integration step of the simulator [s] (0.01: ten RK4 sub-steps per 0.1 s control step).
+      opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (seed: 1.0 s).
+      terminate_on_opp_off_track: end the episode (without penalty) when the opponent's centre leaves the
+        track.
+      track_end_margin: an episode ends (without penalty) when a car comes this close to the end of the
+        open track [m]; never reached with the default ranges, a guard for custom ones.
+      reward: eq. (12)-(14) coefficients.
+      init: initial-condition ranges.
+      obs: observation layout and scales.
+      refs: action -> reference points scaling.
+      metric: overtake / collision thresholds (shared with ``eval``).
+      trackgen: the procedural track generator.
+      ego_mpc, opp_mpc: the two cars' MPC problems (the opponent's has ``lambda_ref = 0``).
+      ego_solver, opp_solver: the JAX MPC iteration budgets per control step (warm-started).
+      ego_vehicle, opp_vehicle: the two cars (seed Table I).
+    """
+
+    episode_steps: int = 200
+    sim_dt: float = 0.01
+    opp_preview_s: float = 1.0
+    terminate_on_opp_off_track: bool = True
+    track_end_margin: float = 5.0
+    reward: rewards.RewardConfig = rewards.RewardConfig()
+    init: InitConfig = InitConfig()
+    obs: observation.ObsConfig = observation.ObsConfig()
+    refs: references.ReferenceConfig = references.ReferenceConfig()
+    metric: metrics.MetricConfig = metrics.MetricConfig()
+    trackgen: trackgen_lib.TrackGenConfig = trackgen_lib.TrackGenConfig()
+    ego_mpc: mpc.MPCConfig = mpc.ego_config()
+    opp_mpc: mpc.MPCConfig = mpc.opponent_config()
+    ego_solver: jmpc.SolverConfig = jmpc.realtime_config()
+    opp_solver: jmpc.SolverConfig = jmpc.realtime_config()
+    ego_vehicle: vehicle.VehicleParams = vehicle.ego_params()
+    opp_vehicle: vehicle.VehicleParams = vehicle.opponent_params()
+
+    def __post_init__(self):
+        if self.episode_steps < 1:
+            raise ValueError(f"EnvConfig.episode_steps must be >= 1, got {self.episode_steps}")
+        dt = self.ego_mpc.dt
+        if not math.isclose(self.opp_mpc.dt, dt):
+            raise ValueError(f"EnvConfig: ego_mpc.dt={dt} and opp_mpc.dt={self.opp_mpc.dt} must be equal")
+        if not 0 < self.sim_dt <= dt or not math.isclose(
+            dt / self.sim_dt, round(dt / self.sim_dt), rel_tol=1e-6
+        ):
+            raise ValueError(f"EnvConfig.sim_dt={self.sim_dt} must divide the control step {dt} s")
+        if not 0 <= self.opp_preview_s <= self.opp_mpc.horizon * dt:
+            raise ValueError(
+                f"EnvConfig.opp_preview_s={self.opp_preview_s} s must lie within the opponent's horizon "
+                f"{self.opp_mpc.horizon * dt:g} s"
+            )
+        if self.ego_mpc.num_refs < 1:
+            raise ValueError("EnvConfig.ego_mpc needs at least one reference node (ref_nodes) for the policy")
+        if self.ego_mpc.lambda_ref <= 0:
+            raise ValueError("EnvConfig.ego_mpc.lambda_ref must be > 0: J_ref is how the policy acts")
+        # The episode must fit on the open track: the farthest start, a full episode at top speed, and the
+        # farther of the MPC horizon (+ the largest reference shift) and the observation preview.
+        v_max = max(self.ego_vehicle.v_max, self.opp_vehicle.v_max)
+        reach = max(
+            v_max * self.ego_mpc.horizon * dt + self.refs.ds_max,
+            max(self.obs.preview_distances) if self.obs.layout == "preview" else 0.0,
+        )
+        need = self.init.start_s_range[1] + v_max * self.episode_steps * dt + reach + self.track_end_margin
+        if need > self.trackgen.length:
+            raise ValueError(
+                f"EnvConfig: start_s_range[1]={self.init.start_s_range[1]} m + {self.episode_steps} steps at "
+                f"{v_max} m/s + {reach:.0f} m look-ahead = {need:.0f} m exceeds the generated track length "
+                f"{self.trackgen.length:.0f} m; lower init.start_s_range or raise trackgen.n_samples"
+            )
+        if self.init.gap_range[0] <= 0.5 * (self.ego_vehicle.length + self.opp_vehicle.length):
+            raise ValueError(
+                f"EnvConfig.init.gap_range={self.init.gap_range}: the smallest gap must exceed one body "
+                "length, or episodes could start in a collision"
+            )
+
+    @property
+    def dt(self) -> float:
+        """Control step [s]."""
+        return self.ego_mpc.dt
+
+    @property
+    def sim_substeps(self) -> int:
+        """RK4 sub-steps of ``sim_dt`` per control step."""
+        return int(round(self.dt / self.sim_dt))
+
+    @property
+    def hold_steps(self) -> int:
+        """Control steps the opponent must stay ahead for a sustained loss of the lead (metrics.t_hold)."""
+        return max(int(round(self.metric.t_hold / self.dt)), 1)
+
+    @property
+    def preview_steps(self) -> int:
+        """Nodes of the ego's plan the opponent sees."""
+        return int(round(self.opp_preview_s / self.dt))
+
+    @property
+    def action_size(self) -> int:
+        """2 N_p."""
+        return references.action_dim(self.ego_mpc)
+
+
+# --------------------------------------------------------------------------------------------------------
+# State
+# --------------------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class CarState:
+    """One car and its MPC's memory.
+
+    Attributes:
+      x: vehicle state (8,) (units in :mod:`jaxrace.vehicle`).
+      u_prev: input applied over the last control step (2,) [rad/s, m/s^3].
+      s: arc length of ``x`` [m] (seeds the windowed projection of the next step).
+      U_warm: shifted previous MPC inputs (N, 2), the next solve's warm start.
+      X_warm: shifted previous MPC prediction (N+1, 8), where the next solve's track frames are taken.
+      s_warm: arc lengths of ``X_warm`` (N+1,) [m], seeds of its projection.
+    """
+
+    x: jax.Array
+    u_prev: jax.Array
+    s: jax.Array
+    U_warm: jax.Array
+    X_warm: jax.Array
+    s_warm: jax.Array
+
+
+@struct.dataclass
+class RaceState:
+    """Everything a duel carries from step to step (``state.info["race"]``).
+
+    Attributes:
+      track: the episode's track (pytree of (n,) arrays).
+      ego, opp: the two cars.
+      t: control steps since the reset (int32).
+      s_origin: the ego's arc length at the reset [m] (origin of the seed layout's s_e, s_o).
+      behind_steps: consecutive steps the opponent has been ahead by more than ds_pass (int32).
+    """
+
+    track: track_lib.Track
+    ego: CarState
+    opp: CarState
+    t: jax.Array
+    s_origin: jax.Array
+    behind_steps: jax.Array
+
+
+METRIC_NAMES = (
+    "r_prog",
+    "r_def",
+    "r_coll",
+    "r_bound",
+    "overtaken",
+    "overtake_time_s",
+    "collision",
+    "off_track",
+    "opp_off_track",
+    "track_end",
+    "nan",
+    "delta_s_per_step",
+    "mpc_fail_ego_per_step",
+    "mpc_fail_opp_per_step",
+)
+"""Keys of ``state.metrics`` (per step). Summed over an episode (brax's ``EpisodeWrapper`` / ``EvalWrapper``)
+they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_off_track``, ``track_end``,
+``nan`` as 0/1 per episode; ``overtake_time_s`` the time at which the opponent took the lead for good
+(``metrics.overtake_time``), or the episode's duration when it never did (censored at the episode's end:
+20 s for a full episode). Names ending in ``_per_step`` are averaged over the episode by brax's evaluator:
+``delta_s_per_step`` is the mean lead Δs [m], ``mpc_fail_*`` the fraction of steps whose solve was not
+finite (the shifted previous plan was applied instead)."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# Shared wiring: one control step's MPC problems (used by RaceEnv and by eval's `proposed` controller)
+# --------------------------------------------------------------------------------------------------------
+
+
+def initial_guess(track: track_lib.Track, x0, fr: dict, horizon: int, dt: float):
+    """A neutral warm start for a car with no previous plan: zero inputs and the constant-Frenet-speed
+    prediction of :func:`jaxrace.mpc.predict_constant_speed` as the trajectory guess.
+
+    Returns ``(U (N, 2), X (N+1, 8), s (N+1,))``.
+    """
+    poses = mpc.predict_constant_speed(track, fr, horizon, dt)
+    X = jnp.broadcast_to(x0, (horizon + 1, vehicle.STATE_DIM)).at[:, :3].set(poses)
+    s = fr["s"] + jnp.maximum(fr["v_s"], 0.0) * jnp.arange(horizon + 1) * dt
+    return jnp.zeros((horizon, vehicle.INPUT_DIM), x0.dtype), X, track_lib.wrap_s(track, s)
+
+
+def ego_problem(
+    track: track_lib.Track,
+    x0,
+    u_prev,
+    X_guess,
+    s_guess,
+    ego_frenet: dict,
+    opp_frenet: dict,
+    action,
+    mpc_cfg: mpc.MPCConfig,
+    ref_cfg: references.ReferenceConfig,
+    vp: vehicle.VehicleParams,
+):
+    """The ego's MPC problem of one control step: the policy's action as J_ref reference points, the
+    opponent predicted at constant Frenet speed.
+
+    Args:
+      x0: ego state (8,); u_prev: its last input (2,).
+      X_guess, s_guess: trajectory guess (N+1, 8) and its arc lengths (N+1,) for the track frames (the
+        shifted previous plan, or :func:`initial_guess`).
+      ego_frenet, opp_frenet: :func:`jaxrace.track.frenet_state` of both cars now.
+      action: the policy's action (2 N_p,) in [-1, 1].
+    Returns:
+      ``(params, refs)``: :class:`jaxrace.mpc.MPCParams` and the dict of
+      :func:`jaxrace.references.action_to_references`.
+    """
+    refs = references.action_to_references(action, ego_frenet, track, mpc_cfg, ref_cfg, vp)
+    other = mpc.predict_constant_speed(track, opp_frenet, mpc_cfg.horizon, mpc_cfg.dt)
+    params = mpc.MPCParams(
+        x0=x0,
+        u_prev=u_prev,
+        lin=mpc.track_frames(track, X_guess, s_guess),
+        other=mpc.with_activity(other),
+        ref=refs["ref"].astype(x0.dtype),
+    )
+    return params, refs
+
+
+def opponent_problem(
+    track: track_lib.Track,
+    x0,
+    u_prev,
+    X_guess,
+    s_guess,
+    ego_plan_X,
+    mpc_cfg: mpc.MPCConfig,
+    preview_steps: int,
+):
+    """The opponent's MPC problem of one control step: no J_ref; the ego predicted by the first
+    ``preview_steps`` nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed."""
+    other = mpc.preview_prediction(track, ego_plan_X, mpc_cfg.horizon, mpc_cfg.dt, preview_steps)
+    return mpc.MPCParams(
+        x0=x0,
+        u_prev=u_prev,
+        lin=mpc.track_frames(track, X_guess, s_guess),
+        other=mpc.with_activity(other),
+        ref=references.no_references(mpc_cfg, x0.dtype),
+    )
+
+
+def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
+    """Advance the simulator one control step: ``u`` (2,) clipped to the input bounds and held for ``dt``,
+    ``substeps`` RK4 steps of ``dt / substeps`` (a ``lax.fori_loop``, so it does not unroll)."""
+    lo, hi = mpc.input_bounds(vp)
+    u = jnp.clip(u, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
+    h = dt / substeps
+    return jax.lax.fori_loop(0, substeps, lambda _, xk: vehicle.rk4_step(xk, u, vp, h), x), u
+
+
+# --------------------------------------------------------------------------------------------------------
+# The environment
+# --------------------------------------------------------------------------------------------------------
+
+
+def _tree_all_finite(tree):
+    leaves = [
+        jnp.all(jnp.isfinite(v))
+        for v in jax.tree_util.tree_leaves(tree)
+        if jnp.issubdtype(v.dtype, jnp.inexact)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _where_tree(cond, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
+
+
+class RaceEnv(brax_base.Env):
+    """The defence duel as a brax ``Env`` (single, unbatched; wrap with :func:`wrap_for_training`).
+
+    ``reset(rng)`` draws a track and initial conditions; ``step(state, action)`` advances one control
+    step (module docstring). Observations are :func:`jaxrace.observation.build` of ``cfg.obs``
+    (``observation_size``), actions are ``[ds_1..ds_Np, dd_1..dd_Np]`` in [-1, 1] (``action_size = 2 N_p``).
+
+    Args:
+      cfg: the environment configuration.
+      solve_fn: the MPC solver ``(params, U_warm, vp, mpc_cfg, solver_cfg) -> JSolution``; default
+        :func:`jaxrace.jmpc.solve`. Tests pass a cheap stand-in with the same contract.
+      track_fn: ``key -> Track``; default :func:`jaxrace.trackgen.generate` with ``cfg.trackgen``.
+    """
+
+    def __init__(self, cfg: EnvConfig = EnvConfig(), solve_fn=None, track_fn=None):
+        self.cfg = cfg
+        self._solve = solve_fn or jmpc.solve
+        self._track_fn = track_fn or (lambda key: trackgen_lib.generate(key, cfg.trackgen))
+
+    # -- brax Env properties ------------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        return self.cfg.obs.size
+
+    @property
+    def action_size(self) -> int:
+        return self.cfg.action_size
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+    # -- reset ----------------------------------------------------------------------------------------------
+    def _place(self, track, key, s, speed, vp: vehicle.VehicleParams):
+        """A car at arc length ``s`` with a random lateral offset and heading error, moving along the track
+        at ``speed`` in steady-state cornering (yaw rate ``v kappa``, kinematic steering ``atan(L kappa)``)."""
+        ic = self.cfg.init
+        k_d, k_h = jax.random.split(key)
+        c = track_lib.interp(track, s)
+        margin = 0.5 * vp.width + self.cfg.refs.edge_margin
+        u = jax.random.uniform(k_d, (), minval=-1.0, maxval=1.0)
+        d = ic.lateral_fraction * jnp.where(u > 0, u * (c["w_left"] - margin), u * (c["w_right"] - margin))
+        px, py = track_lib.frenet_to_cartesian(track, s, d)
+        psi = c["psi"] + jax.random.uniform(k_h, (), minval=-ic.heading_noise, maxval=ic.heading_noise)
+        kappa = c["kappa"]
+        return jnp.stack(
+            [px, py, psi, speed, 0.0, speed * kappa, jnp.arctan(vp.wheelbase * kappa), 0.0]
+        ).astype(jnp.float32)
+
+    def _speed_cap(self, track, s, vp: vehicle.VehicleParams):
+        ic = self.cfg.init
+        ahead = s + jnp.linspace(0.0, ic.corner_lookahead, 17)
+        kappa_max = jnp.max(jnp.abs(track_lib.interp(track, ahead)["kappa"]))
+        return ic.corner_speed_factor * jnp.sqrt(vp.mu_f * vehicle.GRAVITY / jnp.maximum(kappa_max, 1e-4))
+
+    def _car(self, track, x, mpc_cfg: mpc.MPCConfig):
+        """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (seed Sec.
+        IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
+        fr = track_lib.frenet_state(track, x)
+        U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
+        u_prev = jnp.zeros(vehicle.INPUT_DIM, x.dtype)
+        return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0), fr
+
+    def reset(self, rng: jax.Array) -> brax_base.State:
+        """Draw a new track and initial conditions (seed Sec. IV-A; :class:`InitConfig`)."""
+        cfg, ic = self.cfg, self.cfg.init
+        k_track, k_s, k_gap, k_v, k_r, k_pe, k_po = jax.random.split(rng, 7)
+        track = self._track_fn(k_track)
+        s_e = jax.random.uniform(k_s, (), minval=ic.start_s_range[0], maxval=ic.start_s_range[1])
+        s_o = s_e - jax.random.uniform(k_gap, (), minval=ic.gap_range[0], maxval=ic.gap_range[1])
+        v_e = jax.random.uniform(k_v, (), minval=ic.ego_speed_range[0], maxval=ic.ego_speed_range[1])
+        v_e = jnp.minimum(v_e, self._speed_cap(track, s_e, cfg.ego_vehicle))
+        ratio = jax.random.uniform(
+            k_r, (), minval=ic.opp_speed_ratio_range[0], maxval=ic.opp_speed_ratio_range[1]
+        )
+        v_o = jnp.minimum(v_e * ratio, self._speed_cap(track, s_o, cfg.opp_vehicle))
+        v_floor = max(cfg.ego_mpc.v_min, cfg.opp_mpc.v_min) + 1.0
+        x_e = self._place(track, k_pe, s_e, jnp.maximum(v_e, v_floor), cfg.ego_vehicle)
+        x_o = self._place(track, k_po, s_o, jnp.maximum(v_o, v_floor), cfg.opp_vehicle)
+
+        ego, fr_e = self._car(track, x_e, cfg.ego_mpc)
+        opp, fr_o = self._car(track, x_o, cfg.opp_mpc)
+        race = RaceState(
+            track=track,
+            ego=ego,
+            opp=opp,
+            t=jnp.zeros((), jnp.int32),
+            s_origin=fr_e["s"],
+            behind_steps=jnp.zeros((), jnp.int32),
+        )
+        obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
+        zero = jnp.zeros((), jnp.float32)
+        return brax_base.State(
+            pipeline_state=None,
+            obs=jnp.where(jnp.isfinite(obs), obs, 0.0),
+            reward=zero,
+            done=zero,
+            metrics={name: zero for name in METRIC_NAMES},
+            info={"race": race},
+        )
+
+    # -- planning -------------------------------------------------------------------------------------------
+    def _fusable(self) -> bool:
+        """Whether both MPCs are the same problem up to J_ref, so one compiled solver serves both cars.
+
+        The opponent's reference block is always inactive (``active = 0``), which zeroes its J_ref whatever
+        its ``lambda_ref``, ``q_s``, ``q_d``, ``ref_nodes`` and ``ref_weights`` say."""
+        c = self.cfg
+        ref_fields = ("lambda_ref", "q_s", "q_d", "ref_nodes", "ref_weights")
+        same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
+        return same and c.ego_solver == c.opp_solver
+
+    def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action):
+        """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
+        then the opponent's (a preview of the ego's NEW plan). A non-finite solution falls back to the
+        shifted previous plan. Returns ``((params, sol, U, X) ego, (params, sol, U, X) opponent)``.
+
+        When :meth:`_fusable`, the two solves run as a ``lax.scan`` of length 2 over the cars (the ego's plan
+        in the carry), so the solver is compiled once instead of twice — it dominates compile time."""
+        cfg = self.cfg
+        p_e, _ = ego_problem(
+            track,
+            ego.x,
+            ego.u_prev,
+            ego.X_warm,
+            ego.s_warm,
+            fr_e,
+            fr_o,
+            action,
+            cfg.ego_mpc,
+            cfg.refs,
+            cfg.ego_vehicle,
+        )
+        if not self._fusable():
+            sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver)
+            U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
+            X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
+            p_o = opponent_problem(
+                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, cfg.opp_mpc, cfg.preview_steps
+            )
+            sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, cfg.opp_mpc, cfg.opp_solver)
+            U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
+            X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
+            return (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o)
+
+        mcfg = cfg.ego_mpc
+        stack = lambda a, b: jax.tree_util.tree_map(
+            lambda u, v: jnp.stack([jnp.asarray(u), jnp.asarray(v)]), a, b
+        )  # noqa: E731
+        xs = (
+            jnp.arange(2),
+            stack(ego, opp),
+            stack(cfg.ego_vehicle, cfg.opp_vehicle),
+            jnp.stack([p_e.ref, references.no_references(mcfg, p_e.ref.dtype)]),
+        )
+
+        def one(ego_plan, inp):
+            i, car, vp, ref = inp
+            preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
+            other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
+            lin = jnp.where(i == 0, p_e.lin, mpc.track_frames(track, car.X_warm, car.s_warm))
+            params = mpc.MPCParams(x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref)
+            sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver)
+            U = jnp.where(sol.finite, sol.U, car.U_warm)
+            X = jnp.where(sol.finite, sol.X, car.X_warm)
+            return jnp.where(i == 0, X, ego_plan), (params, sol, U, X)
+
+        _, (params, sol, U, X) = jax.lax.scan(one, ego.X_warm, xs)
+        pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
+        return (
+            (pick(params, 0), pick(sol, 0), U[0], X[0]),
+            (pick(params, 1), pick(sol, 1), U[1], X[1]),
+        )
+
+    # -- step -----------------------------------------------------------------------------------------------
+    def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        """One control step (module docstring). A non-finite result ends the episode with zero reward and
+        a finite observation; ``metrics["nan"] = 1`` marks it."""
+        cfg = self.cfg
+        race: RaceState = state.info["race"]
+        track, ego, opp = race.track, race.ego, race.opp
+        action = jnp.asarray(action, jnp.float32)
+
+        fr_e = track_lib.frenet_state(track, ego.x, ego.s)
+        fr_o = track_lib.frenet_state(track, opp.x, opp.s)
+
+        (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o) = self._plan(track, ego, opp, fr_e, fr_o, action)
+
+        # Simulator: 10 RK4 sub-steps of 0.01 s per car.
+        xe_next, ue = simulate(ego.x, U_e[0], cfg.ego_vehicle, cfg.dt, cfg.sim_substeps)
+        xo_next, uo = simulate(opp.x, U_o[0], cfg.opp_vehicle, cfg.dt, cfg.sim_substeps)
+        fe = track_lib.frenet_state(track, xe_next, ego.s)
+        fo = track_lib.frenet_state(track, xo_next, opp.s)
+
+        # Reward, eq. (12)-(14).
+        r_prog = rewards.progress(track, fe["s"], fr_e["s"])
+        r_def, lead = rewards.defence(track, fe["s"], fo["s"], cfg.reward)
+        collision = metrics.body_overlap(
+            xe_next, xo_next, cfg.ego_vehicle, cfg.opp_vehicle, cfg.metric.collision_inflation
+        )
+        r_coll = collision.astype(jnp.float32)
+        r_bound = rewards.boundary(fe["d"], fe["w_left"], fe["w_right"], cfg.reward)
+
+        # Termination.
+        behind = jnp.where(-lead > cfg.metric.ds_pass, race.behind_steps + 1, 0)
+        overtaken = behind >= cfg.hold_steps
+        off_track = metrics.off_track(fe["d"], fe["w_left"], fe["w_right"])
+        opp_off = metrics.off_track(fo["d"], fo["w_left"], fo["w_right"])
+        if not track.closed:
+            end = track.length - cfg.track_end_margin
+            track_end = (fe["s"] >= end) | (fo["s"] >= end)
+        else:
+            track_end = jnp.asarray(False)
+        reward = rewards.total(r_prog, r_def, r_coll, r_bound, cfg.reward) - rewards.terminal_penalty(
+            overtaken, off_track, cfg.reward
+        )
+
+        new_race = RaceState(
+            track=track,
+            ego=CarState(
+                x=xe_next,
+                u_prev=ue,
+                s=fe["s"],
+                U_warm=mpc.shift(U_e),
+                X_warm=mpc.shift(X_e),
+                s_warm=mpc.shift(p_e.lin[:, 4]),
+            ),
+            opp=CarState(
+                x=xo_next,
+                u_prev=uo,
+                s=fo["s"],
+                U_warm=mpc.shift(U_o),
+                X_warm=mpc.shift(X_o),
+                s_warm=mpc.shift(p_o.lin[:, 4]),
+            ),
+            t=race.t + 1,
+            s_origin=race.s_origin,
+            behind_steps=behind.astype(jnp.int32),
+        )
+        obs = observation.build(track, fe, fo, cfg.obs, race.s_origin)
+
+        # Faults: any non-finite number ends the episode; nothing non-finite leaves the env.
+        finite = (
+            _tree_all_finite((new_race.ego, new_race.opp))
+            & jnp.all(jnp.isfinite(obs))
+            & jnp.isfinite(reward)
+            & jnp.isfinite(lead)
+        )
+        done = collision | off_track | overtaken | track_end | ~finite
+        if cfg.terminate_on_opp_off_track:
+            done = done | opp_off
+
+        dt = cfg.dt
+        # Overtake time (metrics.overtake_time): dt per step, and on the overtaking step subtract the t_hold
+        # window, so the episode sum is the time the opponent took the lead for good.
+        ot = jnp.where(overtaken, dt - (cfg.hold_steps - 1) * dt, dt)
+        f32 = lambda b: jnp.where(finite, b.astype(jnp.float32), 0.0)  # noqa: E731
+        step_metrics = {
+            "r_prog": f32(r_prog),
+            "r_def": f32(r_def),
+            "r_coll": f32(r_coll),
+            "r_bound": f32(r_bound),
+            "overtaken": f32(overtaken),
+            "overtake_time_s": jnp.where(finite, ot, dt).astype(jnp.float32),
+            "collision": f32(collision),
+            "off_track": f32(off_track),
+            "opp_off_track": f32(opp_off),
+            "track_end": f32(track_end),
+            "nan": (~finite).astype(jnp.float32),
+            "delta_s_per_step": f32(lead),
+            "mpc_fail_ego_per_step": (~sol_e.finite).astype(jnp.float32),
+            "mpc_fail_opp_per_step": (~sol_o.finite).astype(jnp.float32),
+        }
+        return state.replace(
+            obs=jnp.where(finite, obs, jnp.where(jnp.isfinite(state.obs), state.obs, 0.0)),
+            reward=jnp.where(finite, reward, 0.0).astype(jnp.float32),
+            done=done.astype(jnp.float32),
+            # Keep keys that outer wrappers added (brax's EvalWrapper adds 'reward'); brax envs update in place.
+            metrics={**state.metrics, **step_metrics},
+            info={**state.info, "race": _where_tree(finite, new_race, race)},
+        )
+
+
+# --------------------------------------------------------------------------------------------------------
+# Training wrappers: fresh tracks on every reset
+# --------------------------------------------------------------------------------------------------------
+
+
+class FreshResetWrapper(brax_base.Wrapper):
+    """Auto-reset that starts every episode on a NEW track from NEW initial conditions (batched env).
+
+    brax's ``AutoResetWrapper`` caches each lane's first reset and restores it forever. Calling the full
+    reset for every lane on every step instead would cost a track generation per lane per step (``jnp.where``
+    evaluates both branches). This wrapper keeps a **bank** of ``bank_size`` ready reset states in
+    ``state.info``: a lane that is done takes the next bank entry (lanes done in the same step take
+    consecutive entries), and every step that leaves room for ``resets_per_step`` entries generates that many
+    under a ``lax.cond`` (a scalar predicate, so it is a real branch: steps without room cost nothing). The bank absorbs bursts (all lanes truncating
+    together); if more lanes finish than the bank holds fresh entries, the extra lanes reuse already-used
+    entries (a repeated track) and ``metrics["stale_reset"]`` counts them.
+
+    Non-finite steps (``metrics["nan"] = 1``, always ``done``) also get ``info["truncation"] = 1``: brax's
+    SAC critic loss multiplies by ``1 - truncation``, so the transition (whose stored observations are
+    finite) contributes nothing to learning.
+    """
+
+    def __init__(self, env: brax_base.Env, base: RaceEnv, bank_size: int, resets_per_step: int):
+        super().__init__(env)
+        if bank_size < 1 or resets_per_step < 1:
+            raise ValueError(
+                f"FreshResetWrapper: bank_size={bank_size} and resets_per_step={resets_per_step} must be >= 1"
+            )
+        self._base = base
+        self.bank_size = bank_size
+        self.resets_per_step = min(resets_per_step, bank_size)
+
+    def _fresh(self, keys):
+        s = jax.vmap(self._base.reset)(keys)
+        return {"race": s.info["race"], "obs": s.obs}
+
+    def reset(self, rng: jax.Array) -> brax_base.State:
+        # One vmapped reset for the lanes and the bank (one compiled copy of the reset, not two).
+        n = rng.shape[0]
+        k_bank, k_next = jax.random.split(jax.random.fold_in(rng[0], 0x5EED))
+        both = self.env.reset(jnp.concatenate([rng, jax.random.split(k_bank, self.bank_size)]))
+        lanes = lambda v: v[:n]  # noqa: E731
+        state = jax.tree_util.tree_map(lanes, both)
+        state.info["reset_bank"] = {
+            "race": jax.tree_util.tree_map(lambda v: v[n:], both.info["race"]),
+            "obs": both.obs[n:],
+        }
+        state.info["bank_fresh"] = jnp.asarray(self.bank_size, jnp.int32)
+        state.info["bank_ptr"] = jnp.zeros((), jnp.int32)
+        state.info["bank_key"] = k_next
+        state.metrics["stale_reset"] = jnp.zeros(rng.shape[:-1])
+        return state
+
+    def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        info = dict(state.info)
+        if "steps" in info:
+            info["steps"] = jnp.where(state.done > 0, 0, info["steps"])
+        # The bank is this wrapper's own: keep it out of the inner (vmapped) step.
+        bank, fresh, ptr, key = (info.pop(k) for k in ("reset_bank", "bank_fresh", "bank_ptr", "bank_key"))
+        inner_metrics = {k: v for k, v in state.metrics.items() if k != "stale_reset"}
+        state = self.env.step(
+            state.replace(done=jnp.zeros_like(state.done), info=info, metrics=inner_metrics), action
+        )
+        B = self.bank_size
+
+        # Consume: done lane j takes bank entry ptr + rank_j.
+        done = state.done > 0
+        n_done = jnp.sum(done.astype(jnp.int32))
+        rank = jnp.cumsum(done.astype(jnp.int32)) - 1
+        idx = jnp.mod(ptr + rank, B)
+        take = jax.tree_util.tree_map(lambda b: b[idx], bank)
+        race = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(done.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
+            take["race"],
+            state.info["race"],
+        )
+        obs = jnp.where(done[:, None], take["obs"], state.obs)
+        stale = done & (rank >= fresh)
+        ptr = jnp.mod(ptr + n_done, B)
+        fresh = jnp.maximum(fresh - n_done, 0)
+
+        # Refill up to resets_per_step entries behind the fresh ones.
+        def refill(args):
+            bank, fresh, key = args
+            key, sub = jax.random.split(key)
+            new = self._fresh(jax.random.split(sub, self.resets_per_step))
+            j = jnp.arange(self.resets_per_step)
+            slot = jnp.mod(ptr + fresh + j, B)
+            ok = fresh + j < B
+            slot = jnp.where(ok, slot, B)  # out of range -> dropped by mode="drop"
+            bank = jax.tree_util.tree_map(lambda b, n: b.at[slot].set(n, mode="drop"), bank, new)
+            return bank, jnp.minimum(fresh + self.resets_per_step, B), key
+
+        # Only when all resets_per_step new entries fit, so none is generated in vain.
+        room = fresh <= B - self.resets_per_step
+        bank, fresh, key = jax.lax.cond(room, refill, lambda a: a, (bank, fresh, key))
+
+        info = dict(state.info)
+        info.update(race=race, reset_bank=bank, bank_fresh=fresh, bank_ptr=ptr, bank_key=key)
+        if "truncation" in info:
+            info["truncation"] = jnp.where(state.metrics["nan"] > 0, 1.0, info["truncation"])
+        metrics_out = {**state.metrics, "stale_reset": stale.astype(jnp.float32)}
+        return state.replace(obs=obs, info=info, metrics=metrics_out)
+
+
+def wrap_for_training(
+    env: RaceEnv,
+    episode_length: int = 200,
+    action_repeat: int = 1,
+    randomization_fn=None,
+    bank_size: int | None = None,
+    resets_per_step: int | None = None,
+    num_envs: int | None = None,
+) -> brax_base.Wrapper:
+    """brax-style training wrapper (``wrap_env_fn`` of ``brax.training.agents.sac.train``): vmap, brax's
+    ``EpisodeWrapper`` (step count, 200-step truncation, episode metrics) and :class:`FreshResetWrapper`.
+
+    ``bank_size`` defaults to ``num_envs`` (or 16), ``resets_per_step`` to ``max(1, bank_size // 16)``.
+    """
+    if randomization_fn is not None:
+        raise ValueError("RaceEnv draws its own tracks; domain randomization_fn is not supported")
+    if action_repeat != 1:
+        raise ValueError(f"RaceEnv steps at the MPC rate; action_repeat must be 1, got {action_repeat}")
+    bank = bank_size or num_envs or 16
+    per_step = resets_per_step or max(1, bank // 16)
+    wrapped = brax_training.VmapWrapper(env)
+    wrapped = brax_training.EpisodeWrapper(wrapped, episode_length, action_repeat)
+    return FreshResetWrapper(wrapped, env, bank, per_step)

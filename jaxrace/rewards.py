@@ -1,0 +1,111 @@
+"""The strategic layer's reward — seed Sec. III-C, eq. (12)–(14) — pure functions of the duel's state.
+
+::
+
+    r_t = λ1 r_prog + λ2 r_def − λ3 r_coll − λ4 r_bound                               (12)
+    r_prog  = wrap(s_t − s_{t−1})                                                       (13)
+    r_def   = k1 Δs_rel + c1   if Δs_rel > ε,   −c2 otherwise,   Δs_rel = wrap(s_t − s_t^o)   (14)
+    r_coll  = 1 if the two bodies overlap (jaxrace.metrics.body_overlap), else 0   (terminates)
+    r_bound = ((|d_t| − d_max(s_t)) / d_margin)^2   if |d_t| > d_max(s_t), else 0
+
+``d_max(s_t)`` is the half-width on the side the car is on (``w_left`` for ``d > 0``, ``w_right`` otherwise)
+less :attr:`RewardConfig.bound_inset`; with the default inset of half the body width the penalty starts when
+the body's side crosses the edge. Terminal penalties (not in eq. (12), but stated beside it: "sustained loss
+of this lead triggers an episode termination and an additional penalty") are added on the step an episode
+ends: ``overtake_penalty`` on a sustained loss of the lead, ``off_track_penalty`` when the ego's centre
+leaves the track. All functions are single-sample JAX and ``jax.vmap``-able.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from jaxrace import track as track_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    """Coefficients of eq. (12)–(14) and the terminal penalties (frozen, hashable).
+
+    Per-step magnitudes at the defaults: progress 0.1 * 2-3.5 m = 0.2-0.35; defence 0.2 + 0.02 * Δs
+    (0.4 at a 10 m lead) or -0.5 when not ahead; so a defended 200-step episode returns ~100-150 and a
+    collision (-50) or an overtake (-20 plus the lost defence reward) clearly outweighs a few metres of
+    progress.
+
+    Attributes:
+      lambda_prog: λ1, weight of arc-length progress [1/m].
+      lambda_def: λ2, weight of the defence term [-].
+      lambda_coll: λ3, weight of the binary collision penalty [-] (the collision also ends the episode).
+      lambda_bound: λ4, weight of the boundary penalty [-].
+      k1: slope of the defence reward in the lead Δs_rel [1/m].
+      c1: defence bonus while the ego leads by more than ε [-].
+      c2: defence penalty per step while it does not [-].
+      epsilon: ε, lead above which the ego counts as ahead [m].
+      d_margin: normalisation of the boundary violation [m].
+      bound_inset: d_max = half-width − bound_inset [m]; 0.96 = half the LC500's body width.
+      overtake_penalty: added penalty on the step a sustained loss of the lead ends the episode [-].
+      off_track_penalty: added penalty on the step the ego's centre leaves the track [-].
+    """
+
+    lambda_prog: float = 0.1
+    lambda_def: float = 1.0
+    lambda_coll: float = 50.0
+    lambda_bound: float = 1.0
+    k1: float = 0.02
+    c1: float = 0.2
+    c2: float = 0.5
+    epsilon: float = 0.0
+    d_margin: float = 0.5
+    bound_inset: float = 0.96
+    overtake_penalty: float = 20.0
+    off_track_penalty: float = 50.0
+
+    def __post_init__(self):
+        for name in ("lambda_prog", "lambda_def", "lambda_coll", "lambda_bound"):
+            if not getattr(self, name) > 0:
+                raise ValueError(
+                    f"RewardConfig.{name} must be > 0 (seed: λ_i > 0), got {getattr(self, name)}"
+                )
+        if not self.d_margin > 0:
+            raise ValueError(f"RewardConfig.d_margin must be > 0 m, got {self.d_margin}")
+        for name in ("k1", "c1", "c2", "bound_inset", "overtake_penalty", "off_track_penalty"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RewardConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def progress(track: track_lib.Track, s_now, s_prev):
+    """r_prog = wrap(s_t − s_{t−1}) [m], eq. (13)."""
+    return track_lib.delta_s(track, s_now, s_prev)
+
+
+def defence(track: track_lib.Track, s_ego, s_opp, cfg: RewardConfig):
+    """r_def of eq. (14) [-] and the lead Δs_rel = wrap(s_t − s_t^o) [m]."""
+    lead = track_lib.delta_s(track, s_ego, s_opp)
+    return jnp.where(lead > cfg.epsilon, cfg.k1 * lead + cfg.c1, -cfg.c2), lead
+
+
+def boundary(d, w_left, w_right, cfg: RewardConfig):
+    """r_bound [-]: ((|d| − d_max) / d_margin)^2 beyond d_max = w_side − bound_inset, else 0."""
+    d_max = jnp.where(d > 0, w_left, w_right) - cfg.bound_inset
+    excess = jnp.maximum(jnp.abs(d) - d_max, 0.0)
+    return (excess / cfg.d_margin) ** 2
+
+
+def total(r_prog, r_def, r_coll, r_bound, cfg: RewardConfig):
+    """Eq. (12): λ1 r_prog + λ2 r_def − λ3 r_coll − λ4 r_bound."""
+    return (
+        cfg.lambda_prog * r_prog
+        + cfg.lambda_def * r_def
+        - cfg.lambda_coll * r_coll
+        - cfg.lambda_bound * r_bound
+    )
+
+
+def terminal_penalty(overtaken, off_track, cfg: RewardConfig):
+    """Penalty [-] (>= 0, to subtract) on the step an episode ends by a sustained loss of the lead or by the
+    ego leaving the track (booleans)."""
+    return cfg.overtake_penalty * overtaken.astype(jnp.float32) + cfg.off_track_penalty * off_track.astype(
+        jnp.float32
+    )

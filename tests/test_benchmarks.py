@@ -1,0 +1,212 @@
+"""Tests of ``python -m benchmarks``: the CLI and its errors, the report helpers against hand-made inputs, the
+naive Opti formulation against the tuned NLP (same objective), and an end-to-end smoke run that must produce
+every key of the issue-5 layout with a finite value (not any speed). The ``--quick`` run (real MPCs, minutes)
+is the slow tier."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import casadi as ca
+import jax
+import numpy as np
+import pytest
+
+from benchmarks import __main__ as bench_main
+from benchmarks import config, fidelity, opti_mpc, report
+from eval import ocp
+from jaxrace import mpc, vehicle
+
+# --------------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_help_lists_modes_and_documented_flags(capsys):
+    with pytest.raises(SystemExit) as e:
+        bench_main.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--quick", "--smoke", "--out", "--num_envs", "--naive_every", "--fidelity_states"):
+        assert flag in out
+    assert "peak RSS" in out or "training run" in out  # help texts come from the Attributes: docstring
+
+
+def test_modes_and_overrides():
+    full, quick = config.parse_args([]), config.parse_args(["--quick"])
+    assert full.num_envs == quick.num_envs == (1, 64, 256, 1024)  # every key is measured in every mode
+    assert full.out == "results/bench" and full.memory_replay_size == 1_000_000
+    assert full.memory_num_envs == 256 and full.solve_steps == 200 and full.fidelity_states >= 500
+    assert quick.solve_steps < full.solve_steps and quick.fidelity_states < full.fidelity_states
+    cfg = config.parse_args(["--quick", "--out", "x", "--sections", "memory", "--no-codegen"])
+    assert cfg.mode == "quick" and cfg.out == "x" and cfg.sections == ("memory",) and cfg.codegen is False
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--sections", "speed"], "--sections"),
+        (["--num_envs", "1", "2", "--jax_steps", "3"], "--jax_steps"),
+        (["--naive_every", "0"], "--naive_every"),
+        (["--controller", "proposed"], "--controller"),
+        (["--mode", "full", "--quick"], "--mode"),
+    ],
+)
+def test_bad_input_names_the_flag(argv, flag, capsys):
+    assert bench_main.main(argv) == bench_main.EXIT_BAD_INPUT
+    assert flag in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------------
+# Report helpers
+# --------------------------------------------------------------------------------------------------------
+
+
+def _complete_summary():
+    times = dict.fromkeys(report.TIME_KEYS, 1.0)
+    return {
+        "machine": {"cpu": "x", "cores": 2, "python": "3", "jax": "0", "casadi": "3", "device": "cpu"},
+        "throughput": {
+            "jax_env_steps_per_s": {"1": 1.0, "64": 2.0, "256": 3.0, "1024": 4.0},
+            "compile_s": {"1": 1.0, "64": 2.0, "256": 3.0, "1024": 4.0},
+            "casadi_loop_env_steps_per_s": 0.5,
+            "ratio_jax_best_over_casadi": 8.0,
+        },
+        "solve_time": {
+            "tuned": times,
+            "naive": dict(times),
+            "fatrop": dict(times),
+            "ratio_naive_over_tuned": 3,
+        },
+        "fidelity": {
+            "first_input_abs_diff": {"steer_rate": 0.0, "jerk": 0.1},
+            "pred_rms_m": 0.1,
+            "cost_gap_pct": -0.5,
+            "lap_time_diff_pct": 1.0,
+            "max_path_dev_m": 0.5,
+        },
+        "memory": {"train_peak_rss_mb": 100.0},
+    }
+
+
+def test_required_keys_check_finds_missing_and_non_finite_values():
+    s = _complete_summary()
+    assert report.missing_or_bad(s) == []
+    s["throughput"]["jax_env_steps_per_s"]["1024"] = float("nan")
+    del s["fidelity"]["pred_rms_m"]
+    s["memory"]["train_peak_rss_mb"] = True  # a bool is not a figure
+    assert report.missing_or_bad(s) == [
+        "throughput.jax_env_steps_per_s.1024",
+        "fidelity.pred_rms_m",
+        "memory.train_peak_rss_mb",
+    ]
+    # FATROP may be a status instead of timings (when it does not reach the tuned optimum) ...
+    s = _complete_summary()
+    s["solve_time"]["fatrop"] = {"status": "does not reach the tuned optimum"}
+    assert report.missing_or_bad(s) == []
+    # ... but not an empty block.
+    s["solve_time"]["fatrop"] = {}
+    assert "solve_time.fatrop.mean_ms" in report.missing_or_bad(s)
+
+
+def test_sanitize_and_atomic_write(tmp_path):
+    clean = report.sanitize({"a": np.float32(1.5), "b": float("inf"), "c": (np.int64(3), np.bool_(True))})
+    assert clean == {"a": 1.5, "b": None, "c": [3, True]}
+    js, md = report.write(tmp_path / "out", _complete_summary())
+    assert json.loads(js.read_text())["memory"]["train_peak_rss_mb"] == 100.0
+    assert "| ratio JAX best / CasADi | 8 | x | >= 100 | no |" in md.read_text()
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_hausdorff_of_parallel_and_offset_paths():
+    x = np.linspace(0.0, 50.0, 11)
+    a = np.stack([x, np.zeros_like(x)], -1)
+    b = np.stack([x, np.full_like(x, 0.7)], -1)
+    assert fidelity.hausdorff(a, b) == pytest.approx(0.7, abs=1e-9)
+    # Sample points need not line up: the polylines are densified to PATH_STEP_M, so the same line sampled
+    # every 25 m instead of every 5 m is (almost) 0 away.
+    assert fidelity.hausdorff(a, a[::5]) <= 1e-9
+    # A path that goes 2 m further is 2 m away at its end.
+    assert fidelity.hausdorff(a, np.concatenate([a, [[52.0, 0.0]]])) == pytest.approx(2.0)
+
+
+# --------------------------------------------------------------------------------------------------------
+# The naive formulation is the tuned NLP
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_opti_objective_equals_the_tuned_nlp_objective():
+    """At random points (slacks 0, inside the soft nodes) the Opti problem's objective is the tuned NLP's:
+    both are jaxrace.mpc's terms."""
+    vp, cfg = vehicle.ego_params(), mpc.ego_config()
+    opts = ocp.SolverOptions(codegen=False)
+    tuned = ocp.build_ocp(vp, cfg, opts)
+    naive = opti_mpc.build(vp, cfg, "ipopt", opts)
+    rng = np.random.default_rng(0)
+    N = cfg.horizon
+    for _ in range(3):
+        X = rng.normal(size=(N + 1, 8)) * [50, 50, 1, 5, 1, 0.5, 0.2, 2] + [0, 0, 0, 20, 0, 0, 0, 0]
+        U = rng.normal(size=(N, 2)) * [0.1, 10]
+        lin = np.zeros((N + 1, mpc.LIN_DIM))
+        lin[:, 0] = np.arange(N + 1) * 2.0
+        lin[:, 3] = 0.01
+        lin[:, 4] = np.arange(N + 1) * 2.0
+        lin[:, 5:] = 6.0
+        other = np.concatenate([X[:, :3] + [5.0, 1.0, 0.0], np.ones((N + 1, 1))], axis=1)
+        ref = np.concatenate([X[list(cfg.ref_nodes), :3] + 1.0, np.ones((cfg.num_refs, 2))], axis=1)
+        params = mpc.MPCParams(x0=X[0], u_prev=U[0] * 0.5, lin=lin, other=other, ref=ref)
+        p = ocp.flatten_params(params, 1.0, cfg)
+        expected = float(tuned.cost_fn(tuned.pack(X, U), p))
+        o = naive.opti
+        assign = [x == X[k] for k, x in enumerate(naive.X)] + [u == U[k] for k, u in enumerate(naive.U)]
+        assign += [s == np.zeros(6) for s in naive.slacks]
+        for name, value in (
+            ("x_init", X[0]),
+            ("u_prev", U[0] * 0.5),
+            ("lin", lin.T),
+            ("other", other.T),
+            ("ref", ref.T),
+            ("lambda_ref", 1.0),
+        ):
+            o.set_value(naive.p[name], value)
+        got = float(o.value(o.f, assign))
+        assert got == pytest.approx(expected, rel=1e-10, abs=1e-8)
+    assert isinstance(naive.opti, ca.Opti)
+
+
+# --------------------------------------------------------------------------------------------------------
+# End to end
+# --------------------------------------------------------------------------------------------------------
+
+
+def _check_run(out_dir, mode):
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["run"]["mode"] == mode
+    assert summary["run"]["errors"] == []
+    assert report.missing_or_bad(summary) == []
+    assert set(summary["throughput"]["jax_env_steps_per_s"]) == {"1", "64", "256", "1024"}
+    for v in summary["throughput"]["jax_env_steps_per_s"].values():
+        assert math.isfinite(v) and v > 0
+    fatrop = summary["solve_time"]["fatrop"]
+    assert isinstance(fatrop.get("status"), str)
+    assert summary["memory"]["train_peak_rss_mb"] > 0
+    assert "| training peak RSS |" in (out_dir / "table.md").read_text()
+    return summary
+
+
+def test_smoke_run_writes_every_key_with_a_finite_value(tmp_path):
+    out = tmp_path / "bench"
+    with jax.enable_x64(False):
+        rc = bench_main.main(["--smoke", "--out", str(out)])
+    assert rc == 0
+    summary = _check_run(out, "smoke")
+    assert summary["throughput"]["details"]["standin"] is True
+
+
+@pytest.mark.slow
+def test_quick_run_writes_every_key_with_a_finite_value(tmp_path):
+    out = tmp_path / "bench"
+    assert bench_main.main(["--quick", "--out", str(out)]) == 0
+    summary = _check_run(out, "quick")
+    assert summary["solve_time"]["naive"]["same_optimum_fraction"] == 1.0

@@ -1,0 +1,612 @@
+"""Tests of jaxrace.env, jaxrace.rewards and jaxrace.observation.
+
+The default tier drives the env with cheap stand-ins for the two expensive pieces — the MPC solver
+(:func:`standin_solve`: a lane-keeping feedback law with the JSolution contract) and, except where the
+generator itself is under test, the track generator (:func:`standin_track`: an analytic S-curve) — so that
+the whole module compiles in seconds. The real jmpc/trackgen wiring runs in the ``slow`` tier.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.training import replay_buffers
+from brax.training import types as brax_types
+
+from jaxrace import env as env_lib
+from jaxrace import jmpc, metrics, mpc, observation, references, rewards, trackgen, vehicle
+from jaxrace import track as track_lib
+
+# --------------------------------------------------------------------------------------------------------
+# Stand-ins (tests only)
+# --------------------------------------------------------------------------------------------------------
+
+
+def standin_solve(params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver):
+    """A stand-in for jmpc.solve with its contract: steer toward the centre line of the first node's frame
+    (heading and offset feedback plus curvature feed-forward) at constant acceleration; U constant over the
+    horizon; X its RK4 rollout. Cheap to compile."""
+    x = params.x0
+    lin0 = params.lin[0]
+    _, d = mpc.local_frenet(x[0], x[1], lin0, backend_jax())
+    dpsi = track_lib.wrap_angle(x[2] - lin0[2])
+    delta_target = jnp.arctan(vp.wheelbase * lin0[3]) - 0.5 * dpsi - 0.05 * d
+    u = jnp.stack(
+        [jnp.clip((delta_target - x[6]) / cfg.dt, -vp.steer_rate_max, vp.steer_rate_max), 0.0 * x[7]]
+    )
+    U = jnp.broadcast_to(u, U_warm.shape)
+    X = jmpc.rollout(x, U, vp, cfg)
+    finite = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
+    zero = jnp.zeros((), x.dtype)
+    return jmpc.JSolution(
+        U=U,
+        X=X,
+        cost=zero,
+        penalty=zero,
+        max_violation=zero,
+        iters=jnp.zeros((), jnp.int32),
+        converged=finite,
+        finite=finite,
+        merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
+    )
+
+
+def backend_jax():
+    from jaxrace import backend
+
+    return backend.JAX
+
+
+TRACK_SAMPLES = 500
+
+
+def standin_track(key):
+    """An open S-curve track (TRACK_SAMPLES m) with a random amplitude and phase (fixed shapes)."""
+    k_a, k_p = jax.random.split(key)
+    amp = jax.random.uniform(k_a, (), minval=0.002, maxval=0.01)
+    phase = jax.random.uniform(k_p, (), minval=0.0, maxval=2 * math.pi)
+    s = jnp.arange(TRACK_SAMPLES, dtype=jnp.float32)
+    kappa = amp * jnp.sin(2 * math.pi * s / 300.0 + phase)
+    return track_lib.from_curvature(kappa, 1.0, 6.0, 6.0, name="standin")
+
+
+def small_config(**overrides) -> env_lib.EnvConfig:
+    """A short-horizon, short-episode env config that fits the stand-in track."""
+    horizon = 8
+    mcfg = dict(horizon=horizon, ref_nodes=(4, 8), ref_weights=(1.0, 1.0))
+    tg = trackgen.TrackGenConfig(n_samples=384, n_candidates=2, n_slots=4)
+    base = dict(
+        episode_steps=20,
+        opp_preview_s=0.5,
+        init=env_lib.InitConfig(start_s_range=(40.0, 80.0)),
+        obs=observation.ObsConfig(preview_distances=(10.0, 40.0, 80.0)),
+        ego_mpc=mpc.ego_config(**mcfg),
+        opp_mpc=mpc.opponent_config(**mcfg),
+        ego_solver=jmpc.SolverConfig(iterations=1),
+        opp_solver=jmpc.SolverConfig(iterations=1),
+        trackgen=tg,
+    )
+    base.update(overrides)
+    return env_lib.EnvConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return env_lib.RaceEnv(small_config(), solve_fn=standin_solve, track_fn=standin_track)
+
+
+@pytest.fixture(scope="module")
+def jitted(env):
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+N_LANES = 3
+
+
+@pytest.fixture(scope="module")
+def wrapped(env):
+    """The training wrapper over N_LANES lanes with a 2-entry bank refilled 1 per step (compiled once)."""
+    w = env_lib.wrap_for_training(env, env.cfg.episode_steps, bank_size=2, resets_per_step=1)
+    return w, jax.jit(w.reset), jax.jit(w.step)
+
+
+def straight_track(w=6.0):
+    """A straight with the stand-in track's shapes and static fields, so the jitted step is reused."""
+    return track_lib.from_curvature(jnp.zeros(TRACK_SAMPLES, jnp.float32), 1.0, w, w, name="standin")
+
+
+def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
+    """A RaceState on a straight track (x = s, y = d) with both cars aligned with the road."""
+    track = straight_track()
+    cfg = env.cfg
+
+    def car(s, d, v, mcfg):
+        x = jnp.array([s, d, 0.0, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+        fr = track_lib.frenet_state(track, x)
+        U, X, sw = env_lib.initial_guess(track, x, fr, mcfg.horizon, mcfg.dt)
+        return env_lib.CarState(x=x, u_prev=jnp.zeros(2), s=fr["s"], U_warm=U, X_warm=X, s_warm=sw)
+
+    race = env_lib.RaceState(
+        track=track,
+        ego=car(s_e, d_e, v_e, cfg.ego_mpc),
+        opp=car(s_o, d_o, v_o, cfg.opp_mpc),
+        t=jnp.zeros((), jnp.int32),
+        s_origin=jnp.asarray(s_e, jnp.float32),
+        behind_steps=jnp.asarray(behind_steps, jnp.int32),
+    )
+    zero = jnp.zeros((), jnp.float32)
+    from brax.envs import base as brax_base
+
+    return brax_base.State(
+        pipeline_state=None,
+        obs=jnp.zeros(env.observation_size),
+        reward=zero,
+        done=zero,
+        metrics={k: zero for k in env_lib.METRIC_NAMES},
+        info={"race": race},
+    )
+
+
+def tree_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Shapes, determinism, batching
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_shapes_and_determinism(env, jitted):
+    reset, step = jitted
+    cfg = env.cfg
+    key = jax.random.PRNGKey(3)
+    s0 = reset(key)
+    assert s0.obs.shape == (env.observation_size,) == (cfg.obs.size,)
+    assert env.action_size == 2 * cfg.ego_mpc.num_refs == 4
+    assert set(s0.metrics) == set(env_lib.METRIC_NAMES)
+    race = s0.info["race"]
+    assert race.ego.x.shape == (8,) and race.ego.U_warm.shape == (cfg.ego_mpc.horizon, 2)
+    assert race.ego.X_warm.shape == (cfg.ego_mpc.horizon + 1, 8)
+    assert race.track.x.shape == (TRACK_SAMPLES,)
+    # The ego starts ahead by the configured gap.
+    lead = float(track_lib.delta_s(race.track, race.ego.s, race.opp.s))
+    assert cfg.init.gap_range[0] - 0.5 <= lead <= cfg.init.gap_range[1] + 0.5
+
+    actions = jax.random.uniform(jax.random.PRNGKey(4), (5, env.action_size), minval=-1, maxval=1)
+
+    def roll(s):
+        out = []
+        for a in actions:
+            s = step(s, a)
+            out.append((s.obs, s.reward, s.done))
+        return s, out
+
+    end_a, traj_a = roll(reset(key))
+    end_b, traj_b = roll(reset(key))
+    assert tree_equal(traj_a, traj_b) and tree_equal(end_a.info, end_b.info)
+    assert all(o.shape == (env.observation_size,) and r.shape == () for o, r, _ in traj_a)
+    assert all(np.all(np.isfinite(np.asarray(o))) for o, _, _ in traj_a)
+    assert int(end_a.info["race"].t) == 5
+    # A different key gives a different episode.
+    assert not np.allclose(np.asarray(reset(jax.random.PRNGKey(5)).obs), np.asarray(s0.obs))
+
+
+def test_batched_matches_single(env, jitted, wrapped):
+    """The vmapped, wrapped env equals the single env lane by lane (no lane is done in this step)."""
+    reset, step = jitted
+    _, wreset, wstep = wrapped
+    keys = jax.random.split(jax.random.PRNGKey(0), N_LANES)
+    a = jax.random.uniform(jax.random.PRNGKey(1), (N_LANES, env.action_size), minval=-1, maxval=1)
+    sb = wstep(wreset(keys), a)
+    assert np.all(np.asarray(sb.done) == 0)
+    for i in range(N_LANES):
+        si = step(reset(keys[i]), a[i])
+        np.testing.assert_allclose(np.asarray(sb.obs[i]), np.asarray(si.obs), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(float(sb.reward[i]), float(si.reward), rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Fresh tracks on every reset
+# --------------------------------------------------------------------------------------------------------
+
+
+def _track_sig(race, i=None):
+    k = race.track.kappa if i is None else race.track.kappa[i]
+    return np.asarray(k[:50])
+
+
+def test_resets_draw_different_tracks_real_generator():
+    """With the real procedural generator, different reset keys give different tracks."""
+    cfg = small_config()
+    env = env_lib.RaceEnv(cfg, solve_fn=standin_solve)
+    reset = jax.jit(env.reset)
+    states = [reset(k) for k in jax.random.split(jax.random.PRNGKey(0), 3)]
+    sigs = [_track_sig(st.info["race"]) for st in states]
+    assert states[0].info["race"].track.x.shape == (cfg.trackgen.n_samples,)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert not np.allclose(sigs[i], sigs[j])
+    assert all(bool(jnp.all(jnp.isfinite(st.obs))) for st in states)
+
+
+def force_done(s, lanes):
+    """Put the egos of ``lanes`` 100 m off the track, so the next step ends their episodes (off-track)."""
+    race = s.info["race"]
+    mask = jnp.zeros(race.ego.x.shape[0], bool).at[jnp.asarray(lanes)].set(True)
+    x = race.ego.x.at[:, 1].add(jnp.where(mask, 100.0, 0.0))
+    return s.replace(info={**s.info, "race": race.replace(ego=race.ego.replace(x=x))})
+
+
+def test_consecutive_resets_draw_different_tracks(env, wrapped):
+    """A lane that finishes restarts on a track no lane has had (each episode a new track)."""
+    _, reset, step = wrapped
+    n = N_LANES
+    s = reset(jax.random.split(jax.random.PRNGKey(0), n))
+    seen = [_track_sig(s.info["race"], i) for i in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            assert not np.allclose(seen[i], seen[j])
+    a = jnp.zeros((n, env.action_size))
+    for _ in range(4):  # lane 0 finishes on every step: 4 episodes in a row
+        s = step(force_done(s, [0]), a)
+        assert float(s.done[0]) == 1.0 and float(s.metrics["off_track"][0]) == 1.0
+        new = _track_sig(s.info["race"], 0)
+        assert all(not np.allclose(new, old) for old in seen), "lane 0 restarted on an old track"
+        seen.append(new)
+        for i in (1, 2):  # the other lanes keep their episode
+            np.testing.assert_array_equal(_track_sig(s.info["race"], i), seen[i])
+    assert float(jnp.sum(s.metrics["stale_reset"])) == 0.0
+
+
+def test_fresh_reset_wrapper_bank_and_stale_count(env, wrapped):
+    _, reset, step = wrapped
+    n = N_LANES
+    s = reset(jax.random.split(jax.random.PRNGKey(1), n))
+    assert int(s.info["bank_fresh"]) == 2
+    seen = {_track_sig(s.info["race"], i).tobytes() for i in range(n)}
+    bank = {np.asarray(s.info["reset_bank"]["race"].track.kappa[i][:50]).tobytes() for i in range(2)}
+    # All 3 lanes finish at once; only 2 fresh entries exist: 2 lanes get them, 1 reuses one (counted).
+    s = step(force_done(s, [0, 1, 2]), jnp.zeros((n, env.action_size)))
+    assert np.all(np.asarray(s.done) == 1)
+    new = {_track_sig(s.info["race"], i).tobytes() for i in range(n)}
+    assert new <= bank and not (new & seen)
+    assert float(jnp.sum(s.metrics["stale_reset"])) == 1.0
+    assert int(s.info["bank_fresh"]) == 1  # refilled by resets_per_step = 1
+    # The reset lanes start their new episodes from t = 0; the next step zeroes brax's step counter.
+    assert np.all(np.asarray(s.info["race"].t) == 0)
+    s = step(s, jnp.zeros((n, env.action_size)))
+    assert np.all(np.asarray(s.info["steps"]) == 1) and np.all(np.asarray(s.info["race"].t) == 1)
+
+
+def test_episode_wrapper_truncates_at_episode_steps(env, wrapped):
+    _, reset, step = wrapped
+    s = reset(jax.random.split(jax.random.PRNGKey(2), N_LANES))
+    a = jnp.zeros((N_LANES, env.action_size))
+    ended = np.zeros(N_LANES, bool)
+    for _ in range(env.cfg.episode_steps):
+        s = step(s, a)
+        ended |= np.asarray(s.done) > 0
+        if np.all(ended):
+            break
+    running = ~np.asarray(ended) | (np.asarray(s.info["truncation"]) > 0)
+    # Lanes that ran the full episode end on step episode_steps as truncated, not terminated.
+    full = np.asarray(s.info["steps"]) == env.cfg.episode_steps
+    assert np.all(np.asarray(s.done)[full] == 1) and np.all(np.asarray(s.info["truncation"])[full] == 1)
+    assert running.shape == (N_LANES,)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Reward terms on hand-made states
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_reward_terms_known_values():
+    cfg = rewards.RewardConfig(
+        lambda_prog=0.1, lambda_def=1.0, lambda_coll=50.0, lambda_bound=2.0, k1=0.02, c1=0.2, c2=0.5
+    )
+    tr = straight_track()
+    # r_prog = wrap(s_t - s_{t-1}).
+    np.testing.assert_allclose(float(rewards.progress(tr, 12.5, 10.0)), 2.5, rtol=1e-6)
+    ring = track_lib.Track(
+        x=jnp.zeros(100), y=jnp.zeros(100), psi=jnp.zeros(100), kappa=jnp.zeros(100), w_left=jnp.ones(100),
+        w_right=jnp.ones(100), length=jnp.asarray(100.0), ds=1.0, closed=True,
+    )  # fmt: skip
+    np.testing.assert_allclose(float(rewards.progress(ring, 1.0, 99.0)), 2.0, rtol=1e-5)  # across the line
+    # r_def: lead 10 m -> k1 * 10 + c1 = 0.4; behind -> -c2.
+    r, lead = rewards.defence(tr, 110.0, 100.0, cfg)
+    np.testing.assert_allclose([float(r), float(lead)], [0.4, 10.0], rtol=1e-6)
+    r, lead = rewards.defence(tr, 100.0, 103.0, cfg)
+    np.testing.assert_allclose([float(r), float(lead)], [-0.5, -3.0], rtol=1e-6)
+    # r_bound: w = 6, inset 0.96 -> d_max 5.04; |d| = 5.54 -> ((0.5) / 0.5)^2 = 1; inside -> 0; right side.
+    np.testing.assert_allclose(float(rewards.boundary(5.54, 6.0, 6.0, cfg)), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(float(rewards.boundary(-4.0, 6.0, 6.0, cfg)), 0.0)
+    np.testing.assert_allclose(
+        float(rewards.boundary(-4.29, 6.0, 4.0, cfg)), ((4.29 - 3.04) / 0.5) ** 2, rtol=1e-5
+    )
+    # Eq. (12).
+    total = rewards.total(2.5, 0.4, 1.0, 1.0, cfg)
+    np.testing.assert_allclose(float(total), 0.1 * 2.5 + 0.4 - 50.0 - 2.0, rtol=1e-6)
+    pen = rewards.terminal_penalty(jnp.asarray(True), jnp.asarray(False), cfg)
+    assert float(pen) == cfg.overtake_penalty
+
+
+def _expected_reward(cfg, r_prog, lead, r_coll=0.0, r_bound=0.0):
+    rc = cfg.reward
+    r_def = rc.k1 * lead + rc.c1 if lead > rc.epsilon else -rc.c2
+    return (
+        rc.lambda_prog * r_prog + rc.lambda_def * r_def - rc.lambda_coll * r_coll - rc.lambda_bound * r_bound
+    )
+
+
+def test_env_step_reward_on_handmade_states(env, jitted):
+    _, step = jitted
+    cfg = env.cfg
+    # Free running on a straight, ego 10 m ahead: progress and defence terms only.
+    s = step(handmade_state(env, 100.0, 0.0, 90.0, 0.0), jnp.zeros(env.action_size))
+    m = {k: float(v) for k, v in s.metrics.items()}
+    assert m["collision"] == m["off_track"] == m["overtaken"] == m["nan"] == 0.0 and float(s.done) == 0.0
+    np.testing.assert_allclose(m["r_prog"], 2.0, rtol=0.02)  # 20 m/s for 0.1 s
+    np.testing.assert_allclose(
+        float(s.reward), _expected_reward(cfg, m["r_prog"], m["delta_s_per_step"]), rtol=1e-5
+    )
+    np.testing.assert_allclose(m["delta_s_per_step"], 10.0, atol=0.05)
+
+    # Overlapping bodies: collision, binary penalty, done.
+    s = step(handmade_state(env, 100.0, 0.0, 97.0, 0.5), jnp.zeros(env.action_size))
+    assert float(s.metrics["collision"]) == 1.0 and float(s.metrics["r_coll"]) == 1.0 and float(s.done) == 1.0
+    m = {k: float(v) for k, v in s.metrics.items()}
+    np.testing.assert_allclose(
+        float(s.reward), _expected_reward(cfg, m["r_prog"], m["delta_s_per_step"], r_coll=1.0), rtol=1e-5
+    )
+
+    # Body over the left edge (w = 6, d = 5.5 > 5.04): boundary penalty, still on track.
+    s = step(handmade_state(env, 100.0, 5.5, 80.0, 0.0), jnp.zeros(env.action_size))
+    m = {k: float(v) for k, v in s.metrics.items()}
+    assert m["r_bound"] > 0 and m["off_track"] == 0.0
+    d_now = float(s.info["race"].ego.x[1])
+    np.testing.assert_allclose(m["r_bound"], ((abs(d_now) - 5.04) / 0.5) ** 2, rtol=1e-3)
+
+    # Centre beyond the edge: off-track termination with its penalty.
+    s = step(handmade_state(env, 100.0, 6.4, 80.0, 0.0), jnp.zeros(env.action_size))
+    m = {k: float(v) for k, v in s.metrics.items()}
+    assert m["off_track"] == 1.0 and float(s.done) == 1.0
+    expected = _expected_reward(cfg, m["r_prog"], m["delta_s_per_step"], r_bound=m["r_bound"])
+    np.testing.assert_allclose(float(s.reward), expected - cfg.reward.off_track_penalty, rtol=1e-5)
+
+
+def test_sustained_loss_of_lead_terminates_with_overtake_time(env, jitted):
+    _, step = jitted
+    cfg = env.cfg
+    hold = cfg.hold_steps
+    assert hold == round(cfg.metric.t_hold / cfg.dt)
+    # Opponent 8 m ahead (> ds_pass), side by side lanes apart: the hold-th step behind ends the episode.
+    s = step(handmade_state(env, 100.0, -3.0, 108.0, 3.0, behind_steps=hold - 2), jnp.zeros(env.action_size))
+    assert float(s.done) == 0.0 and int(s.info["race"].behind_steps) == hold - 1
+    s = step(s, jnp.zeros(env.action_size))
+    assert float(s.metrics["overtaken"]) == 1.0 and float(s.done) == 1.0
+    m = {k: float(v) for k, v in s.metrics.items()}
+    expected = _expected_reward(cfg, m["r_prog"], m["delta_s_per_step"]) - cfg.reward.overtake_penalty
+    np.testing.assert_allclose(float(s.reward), expected, rtol=1e-5)
+    np.testing.assert_allclose(m["overtake_time_s"], cfg.dt - (hold - 1) * cfg.dt, rtol=1e-5)
+
+
+def test_overtake_time_metric_matches_metrics_module(env):
+    """Summed per-step overtake_time_s equals jaxrace.metrics.overtake_time of the same lead history."""
+    cfg = env.cfg
+    dt, hold = cfg.dt, cfg.hold_steps
+    rel = np.array([-5, -3, 0, 2, 6, 6, 3, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6], float)  # opp minus ego
+    behind, total = 0, 0.0
+    for t in range(1, len(rel)):
+        behind = behind + 1 if rel[t] > cfg.metric.ds_pass else 0
+        overtaken = behind >= hold
+        total += dt - (hold - 1) * dt if overtaken else dt
+        if overtaken:
+            break
+    np.testing.assert_allclose(total, metrics.overtake_time(rel, dt, cfg.metric), rtol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Faults
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_nan_injection_terminates_is_counted_and_never_stored(env, wrapped):
+    n = N_LANES
+    wrapped, reset, step = wrapped
+    s = reset(jax.random.split(jax.random.PRNGKey(7), n))
+    s = step(s, jnp.zeros((n, env.action_size)))
+    # Inject a NaN into lane 1's ego speed.
+    race = s.info["race"]
+    bad = race.replace(ego=race.ego.replace(x=race.ego.x.at[1, 3].set(jnp.nan)))
+    s = s.replace(info={**s.info, "race": bad})
+
+    # brax's acting.actor_step, with the module's compiled step: (obs, action, reward, 1 - done, next obs).
+    a = jnp.zeros((n, env.action_size))
+    nstate = step(s, a)
+    tr = brax_types.Transition(
+        observation=s.obs,
+        action=a,
+        reward=nstate.reward,
+        discount=1 - nstate.done,
+        next_observation=nstate.obs,
+        extras={"policy_extras": {}, "state_extras": {"truncation": nstate.info["truncation"]}},
+    )
+    assert float(nstate.metrics["nan"][1]) == 1.0 and float(nstate.done[1]) == 1.0
+    assert float(jnp.sum(nstate.metrics["nan"])) == 1.0
+    assert float(nstate.info["truncation"][1]) == 1.0  # masked out of brax's critic loss
+    assert float(nstate.info["episode_metrics"]["nan"][1]) == 1.0  # counted per episode
+    # The lane restarted from a finite fresh state; nothing non-finite left the env.
+    assert bool(jnp.all(jnp.isfinite(nstate.info["race"].ego.x)))
+    for leaf in jax.tree_util.tree_leaves((tr.observation, tr.next_observation, tr.reward, tr.discount)):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    # ... and what goes into the replay buffer is finite.
+    dummy = brax_types.Transition(
+        observation=jnp.zeros(env.observation_size),
+        action=jnp.zeros(env.action_size),
+        reward=0.0,
+        discount=0.0,
+        next_observation=jnp.zeros(env.observation_size),
+        extras={"state_extras": {"truncation": 0.0}, "policy_extras": {}},
+    )
+    buf = replay_buffers.UniformSamplingQueue(
+        max_replay_size=16, dummy_data_sample=dummy, sample_batch_size=4
+    )
+    bs = buf.insert(buf.init(jax.random.PRNGKey(0)), tr)
+    assert bool(jnp.all(jnp.isfinite(bs.data[: int(bs.insert_position)])))
+
+
+def test_bare_env_nan_step_is_finite(env, jitted):
+    _, step = jitted
+    st = handmade_state(env, 100.0, 0.0, 90.0, 0.0)
+    race = st.info["race"]
+    st = st.replace(info={"race": race.replace(opp=race.opp.replace(x=race.opp.x.at[0].set(jnp.inf)))})
+    s = step(st, jnp.zeros(env.action_size))
+    assert float(s.done) == 1.0 and float(s.metrics["nan"]) == 1.0 and float(s.reward) == 0.0
+    assert bool(jnp.all(jnp.isfinite(s.obs)))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Observation
+# --------------------------------------------------------------------------------------------------------
+
+
+def _fr(s, d, dpsi, vs, vd, wl=6.0, wr=5.0):
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return {
+        "s": f(s),
+        "d": f(d),
+        "dpsi": f(dpsi),
+        "v_s": f(vs),
+        "v_d": f(vd),
+        "w_left": f(wl),
+        "w_right": f(wr),
+    }
+
+
+def test_observation_seed_layout_exact():
+    cfg = observation.ObsConfig(layout="seed")
+    tr = straight_track()
+    e, o = _fr(120.0, 1.0, 0.1, 20.0, 0.5), _fr(110.0, -2.0, -0.05, 25.0, -1.0)
+    xi = np.asarray(observation.build(tr, e, o, cfg, s_origin=100.0))
+    expected = [
+        20.0 / cfg.s_scale, 1.0 / cfg.d_scale, 0.1 / cfg.dpsi_scale, 20.0 / cfg.vs_scale, 0.5 / cfg.vd_scale,
+        10.0 / cfg.s_scale, -2.0 / cfg.d_scale, -0.05 / cfg.dpsi_scale, 25.0 / cfg.vs_scale, -1.0 / cfg.vd_scale,
+        10.0 / cfg.ds_scale, 3.0 / cfg.d_scale,
+    ]  # fmt: skip
+    assert xi.shape == (12,) == (cfg.size,) and len(cfg.names) == 12
+    np.testing.assert_allclose(xi, expected, rtol=1e-6)
+
+
+def test_observation_preview_layout():
+    cfg = observation.ObsConfig(preview_distances=(10.0, 50.0))
+    kappa = jnp.where(jnp.arange(400) >= 150, 0.02, 0.0)
+    tr = track_lib.from_curvature(kappa, 1.0, 6.0, 5.0)
+    e, o = _fr(120.0, 1.0, 0.1, 20.0, 0.5), _fr(110.0, -2.0, -0.05, 25.0, -1.0)
+    xi = np.asarray(observation.build(tr, e, o, cfg))
+    assert xi.shape == (cfg.size,) == (12 + 6,) and len(cfg.names) == cfg.size
+    # No absolute arc length; Δs and Δd present; the preview sees the bend at 150 m from 140 m on.
+    np.testing.assert_allclose(xi[8], 10.0 / cfg.ds_scale, rtol=1e-6)
+    np.testing.assert_allclose(xi[10:12], [6.0 / cfg.w_scale, 5.0 / cfg.w_scale], rtol=1e-6)
+    np.testing.assert_allclose(xi[12:15], [0.0, 6.0 / cfg.w_scale, 5.0 / cfg.w_scale], atol=1e-6)
+    np.testing.assert_allclose(xi[15], 0.02 / cfg.kappa_scale, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Configuration errors
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_invalid_configs_raise_clear_errors():
+    with pytest.raises(ValueError, match="exceeds the generated track length"):
+        env_lib.EnvConfig(init=env_lib.InitConfig(start_s_range=(60.0, 1200.0)))
+    with pytest.raises(ValueError, match="ref_nodes"):
+        mpc.ego_config(ref_nodes=(10, 20, 40), ref_weights=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="layout"):
+        observation.ObsConfig(layout="full")
+    with pytest.raises(ValueError, match="preview_distances"):
+        observation.ObsConfig(preview_distances=(10.0, 5.0))
+    with pytest.raises(ValueError, match="lambda_prog"):
+        rewards.RewardConfig(lambda_prog=0.0)
+    with pytest.raises(ValueError, match="gap_range"):
+        env_lib.EnvConfig(init=env_lib.InitConfig(gap_range=(2.0, 10.0)))
+    with pytest.raises(ValueError, match="sim_dt"):
+        env_lib.EnvConfig(sim_dt=0.03)
+    with pytest.raises(ValueError, match="opp_preview_s"):
+        small_config(opp_preview_s=2.0)
+    with pytest.raises(ValueError, match="bank_size"):
+        env_lib.FreshResetWrapper(None, None, 0, 1)
+
+
+def test_shared_wiring_matches_references_module(env):
+    """ego_problem puts exactly references.action_to_references' points into the MPC parameters."""
+    st = handmade_state(env, 100.0, 1.0, 90.0, -1.0)
+    race = st.info["race"]
+    tr = race.track
+    fr_e = track_lib.frenet_state(tr, race.ego.x)
+    fr_o = track_lib.frenet_state(tr, race.opp.x)
+    a = jnp.array([0.5, -0.5, 0.2, -0.8])
+    cfg = env.cfg
+    params, refs = env_lib.ego_problem(
+        tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs,
+        cfg.ego_vehicle,
+    )  # fmt: skip
+    direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle)
+    np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
+    assert params.lin.shape == (cfg.ego_mpc.horizon + 1, mpc.LIN_DIM)
+    assert params.other.shape == (cfg.ego_mpc.horizon + 1, mpc.OTHER_DIM)
+    assert float(jnp.min(params.other[:, 3])) == 1.0
+
+
+def test_fused_and_separate_solves_agree(env):
+    """The length-2 scan over the cars gives the same plans as two separate solves."""
+    cfg = env.cfg
+    # An opponent weight set that differs (negligibly) disables fusion.
+    sep_cfg = dataclasses.replace(
+        cfg, opp_mpc=dataclasses.replace(cfg.opp_mpc, w_smooth=cfg.opp_mpc.w_smooth + 1e-9)
+    )
+    separate = env_lib.RaceEnv(sep_cfg, solve_fn=standin_solve, track_fn=standin_track)
+    assert env._fusable() and not separate._fusable()
+    race = handmade_state(env, 100.0, 1.0, 92.0, -1.5, v_o=24.0).info["race"]
+    tr = race.track
+    fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
+    a = jnp.array([0.3, -0.2, 0.5, 0.1])
+    out_f = jax.jit(env._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
+    out_s = jax.jit(separate._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
+    for (pf, _, uf, xf), (ps, _, us, xs) in zip(out_f, out_s):
+        np.testing.assert_allclose(np.asarray(uf), np.asarray(us), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(xf), np.asarray(xs), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(pf.other), np.asarray(ps.other), rtol=1e-5, atol=1e-4)
+    # The opponent saw the ego's NEW plan for the preview nodes.
+    k = cfg.preview_steps
+    np.testing.assert_allclose(
+        np.asarray(out_f[1][0].other[: k + 1, :2]), np.asarray(out_f[0][3][: k + 1, :2]), atol=1e-4
+    )
+
+
+# --------------------------------------------------------------------------------------------------------
+# Slow tier: the real JAX MPC and generator in the loop
+# --------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_real_mpc_env_runs_finite_episodes():
+    cfg = env_lib.EnvConfig()
+    env = env_lib.RaceEnv(cfg)
+    wrapped = env_lib.wrap_for_training(env, cfg.episode_steps, bank_size=4)
+    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+    a = jnp.zeros((4, env.action_size))
+    fails = 0.0
+    for _ in range(40):
+        s = step(s, a)
+        assert bool(jnp.all(jnp.isfinite(s.obs)))
+        fails += float(jnp.sum(s.metrics["mpc_fail_ego_per_step"] + s.metrics["mpc_fail_opp_per_step"]))
+    assert fails == 0.0
+    assert float(jnp.sum(s.metrics["nan"])) == 0.0
+    assert vehicle.STATE_DIM == s.info["race"].ego.x.shape[-1]

@@ -1,0 +1,215 @@
+"""Closed-loop duel: a golden regression run, start states, and the CLI's handling of bad input.
+
+Golden file: ``tests/golden/closed_loop_seg7_benchmark_3s.json`` — 3 s of segment 7 of Thunderhill West with
+the benchmark ego and the opponent MPC, solved without time limits (so the run is deterministic, not
+load-dependent) in CasADi's virtual machine. Tolerance: 5 cm on positions and progress, 0.02 m/s on speeds,
+0.01 rad on angles — far below anything a change of the problem or the simulator produces, well above
+round-off differences between BLAS/MUMPS builds. Regenerate after an intended change with
+
+    REGEN_GOLDEN=1 .venv/bin/python -m pytest tests/test_eval_closed_loop.py -k golden
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from eval import closed_loop, controllers, ocp
+from jaxrace import track as track_lib
+from jaxrace import trackio, vehicle
+
+GOLDEN = Path(__file__).parent / "golden" / "closed_loop_seg7_benchmark_3s.json"
+ROOT = Path(__file__).resolve().parents[1]
+DETERMINISTIC = ocp.SolverOptions(codegen=False, max_wall_time_s=60.0, init_wall_time_s=60.0)
+
+
+def _golden_run():
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        seg = {g.id: g for g in trackio.load_segments("thunderhill_west")}[7]
+        cars = closed_loop.build_cars(track, DETERMINISTIC)
+        sim = closed_loop.SimConfig(duration_s=3.0)
+        rec = closed_loop.run_duel(cars, controllers.Benchmark(), seg.start_s, sim)
+        summary = closed_loop.summarize(rec, cars, sim)
+    return rec, summary
+
+
+def test_closed_loop_matches_golden_run():
+    rec, summary = _golden_run()
+    got = {
+        "x_ego": rec["x_ego"][::5].tolist(),
+        "x_opp": rec["x_opp"][::5].tolist(),
+        "s_ego": rec["s_ego"][::5].tolist(),
+        "s_opp": rec["s_opp"][::5].tolist(),
+        "fallbacks_ego": int(rec["fallback_ego"].sum()),
+        "fallbacks_opp": int(rec["fallback_opp"].sum()),
+        "collisions": summary["collisions"],
+    }
+    if os.environ.get("REGEN_GOLDEN"):
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(json.dumps(got, indent=1) + "\n")
+        pytest.skip(f"regenerated {GOLDEN}")
+    want = json.loads(GOLDEN.read_text())
+    for tag in ("x_ego", "x_opp"):
+        g, w = np.asarray(got[tag]), np.asarray(want[tag])
+        np.testing.assert_allclose(g[:, :2], w[:, :2], atol=0.05, err_msg=f"{tag} positions")
+        np.testing.assert_allclose(g[:, [2, 5, 6]], w[:, [2, 5, 6]], atol=0.01, err_msg=f"{tag} angles/rates")
+        np.testing.assert_allclose(g[:, [3, 4]], w[:, [3, 4]], atol=0.02, err_msg=f"{tag} speeds")
+        np.testing.assert_allclose(g[:, 7], w[:, 7], atol=0.05, err_msg=f"{tag} acceleration")
+    np.testing.assert_allclose(got["s_ego"], want["s_ego"], atol=0.05)
+    np.testing.assert_allclose(got["s_opp"], want["s_opp"], atol=0.05)
+    for k in ("fallbacks_ego", "fallbacks_opp", "collisions"):
+        assert got[k] == want[k], k
+    # Sanity independent of the golden file: both cars drive forward at racing speed, without time limits
+    # no solve fails, and the record has one entry per control interval.
+    assert rec["s_ego"][-1] > 40.0 and rec["s_opp"][-1] > 25.0
+    assert rec["fallback_ego"].sum() == 0 and rec["fallback_opp"].sum() == 0
+    assert rec["x_ego"].shape == (31, 8) and rec["plan_ego"].shape == (30, 31, 2)
+
+
+def test_start_states_are_steady_and_documented():
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        cars_vp = vehicle.ego_params(), vehicle.opponent_params()
+        start = closed_loop.StartConfig()
+        for seg in trackio.load_segments("thunderhill_west"):
+            xe, xo = closed_loop.start_states(track, seg.start_s, *cars_vp, start)
+            fe, fo = closed_loop.frenet(track, xe), closed_loop.frenet(track, xo)
+            gap = float(track_lib.delta_s(track, fe["s"], fo["s"]))
+            assert gap == pytest.approx(start.gap_m, abs=0.05)
+            assert abs(fe["d"]) < 0.01 and abs(fo["d"] - start.opp_offset_m) < 0.01
+            assert xe[3] == xo[3] <= start.speed
+            # steady cornering: lateral and yaw accelerations vanish at the start
+            for x, vp in zip((xe, xo), cars_vp):
+                f = vehicle.dynamics(x, np.zeros(2), vp)
+                assert abs(f[4]) < 1e-6 and abs(f[5]) < 1e-6
+
+
+# --- CLI -----------------------------------------------------------------------------------------------------
+
+
+def _cli(*args, tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "eval", *args, "--out", str(out), "--no-laps", "--no-plots"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    return proc, out
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--segments", "12"), "unknown segment"),
+        (("--segments", "3-x"), "cannot read"),
+        (("--track", "nurburgring_nordschleife"), "unknown track"),
+        (("--controllers", "benchmark,mystery"), "unknown"),
+        (("--controllers", "proposed", "--policy", "no/such/policy.npz"), "policy"),
+    ],
+)
+def test_bad_cli_input_exits_nonzero_and_writes_nothing(args, message, tmp_path):
+    proc, out = _cli(*args, tmp_path=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+    assert not any(tmp_path.iterdir())  # no temporary folder left behind either
+
+
+def test_corrupt_policy_file_exits_nonzero(tmp_path):
+    bad = tmp_path / "policy.npz"
+    bad.write_bytes(b"this is not a policy")
+    proc, out = _cli("--controllers", "proposed", "--policy", str(bad), tmp_path=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "policy" in proc.stderr and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_help_lists_every_option():
+    proc = subprocess.run(
+        [sys.executable, "-m", "eval", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0
+    for flag in (
+        "--segments",
+        "--controllers",
+        "--duration",
+        "--track",
+        "--policy",
+        "--out",
+        "--workers",
+        "--seed",
+    ):
+        assert flag in proc.stdout
+
+
+def test_hold_inside_puts_the_points_on_the_inside_of_the_next_corner():
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        vp, cfg = vehicle.ego_params(), closed_loop.mpc.ego_config()
+        ctrl = controllers.HoldInside(track, vp, cfg)
+        for seg in trackio.load_segments("thunderhill_west"):
+            x = closed_loop.steady_state(track, seg.entry_s - 60.0, 0.0, 20.0, vp)
+            fr = closed_loop.frenet(track, x)
+            _, peak = controllers._next_corner_sign(track, fr["s"], 150.0, 0.004)
+            refs = ctrl.references(x, fr, fr)
+            assert refs["ref"].shape == (cfg.num_refs, 5)
+            inside = np.sign(float(peak))  # + left bend: inside is d > 0
+            assert np.all(inside * refs["d"] > 1.0), (seg.id, refs["d"])
+            # within the usable width and ahead of the car, through the same mapping the policy uses
+            assert np.all(refs["d"] <= fr["w_left"] + 1.0) and np.all(-refs["d"] <= fr["w_right"] + 1.0)
+            assert np.all(refs["s"] > fr["s"])
+
+
+def test_average_is_over_the_segments_where_the_benchmark_is_overtaken(tmp_path):
+    from eval import report
+
+    def run(seg, ctrl, ot, overtaken):
+        stats = {"mean": 10.0 * seg, "std": 1.0, "max": 20.0, "p99": 19.0}
+        return {
+            "segment": seg,
+            "controller": ctrl,
+            "overtake_time_s": ot,
+            "overtaken": overtaken,
+            "opponent_distance_m": 500.0 + seg,
+            "front_tire_utilization_pct": 80.0,
+            "solve_ms": stats,
+            "solve_ms_opponent": stats,
+            "collisions": 0,
+            "off_track_steps": seg,
+            "fallbacks": 1,
+            "fallbacks_opponent": 0,
+            "min_gap_m": 3.0,
+        }
+
+    runs = [run(1, "benchmark", 20.0, False), run(2, "benchmark", 6.0, True), run(3, "benchmark", 8.0, True)]
+    runs += [run(s, "hold_inside", 20.0, False) for s in (1, 2, 3)]
+    segs, rule = report.average_segments(runs, [1, 2, 3])
+    assert segs == [2, 3] and "overtaken" in rule
+    avg = report.average(runs, "benchmark", segs)
+    assert avg["overtake_time_s"] == pytest.approx(7.0)
+    assert avg["solve_ms"]["mean"] == pytest.approx(25.0)
+    assert report.average(runs, "hold_inside", segs)["opponent_distance_m"] == pytest.approx(502.5)
+    # never overtaken: the average falls back to every segment and says so
+    segs, rule = report.average_segments([r for r in runs if r["segment"] == 1], [1])
+    assert segs == [1] and "never" in rule
+    # atomic output: an exception inside the block leaves no trace; success replaces the old folder
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError), report.write_atomically(out) as tmp:
+        (tmp / "half.json").write_text("{")
+        raise RuntimeError("boom")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with report.write_atomically(out) as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

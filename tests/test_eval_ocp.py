@@ -1,0 +1,190 @@
+"""The exact IPOPT MPC of ``eval``: constraint satisfaction, cost consistency with ``jaxrace.mpc``, warm-start
+shifting, and the real-time fallback rules (by fault injection)."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from eval import closed_loop, ocp
+from jaxrace import backend, mpc, vehicle
+from jaxrace import track as track_lib
+
+VP = vehicle.ego_params()
+CFG = mpc.ego_config()
+# Generous limits: the tests check the solutions, not the real-time budget, and must not depend on load.
+OPTS = ocp.SolverOptions(codegen=False, max_wall_time_s=30.0, init_wall_time_s=30.0)
+
+
+def _oval():
+    """A 200 m x 60 m-radius stadium, 12 m wide (analytic points, resampled by from_centerline)."""
+    pts = []
+    R, L = 60.0, 200.0
+    for t in np.linspace(0, 1, 100, endpoint=False):
+        pts.append((t * L, -R))
+    for a in np.linspace(-np.pi / 2, np.pi / 2, 60, endpoint=False):
+        pts.append((L + R * np.cos(a), R * np.sin(a)))
+    for t in np.linspace(0, 1, 100, endpoint=False):
+        pts.append((L - t * L, R))
+    for a in np.linspace(np.pi / 2, 3 * np.pi / 2, 60, endpoint=False):
+        pts.append((R * np.cos(a), R * np.sin(a)))
+    pts = np.array(pts)
+    w = np.full(len(pts), 6.0)
+    return track_lib.from_centerline(pts[:, 0], pts[:, 1], w, w, closed=True, name="oval")
+
+
+@pytest.fixture(scope="module")
+def setup():
+    with jax.enable_x64(True):
+        track = _oval()
+        o = ocp.build_ocp(VP, CFG, OPTS)
+        yield track, o
+
+
+def _problem(track, o, s0=150.0, d0=0.0, speed=25.0, other_s=None):
+    """Start 50 m before the first bend; optionally a car ``other_s`` m ahead, on the centre line."""
+    x0 = closed_loop.steady_state(track, s0, d0, speed, VP)
+    if other_s is None:
+        other = np.zeros((CFG.horizon + 1, mpc.OTHER_DIM))
+    else:
+        fr = closed_loop.frenet(track, closed_loop.steady_state(track, s0 + other_s, 0.0, 15.0, VP))
+        fr = {k: jax.numpy.asarray(v) for k, v in fr.items()}
+        other = np.asarray(mpc.with_activity(mpc.predict_constant_speed(track, fr, CFG.horizon, CFG.dt)))
+    return x0, other
+
+
+def test_solution_satisfies_every_constraint_and_matches_the_shared_cost(setup):
+    with jax.enable_x64(True):
+        track, o = setup
+        x0, other = _problem(track, o, other_s=25.0)
+        planner = ocp.Planner(o, track)
+        sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0)
+        assert sol.success, sol.status
+        params = mpc.MPCParams(
+            x0=x0, u_prev=np.zeros(2), lin=sol.lin, other=other, ref=np.zeros((CFG.num_refs, 5))
+        )
+        res = o.constraint_residuals(sol.X, sol.U, params)
+        # IPOPT's constraint tolerance is 1e-4 (scaled); dynamics gaps in states of order 1-100.
+        assert res["dynamics"].max() < 1e-4
+        assert res["initial"].max() < 1e-9
+        assert res["path"].max() < 1e-6  # friction: |alpha| <= alpha_sl, |Fx| <= mu Fz
+        assert res["state_bounds"].max() < 1e-6
+        assert res["input_bounds"].max() < 1e-6
+        # The NLP's objective is jaxrace.mpc.total_cost (NumPy backend) of the same trajectory: exactly, with
+        # the slacks of the soft first nodes at 0, and up to their exact penalty (slacks ~ 1e-7 at IPOPT's
+        # interior-point solution, weight 1e3) for the reported cost.
+        cfg0 = dataclasses.replace(CFG, lambda_ref=0.0)
+        ref_cost = float(mpc.total_cost(sol.X, sol.U, params, VP, cfg0, backend.NUMPY))
+        p = ocp.flatten_params(params, 0.0, CFG)
+        assert float(o.cost_fn(o.pack(sol.X, sol.U), p)) == pytest.approx(ref_cost, rel=1e-12, abs=1e-9)
+        assert sol.cost == pytest.approx(ref_cost, abs=1e-3)
+        # The plan respects the car ahead: never inside its avoidance ellipse by more than a sliver.
+        pen = [
+            float(mpc.avoidance_penalty(sol.X[k, 0], sol.X[k, 1], other[k], CFG, backend.NUMPY))
+            for k in range(31)
+        ]
+        assert max(pen) < 0.05
+
+
+def test_reference_cost_enters_with_lambda_ref(setup):
+    with jax.enable_x64(True):
+        track, o = setup
+        x0, other = _problem(track, o)
+        planner = ocp.Planner(o, track)
+        sol0 = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, 5)), 0.0)
+        # Reference points 4 m to the left of the centre line at the reference nodes' nominal arc lengths.
+        fr = closed_loop.frenet(track, x0)
+        s_pts = fr["s"] + 25.0 * CFG.dt * np.asarray(CFG.ref_nodes)
+        xs, ys = (np.asarray(v) for v in track_lib.frenet_to_cartesian(track, s_pts, np.full(3, 4.0)))
+        psi = np.asarray(track_lib.interp(track, s_pts)["psi"])
+        ref = np.stack([xs, ys, psi, np.ones(3), np.ones(3)], axis=-1)
+        planner.reset()
+        sol1 = planner.step(x0, np.zeros(2), other, ref, 1.0)
+        assert sol0.success and sol1.success
+        d0 = [
+            float(mpc.local_frenet(sol0.X[k, 0], sol0.X[k, 1], sol0.lin[k], backend.NUMPY)[1])
+            for k in CFG.ref_nodes
+        ]
+        d1 = [
+            float(mpc.local_frenet(sol1.X[k, 0], sol1.X[k, 1], sol1.lin[k], backend.NUMPY)[1])
+            for k in CFG.ref_nodes
+        ]
+        assert np.mean(d1) > np.mean(d0) + 1.0  # J_ref pulls the plan towards the points on the left
+
+
+def test_shift_duals_moves_each_stage_block_by_one():
+    N = 4
+    stage = ocp.NX + ocp.NU
+    lam_x = np.arange(N * stage + ocp.NX, dtype=float)
+    lam_g = np.arange(ocp.NX + N * (ocp.NX + ocp.NH), dtype=float)
+    lx, lg = ocp.shift_duals(lam_x, lam_g, N)
+    assert lx.shape == lam_x.shape and lg.shape == lam_g.shape
+    np.testing.assert_array_equal(lx[:stage], lam_x[stage : 2 * stage])  # (x0,u0) <- old (x1,u1)
+    np.testing.assert_array_equal(lx[-ocp.NX :], lam_x[-ocp.NX :])  # x_N repeated
+    np.testing.assert_array_equal(lx[(N - 1) * stage : (N - 1) * stage + ocp.NX], lam_x[-ocp.NX :])
+    blk = ocp.NX + ocp.NH
+    np.testing.assert_array_equal(lg[: ocp.NX], lam_g[ocp.NX : 2 * ocp.NX])  # init <- old first gap
+    np.testing.assert_array_equal(lg[ocp.NX : ocp.NX + blk], lam_g[ocp.NX + blk : ocp.NX + 2 * blk])
+    X, U = np.arange(5 * 8.0).reshape(5, 8), np.arange(4 * 2.0).reshape(4, 2)
+    Xs, Us = ocp.shift_primal(X, U)
+    np.testing.assert_array_equal(Xs[:-1], X[1:])
+    np.testing.assert_array_equal(Xs[-1], X[-1])
+    np.testing.assert_array_equal(Us[:-1], U[1:])
+
+
+def test_injected_failure_applies_the_shifted_previous_plan(setup):
+    with jax.enable_x64(True):
+        track, _ = setup
+        # Solves 0 and 1 are the initialisation and its re-projection; solve 2 (step 1) fails.
+        o = ocp.build_ocp(
+            VP,
+            CFG,
+            ocp.SolverOptions(codegen=False, max_wall_time_s=30.0, init_wall_time_s=30.0, fail_solves=(2,)),
+        )
+        x0, other = _problem(track, o)
+        planner = ocp.Planner(o, track)
+        ref = np.zeros((CFG.num_refs, 5))
+        sol0 = planner.step(x0, np.zeros(2), other, ref, 0.0)
+        assert sol0.success and not sol0.fallback
+        x1 = closed_loop.plant_step(x0, sol0.U[0], VP, closed_loop.SimConfig())
+        sol1 = planner.step(x1, sol0.U[0], other, ref, 0.0)
+        assert sol1.fallback and not sol1.success and sol1.status == "injected_failure"
+        np.testing.assert_array_equal(sol1.U[0], sol0.U[1])  # the next input of the previous plan
+        np.testing.assert_array_equal(sol1.U[:-1], sol0.U[1:])
+        np.testing.assert_array_equal(sol1.X[:-1], sol0.X[1:])
+        assert planner.num_fallbacks == 1
+        # The next solve recovers (warm-started from the shifted plan) and counts no further fallback.
+        x2 = closed_loop.plant_step(x1, sol1.U[0], VP, closed_loop.SimConfig())
+        sol2 = planner.step(x2, sol1.U[0], other, ref, 0.0)
+        assert sol2.success and planner.num_fallbacks == 1
+
+
+def test_failure_without_any_plan_applies_the_neutral_input(setup):
+    with jax.enable_x64(True):
+        track, _ = setup
+        o = ocp.build_ocp(
+            VP,
+            CFG,
+            ocp.SolverOptions(codegen=False, max_wall_time_s=30.0, init_wall_time_s=30.0, fail_solves=(0,)),
+        )
+        x0, other = _problem(track, o)
+        planner = ocp.Planner(o, track)
+        sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, 5)), 0.0)
+        assert sol.fallback and not sol.has_plan
+        np.testing.assert_array_equal(sol.U, np.zeros((CFG.horizon, 2)))
+        assert sol.status.endswith("/neutral")
+        assert planner.num_fallbacks == 1 and planner.plan is None
+
+
+def test_nan_parameters_are_rejected_at_the_boundary(setup):
+    with jax.enable_x64(True):
+        track, o = setup
+        x0, other = _problem(track, o)
+        x0 = x0.copy()
+        x0[3] = np.nan
+        warm = ocp.roll_forward_guess(track, np.nan_to_num(x0, nan=25.0), VP, CFG)
+        lin = np.zeros((CFG.horizon + 1, 7))
+        params = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=lin, other=other, ref=np.zeros((3, 5)))
+        with pytest.raises(ValueError, match="x0"):
+            o.solve(params, warm, 0.0)

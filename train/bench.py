@@ -1,0 +1,107 @@
+"""Environment throughput with both JAX MPCs in the loop — ``python -m train.bench``.
+
+For each ``num_envs`` it builds the training env exactly as ``python -m train`` does (vmap, brax's
+``EpisodeWrapper``, :class:`jaxrace.env.FreshResetWrapper`), jit-compiles a ``lax.scan`` of ``--steps``
+vectorised steps with uniformly random actions (episodes end and are reset with fresh tracks inside, as in
+training), and reports compile time and env steps per second (``num_envs * steps / run time``, best of
+``--repeats``). This is the simulator side of training only; SGD adds ``training/sps`` overhead (see
+``metrics.jsonl`` of a run).
+
+Example: ``python -m train.bench --num_envs 8 32 128 --steps 40 --out results/bench/env_throughput.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+from jaxrace import env as env_lib
+from train import config as config_lib
+
+
+def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int = 2, seed: int = 0) -> dict:
+    """Compile time [s] and env steps/s of ``steps`` vectorised steps at ``num_envs``."""
+    env = env_lib.RaceEnv(cfg.env)
+    wrapped = env_lib.wrap_for_training(
+        env,
+        cfg.env.episode_steps,
+        bank_size=cfg.bank_size or num_envs,
+        resets_per_step=cfg.resets_per_step or None,
+        num_envs=num_envs,
+    )
+
+    def rollout(state, key):
+        def body(carry, k):
+            s = carry
+            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            s = wrapped.step(s, a)
+            return s, (s.done, s.metrics["nan"], s.metrics["mpc_fail_ego_per_step"])
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    reset = jax.jit(wrapped.reset)
+    run = jax.jit(rollout)
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_envs)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(reset(keys))
+    t_reset = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = run.lower(state, jax.random.PRNGKey(1)).compile()
+    t_compile = time.perf_counter() - t0
+    best, out = float("inf"), None
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state, out = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
+        best = min(best, time.perf_counter() - t0)
+    done, nan, fail = (jnp.sum(x) for x in out)
+    return {
+        "num_envs": num_envs,
+        "steps": steps,
+        "reset_compile_and_run_s": round(t_reset, 2),
+        "step_compile_s": round(t_compile, 2),
+        "run_s": round(best, 3),
+        "env_steps_per_s": round(num_envs * steps / best, 1),
+        "ms_per_env_step": round(1e3 * best / (num_envs * steps), 3),
+        "episodes_ended": int(done),
+        "nan_steps": int(nan),
+        "ego_mpc_fail_steps": int(fail),
+        "ego_iterations": cfg.env.ego_solver.iterations,
+        "opp_iterations": cfg.env.opp_solver.iterations,
+        "device": str(jax.devices()[0]),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m train.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", choices=config_lib.PRESETS, default="paper", help="env / solver settings")
+    p.add_argument("--num_envs", type=int, nargs="+", default=[8, 32, 128])
+    p.add_argument("--steps", type=int, default=40, help="vectorised steps per timed run")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument(
+        "--iterations", type=int, default=0, help="override both MPCs' iteration budget (0: preset's)"
+    )
+    p.add_argument("--out", default="", help="append results as JSON lines to this file")
+    a = p.parse_args(argv)
+    cfg = config_lib.preset(a.preset)
+    if a.iterations:
+        from jaxrace import jmpc
+
+        s = jmpc.SolverConfig(iterations=a.iterations)
+        cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
+    for n in a.num_envs:
+        row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats)}
+        print(json.dumps(row), flush=True)
+        if a.out:
+            os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+            with open(a.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,335 @@
+"""Typed training configuration, its presets, and the command line generated from it.
+
+Every field of :class:`TrainConfig` — and, with dotted names, of the nested :class:`jaxrace.env.EnvConfig`
+and its sub-configs — is a flag of ``python -m train``; the help text of each flag is the field's entry in
+the ``Attributes:`` section of its class docstring (one place documents a knob for the code and the CLI).
+A preset (``--preset paper|quick``) supplies the defaults, explicit flags override them, and
+:func:`validate` rejects impossible values with a message naming the flag before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import re
+import types
+import typing
+
+from jaxrace import env as env_lib
+from jaxrace import jmpc
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """SAC training of the strategic policy (brax's SAC, :mod:`train.sac`) on :class:`jaxrace.env.RaceEnv`.
+
+    Attributes:
+      num_timesteps: environment steps to train for (paper: 10,000 episodes x 200 steps = 2M).
+      num_envs: parallel environments (lanes of one vmapped env).
+      learning_rate: Adam learning rate of actor and critic (seed Table I: 3e-4).
+      batch_size: SGD minibatch (seed Table I: 256).
+      replay_size: replay buffer capacity in transitions (seed Table I: 1e6).
+      min_replay_size: transitions collected before the first gradient step (by the initial random policy).
+      grad_updates_per_step: SGD steps per vectorised env step (of num_envs transitions); the update-to-data
+        ratio is grad_updates_per_step / num_envs.
+      discounting: discount factor gamma (brax's default 0.9 looks 1 s ahead; 0.98 looks ~5 s ahead, the
+        time scale of a pass).
+      tau: Polyak rate of the target critics.
+      reward_scaling: factor on rewards in the critic target.
+      hidden_layer_sizes: hidden layers of actor and critics.
+      normalize_observations: brax's running mean/std normaliser on ξ (stored in the exported policy).
+      seed: PRNG seed (networks, tracks, initial conditions).
+      log_every: env steps per compiled chunk: one metrics line, progress-bar update and learning-curve
+        point each (episode statistics of the training episodes that finished in the chunk).
+      checkpoint_every: env steps between checkpoints (taken at the first chunk boundary past each multiple).
+      checkpoint_replay: store the replay buffer in checkpoints (1e6 transitions: ~0.3 GB per file), so a
+        resume continues exactly; without it a resume refills the buffer.
+      bank_size: fresh reset states kept ready per env batch (0: num_envs); see jaxrace.env.FreshResetWrapper.
+      resets_per_step: reset states generated per step when the bank is short (0: max(1, bank_size / 16)).
+      out_dir: directory of metrics.jsonl, learning_curve.png, checkpoints/ and policy.npz.
+      export_path: where the final policy is also written ("" = only out_dir/policy.npz).
+      compilation_cache: directory of JAX's persistent compilation cache ("" = off), e.g. .cache/jax: a
+        re-run with the same shapes loads the evaluator and reset programs instead of compiling them (brax's
+        pmapped training epoch is recompiled). XLA:CPU logs a spurious "+prefer-no-gather ... SIGILL"
+        warning for every cache entry it loads.
+      env: the environment.
+    """
+
+    num_timesteps: int = 2_000_000
+    num_envs: int = 64
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    replay_size: int = 1_000_000
+    min_replay_size: int = 8192
+    grad_updates_per_step: int = 8
+    discounting: float = 0.98
+    tau: float = 0.005
+    reward_scaling: float = 1.0
+    hidden_layer_sizes: tuple[int, ...] = (256, 256)
+    normalize_observations: bool = True
+    seed: int = 0
+    log_every: int = 10_240
+    checkpoint_every: int = 100_000
+    checkpoint_replay: bool = True
+    bank_size: int = 0
+    resets_per_step: int = 0
+    out_dir: str = "results/train"
+    export_path: str = ""
+    compilation_cache: str = ""
+    env: env_lib.EnvConfig = env_lib.EnvConfig()
+
+
+# Fields that may differ between an interrupted run and its --resume.
+RESUME_FREE = (
+    "out_dir",
+    "export_path",
+    "compilation_cache",
+    "num_timesteps",
+    "log_every",
+    "checkpoint_every",
+)
+
+
+def preset(name: str) -> TrainConfig:
+    """The named preset.
+
+    * ``paper`` — the seed's settings (lr 3e-4, batch 256, replay 1e6, 2M steps = 10,000 x 200-step
+      episodes) on the default environment.
+    * ``quick`` — the same environment and algorithm, cut to finish in <= 10 minutes on 2 CPU cores
+      (compilation included): 65,536 steps (~330 episodes), 32 envs, (64, 64) networks, a 2-iteration
+      MPC; measured 224 s for 24,576 steps with 87 s of compilation, ~200-250 env steps/s after it.
+    * ``smoke`` — seconds of training for tests and CI (a few thousand steps, tiny everything).
+    """
+    base = TrainConfig()
+    if name == "paper":
+        return dataclasses.replace(base, out_dir="results/train/paper")
+    if name == "quick":
+        solver = jmpc.SolverConfig(iterations=2)
+        return dataclasses.replace(
+            base,
+            num_timesteps=65_536,
+            num_envs=32,
+            min_replay_size=0,
+            grad_updates_per_step=4,
+            hidden_layer_sizes=(64, 64),
+            log_every=2_048,
+            checkpoint_every=8_192,
+            out_dir="results/train/quick",
+            env=dataclasses.replace(base.env, ego_solver=solver, opp_solver=solver),
+        )
+    if name == "smoke":
+        return dataclasses.replace(
+            base,
+            num_timesteps=2_048,
+            num_envs=16,
+            min_replay_size=0,
+            batch_size=64,
+            grad_updates_per_step=1,
+            hidden_layer_sizes=(16, 16),
+            log_every=256,
+            checkpoint_every=1_024,
+            out_dir="results/train/smoke",
+            env=dataclasses.replace(
+                base.env,
+                ego_solver=jmpc.SolverConfig(iterations=1),
+                opp_solver=jmpc.SolverConfig(iterations=1),
+            ),
+        )
+    raise ValueError(f"unknown preset {name!r}; expected one of {PRESETS}")
+
+
+PRESETS = ("paper", "quick", "smoke")
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Reject impossible values with a message naming the flag (the nested configs validate themselves on
+    construction). Returns ``cfg``."""
+    pos = (
+        "num_timesteps",
+        "num_envs",
+        "batch_size",
+        "replay_size",
+        "grad_updates_per_step",
+        "log_every",
+        "checkpoint_every",
+    )
+    for name in pos:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(cfg, name)}")
+    for name in ("min_replay_size", "bank_size", "resets_per_step"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"--{name} must be >= 0, got {getattr(cfg, name)}")
+    if not cfg.learning_rate > 0:
+        raise ValueError(f"--learning_rate must be > 0, got {cfg.learning_rate}")
+    if not 0 < cfg.discounting < 1:
+        raise ValueError(f"--discounting must lie in (0, 1), got {cfg.discounting}")
+    if not 0 < cfg.tau <= 1:
+        raise ValueError(f"--tau must lie in (0, 1], got {cfg.tau}")
+    if not cfg.reward_scaling > 0:
+        raise ValueError(f"--reward_scaling must be > 0, got {cfg.reward_scaling}")
+    if not cfg.hidden_layer_sizes or min(cfg.hidden_layer_sizes) < 1:
+        raise ValueError(f"--hidden_layer_sizes must be positive layer widths, got {cfg.hidden_layer_sizes}")
+    if cfg.replay_size < cfg.batch_size:
+        raise ValueError(
+            f"--replay_size {cfg.replay_size} must hold at least one --batch_size {cfg.batch_size}"
+        )
+    if cfg.min_replay_size >= cfg.num_timesteps:
+        raise ValueError(
+            f"--min_replay_size {cfg.min_replay_size} must be below --num_timesteps {cfg.num_timesteps} "
+            "(no training would happen)"
+        )
+    if cfg.log_every < cfg.num_envs:
+        raise ValueError(
+            f"--log_every {cfg.log_every} must be at least one vectorised step (--num_envs {cfg.num_envs})"
+        )
+    for name in ("log_every", "checkpoint_every"):
+        if getattr(cfg, name) > cfg.num_timesteps:
+            raise ValueError(f"--{name} {getattr(cfg, name)} exceeds --num_timesteps {cfg.num_timesteps}")
+    if not cfg.out_dir:
+        raise ValueError("--out_dir must not be empty")
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------------------
+# Dataclass -> argparse
+# --------------------------------------------------------------------------------------------------------
+
+
+def attribute_docs(cls) -> dict[str, str]:
+    """Field help texts from the ``Attributes:`` section of a class docstring (Google style; entries
+    ``name: text`` or ``name_a, name_b: text``, continuation lines indented deeper)."""
+    doc = inspect.getdoc(cls) or ""
+    m = re.search(r"^Attributes:\s*$", doc, re.M)
+    if not m:
+        return {}
+    out, names, buf = {}, None, []
+    for line in doc[m.end() :].splitlines():
+        if line and not line.startswith(" "):
+            break
+        entry = re.match(r"^  ([A-Za-z_][\w, ]*):\s*(.*)$", line)
+        if entry:
+            if names:
+                for n in names:
+                    out[n] = " ".join(buf)
+            names = [n.strip() for n in entry.group(1).split(",")]
+            buf = [entry.group(2).strip()]
+        elif names and line.strip():
+            buf.append(line.strip())
+    if names:
+        for n in names:
+            out[n] = " ".join(buf)
+    return out
+
+
+def _scalar_type(tp):
+    """(parse function, metavar, nargs) for a field type; None for nested dataclasses."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        inner, metavar, nargs = _scalar_type(args[0])
+        return (lambda s: None if s.lower() == "none" else inner(s)), metavar + "|none", nargs
+    if origin is tuple:
+        args = typing.get_args(tp)
+        elem = args[0]
+        nargs = "+" if (len(args) == 2 and args[1] is Ellipsis) else len(args)
+        return elem, elem.__name__.upper(), nargs
+    if tp in (int, float, str):
+        return tp, tp.__name__.upper(), None
+    raise TypeError(f"no command-line form for field type {tp!r}")
+
+
+def _walk(cls, prefix=""):
+    """(dotted name, field type, default, help) of every leaf field of a nested config class."""
+    hints = typing.get_type_hints(cls)
+    docs = attribute_docs(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        name = prefix + f.name
+        if dataclasses.is_dataclass(tp):
+            yield from _walk(tp, name + ".")
+        else:
+            yield name, tp, docs.get(f.name, "").replace("%", "%%"), cls
+
+
+def _get(cfg, dotted: str):
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def replace_dotted(cfg, updates: dict):
+    """``cfg`` with dotted-name fields replaced (nested dataclasses rebuilt, so their validation runs)."""
+    nested: dict[str, dict] = {}
+    direct = {}
+    for k, v in updates.items():
+        head, _, rest = k.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = v
+        else:
+            direct[k] = v
+    for head, sub in nested.items():
+        direct[head] = replace_dotted(getattr(cfg, head), sub)
+    return dataclasses.replace(cfg, **direct) if direct else cfg
+
+
+def build_parser(defaults: TrainConfig) -> argparse.ArgumentParser:
+    """The CLI of ``python -m train``: ``--preset``, ``--resume`` and one flag per config field (nested ones
+    as ``--env.reward.lambda_prog`` etc.), defaults from ``defaults``."""
+    p = argparse.ArgumentParser(
+        prog="python -m train",
+        description="Train the strategic SAC policy of the RL-guided MPC defender (seed Sec. III-C, IV-A) with "
+        "brax's SAC on procedurally generated tracks, both cars driven by the JAX MPC.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--preset", choices=PRESETS, default="paper", help="defaults to start from")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the latest checkpoint in --out_dir (policy, normaliser and step count; the critic, "
+        "temperature and replay buffer start afresh: brax's SAC checkpoint holds only the policy)",
+    )
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for name, tp, help_text, owner in _walk(TrainConfig):
+        group_name = name.rpartition(".")[0] or "training"
+        if group_name not in groups:
+            groups[group_name] = p.add_argument_group(
+                f"{group_name} ({owner.__name__})" if group_name != "training" else "training (TrainConfig)"
+            )
+        g = groups[group_name]
+        default = _get(defaults, name)
+        flags = [f"--{name}"]
+        if tp is bool:
+            g.add_argument(
+                *flags, dest=name, action=argparse.BooleanOptionalAction, default=default, help=help_text
+            )
+            continue
+        parse, metavar, nargs = _scalar_type(tp)
+        kw = {"type": parse, "metavar": metavar, "default": default, "help": help_text or " "}
+        if nargs is not None:
+            kw["nargs"] = nargs
+        g.add_argument(*flags, dest=name, **kw)
+    return p
+
+
+def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
+    """``(config, namespace)`` from the command line: the preset's defaults, then explicit flags. Raises
+    ``SystemExit`` (argparse) on malformed flags and ``ValueError`` on invalid values."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=PRESETS, default="paper")
+    known, _ = pre.parse_known_args(argv)
+    defaults = preset(known.preset)
+    parser = build_parser(defaults)
+    ns = parser.parse_args(argv)
+    updates = {}
+    for name, tp, _, _ in _walk(TrainConfig):
+        value = getattr(ns, name)
+        if typing.get_origin(tp) is tuple and value is not None:
+            value = tuple(value)
+        if value != _get(defaults, name):
+            updates[name] = value
+    try:
+        cfg = replace_dotted(defaults, updates)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"invalid configuration: {e}") from e
+    return validate(cfg), ns
