@@ -155,7 +155,9 @@ def test_opti_objective_equals_the_tuned_nlp_objective():
         lin[:, 5:] = 6.0
         other = np.concatenate([X[:, :3] + [5.0, 1.0, 0.0], np.ones((N + 1, 1))], axis=1)
         ref = np.concatenate([X[list(cfg.ref_nodes), :3] + 1.0, np.ones((cfg.num_refs, 2))], axis=1)
-        params = mpc.MPCParams(x0=X[0], u_prev=U[0] * 0.5, lin=lin, other=other, ref=ref)
+        X[N, 3] = 30.0
+        v_term = 22.0  # below X[N]'s speed: J_term active
+        params = mpc.MPCParams(x0=X[0], u_prev=U[0] * 0.5, lin=lin, other=other, ref=ref, v_term=v_term)
         p = ocp.flatten_params(params, 1.0, cfg)
         expected = float(tuned.cost_fn(tuned.pack(X, U), p))
         o = naive.opti
@@ -168,6 +170,7 @@ def test_opti_objective_equals_the_tuned_nlp_objective():
             ("other", other.T),
             ("ref", ref.T),
             ("lambda_ref", 1.0),
+            ("v_term", v_term),
         ):
             o.set_value(naive.p[name], value)
         got = float(o.value(o.f, assign))

@@ -1,0 +1,248 @@
+"""Typed configuration of ``python -m benchmarks``, its three modes, and the command line generated from it.
+
+* ``full`` (default, ``make bench``) — the sizes issue 5 asks for; about 10-15 minutes on an idle 2-core
+  machine (XLA compiles the MPC-carrying env step once per ``num_envs``; that is most of the time).
+* ``quick`` — the same measurements with fewer steps, states and solves, every key filled: a few minutes,
+  still dominated by the four env compiles (``--compilation_cache`` makes reruns faster).
+* ``smoke`` — seconds of each code path for the tests: the JAX env and the training run use the cheap
+  stand-in MPC and track of :mod:`benchmarks.standin`, the IPOPT/FATROP parts a handful of solves. Its figures
+  measure nothing; it exists so that the benchmark cannot rot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import re
+import typing
+
+SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
+MODES = ("full", "quick", "smoke")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """One benchmark run.
+
+    Attributes:
+      mode: full | quick | smoke (see the module docstring); the defaults of every other field.
+      out: output folder of summary.json and table.md.
+      sections: which parts to run (throughput, solve_time, fidelity, memory); keys of the others are null.
+      seed: PRNG seed of the generated tracks, the sampled states and the training run.
+      standin: drive the JAX env and the training run with the stand-in MPC and track (smoke mode).
+      num_envs: batch sizes of the JAX env throughput (the keys of jax_env_steps_per_s).
+      jax_steps: vectorised env steps per timed run, one entry per num_envs.
+      jax_repeats: timed runs per num_envs; train.bench.measure reports the fastest.
+      casadi_steps: control steps of the CasADi/IPOPT duel on a generated track (step 0, the initialisation
+        solves, is not timed).
+      casadi_windows: the timed CasADi steps are split into this many equal windows; the fastest window is
+        compared with the fastest JAX run (like for like), the mean rate is reported too.
+      codegen: compile the IPOPT MPCs' functions to C as eval does (cached in build/casadi; about 40 s per car
+        when the cache is cold); off: CasADi's SX virtual machine.
+      track: the shipped track of the solve-time and fidelity closed loops.
+      segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
+      controller: the ego controller of that duel (benchmark, hold_inside).
+      solve_steps: control steps of the solve-time duel (seed: 200).
+      naive_every: the naive Opti baseline re-solves every n-th problem of that duel (about 2-4 s per solve).
+      fatrop_every: FATROP re-solves every n-th problem.
+      baseline_max_iter: iteration limit of the naive IPOPT and of FATROP.
+      fatrop_same_fraction: FATROP counts as reaching the tuned optimum when at least this fraction of its
+        solves end within cost_rtol of the tuned cost.
+      cost_rtol: relative cost difference under which two solvers reached the same optimum.
+      fidelity_states: states sampled from the Thunderhill closed loops for JAX MPC vs IPOPT.
+      lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
+      lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].
+      memory_num_envs: env lanes of the training run whose peak RSS is measured.
+      memory_replay_size: its replay buffer capacity [transitions].
+      memory_vector_steps: vectorised env steps of that run (one compiled chunk).
+      compilation_cache: JAX persistent compilation cache folder for this process and the training child ("" =
+        off); with a warm cache the reported compile times are cache loads.
+      progress: show tqdm progress bars.
+    """
+
+    mode: str = "full"
+    out: str = "results/bench"
+    sections: tuple[str, ...] = SECTIONS
+    seed: int = 0
+    standin: bool = False
+    num_envs: tuple[int, ...] = (1, 64, 256, 1024)
+    jax_steps: tuple[int, ...] = (40, 10, 4, 2)
+    jax_repeats: int = 3
+    casadi_steps: int = 101
+    casadi_windows: int = 4
+    codegen: bool = True
+    track: str = "thunderhill_west"
+    segment: int = 1
+    controller: str = "benchmark"
+    solve_steps: int = 200
+    naive_every: int = 10
+    fatrop_every: int = 4
+    baseline_max_iter: int = 500
+    fatrop_same_fraction: float = 0.95
+    cost_rtol: float = 1e-3
+    fidelity_states: int = 500
+    lap_distance_m: float = 0.0
+    lap_max_time_s: float = 300.0
+    memory_num_envs: int = 256
+    memory_replay_size: int = 1_000_000
+    memory_vector_steps: int = 4
+    compilation_cache: str = ""
+    progress: bool = True
+
+
+def preset(mode: str) -> BenchConfig:
+    """The defaults of ``mode`` (module docstring)."""
+    if mode == "full":
+        return BenchConfig()
+    if mode == "quick":
+        return dataclasses.replace(
+            BenchConfig(),
+            mode="quick",
+            jax_steps=(4, 2, 1, 1),
+            jax_repeats=2,
+            casadi_steps=21,
+            casadi_windows=2,
+            solve_steps=20,
+            naive_every=10,
+            fatrop_every=4,
+            fidelity_states=30,
+            lap_distance_m=300.0,
+            memory_num_envs=32,
+            memory_replay_size=100_000,
+            memory_vector_steps=2,
+        )
+    if mode == "smoke":
+        return dataclasses.replace(
+            BenchConfig(),
+            mode="smoke",
+            standin=True,
+            jax_steps=(2, 1, 1, 1),
+            jax_repeats=1,
+            casadi_steps=4,
+            casadi_windows=1,
+            codegen=False,
+            solve_steps=5,
+            naive_every=4,
+            fatrop_every=4,
+            baseline_max_iter=4,
+            fidelity_states=4,
+            lap_distance_m=25.0,
+            lap_max_time_s=10.0,
+            memory_num_envs=4,
+            memory_replay_size=1_000,
+            memory_vector_steps=1,
+            progress=False,
+        )
+    raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+
+
+def validate(cfg: BenchConfig) -> BenchConfig:
+    """Reject impossible values with a message naming the flag. Returns ``cfg``."""
+    if cfg.mode not in MODES:
+        raise ValueError(f"--mode {cfg.mode!r}: expected one of {MODES}")
+    bad = [s for s in cfg.sections if s not in SECTIONS]
+    if bad or not cfg.sections:
+        raise ValueError(f"--sections {list(cfg.sections)}: unknown {bad}; expected some of {SECTIONS}")
+    if len(cfg.jax_steps) != len(cfg.num_envs):
+        raise ValueError(
+            f"--jax_steps {list(cfg.jax_steps)} needs one entry per --num_envs {list(cfg.num_envs)}"
+        )
+    for name in ("num_envs", "jax_steps"):
+        if min(getattr(cfg, name)) < 1:
+            raise ValueError(f"--{name} {list(getattr(cfg, name))}: every entry must be >= 1")
+    positive = (
+        "jax_repeats",
+        "casadi_windows",
+        "naive_every",
+        "fatrop_every",
+        "baseline_max_iter",
+        "fidelity_states",
+        "memory_num_envs",
+        "memory_vector_steps",
+    )
+    for name in positive:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.casadi_steps < 1 + cfg.casadi_windows:
+        raise ValueError(
+            f"--casadi_steps {cfg.casadi_steps} must exceed --casadi_windows {cfg.casadi_windows} (step 0 is "
+            "the untimed initialisation)"
+        )
+    if cfg.solve_steps < 2:
+        raise ValueError(f"--solve_steps must be >= 2 (step 0 is the initialisation), got {cfg.solve_steps}")
+    if not 0.0 < cfg.fatrop_same_fraction <= 1.0 or not cfg.cost_rtol > 0:
+        raise ValueError("--fatrop_same_fraction must lie in (0, 1] and --cost_rtol be > 0")
+    if cfg.lap_distance_m < 0 or not cfg.lap_max_time_s > 0:
+        raise ValueError("--lap_distance_m must be >= 0 and --lap_max_time_s > 0")
+    if cfg.memory_replay_size < 256:
+        raise ValueError(f"--memory_replay_size must be >= 256 (one batch), got {cfg.memory_replay_size}")
+    if cfg.controller not in ("benchmark", "hold_inside"):
+        raise ValueError(f"--controller {cfg.controller!r}: expected benchmark or hold_inside")
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------------------
+# Dataclass -> argparse
+# --------------------------------------------------------------------------------------------------------
+
+
+def _attribute_docs() -> dict[str, str]:
+    doc = inspect.getdoc(BenchConfig) or ""
+    body = doc.split("Attributes:", 1)[1]
+    out, name = {}, None
+    for line in body.splitlines():
+        m = re.match(r"^  ([a-z_]+): (.*)$", line)
+        if m:
+            name = m.group(1)
+            out[name] = m.group(2).strip()
+        elif name and line.strip():
+            out[name] += " " + line.strip()
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``--mode`` / ``--quick`` / ``--smoke`` and one flag per :class:`BenchConfig` field (help from its
+    docstring; ``None`` defaults mean "the mode's")."""
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks",
+        description="Speed and fidelity benchmarks of issue 5 -> OUT/summary.json and OUT/table.md: JAX env "
+        "throughput vs the CasADi/IPOPT loop, exact MPC solve time vs a naive Opti formulation and FATROP, "
+        "JAX MPC fidelity vs IPOPT, peak RSS of training.",
+    )
+    docs = _attribute_docs()
+    hints = typing.get_type_hints(BenchConfig)
+    p.add_argument("--quick", action="store_true", help="shortcut for --mode quick")
+    p.add_argument("--smoke", action="store_true", help="shortcut for --mode smoke (tests)")
+    for f in dataclasses.fields(BenchConfig):
+        tp, flag, help_text = hints[f.name], f"--{f.name}", docs.get(f.name, " ").replace("%", "%%")
+        default = f.default
+        if f.name == "mode":
+            p.add_argument(flag, choices=MODES, default=None, help=f"{help_text} (default: full)")
+        elif tp is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif typing.get_origin(tp) is tuple:
+            elem = typing.get_args(tp)[0]
+            p.add_argument(
+                flag, type=elem, nargs="+", default=None, help=f"{help_text} (full mode: {list(default)})"
+            )
+        else:
+            p.add_argument(flag, type=tp, default=None, help=f"{help_text} (full mode: {default!r})")
+    return p
+
+
+def parse_args(argv=None) -> BenchConfig:
+    """The configuration of a command line: the mode's preset, then the explicit flags. Raises
+    ``SystemExit`` on malformed flags and ``ValueError`` on invalid values."""
+    ns = build_parser().parse_args(argv)
+    mode = ns.mode or ("smoke" if ns.smoke else "quick" if ns.quick else "full")
+    if ns.mode and (ns.quick or ns.smoke) and ns.mode != ("smoke" if ns.smoke else "quick"):
+        raise ValueError(f"--mode {ns.mode} contradicts --{'smoke' if ns.smoke else 'quick'}")
+    cfg = preset(mode)
+    updates = {}
+    for f in dataclasses.fields(BenchConfig):
+        v = getattr(ns, f.name)
+        if v is None or f.name == "mode":
+            continue
+        updates[f.name] = tuple(v) if isinstance(v, list) else v
+    return validate(dataclasses.replace(cfg, **updates))

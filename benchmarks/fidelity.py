@@ -1,0 +1,319 @@
+"""Fidelity of the training MPC — issue 5, item 3: how far the policy's training world (the fixed-iteration JAX
+iLQR of :mod:`jaxrace.jmpc`, float32) is from its evaluation world (IPOPT in float64, :mod:`eval.ocp`).
+
+**Per state.** States are sampled (``fidelity_states``, fixed seed) from the timed ego solves of the
+Thunderhill closed loops — the solve-time duel and the IPOPT solo lap below. For each, the JAX MPC solves the
+very problem IPOPT solved (its parameters: state, previous input, track frames, the other car's prediction,
+references) with the **real-time configuration** (:func:`jaxrace.jmpc.realtime_config`, 3 iterations)
+**warm-started as in training**: from the shifted previous plan — here IPOPT's, the one IPOPT itself was
+warm-started from. Reported (means over the states; spreads in ``details``):
+
+* ``first_input_abs_diff``: ``|u_0^JAX - u_0^IPOPT|`` per input — steering rate [rad/s], jerk [m/s^3];
+* ``pred_rms_m``: RMS over the horizon's nodes of the distance between the two predicted positions [m];
+* ``cost_gap_pct``: ``100 (J^JAX - J^IPOPT) / |J^IPOPT|`` with both J evaluated by
+  :func:`jaxrace.mpc.total_cost` on the float64 rollouts of each solver's inputs (equal terms; the JAX MPC's
+  penalised constraint violation is reported beside it, since a violating plan can cost less; so is the gap
+  without the terminal speed penalty ``J_term`` and how far the JAX solver's own cost is from
+  ``total_cost`` of its plan — large where the JAX solver does not model a term the problem has).
+
+**Solo lap.** Each MPC drives the ego alone around the track (``lap_distance_m``; 0 for one lap) from the
+start/finish line at :func:`eval.closed_loop.start_speed` in steady cornering, on the same float64 plant
+(:func:`eval.closed_loop.plant_step`): IPOPT through :class:`eval.ocp.Planner` exactly as
+:func:`eval.closed_loop.solo_lap` drives it (that function returns no trajectory, hence this loop), the JAX
+MPC wired as the training env wires it (:func:`jaxrace.env.initial_guess` on the first step, frames along the
+shifted previous plan by :func:`jaxrace.mpc.track_frames`, the shifted plan as the next warm start and the
+fallback). ``lap_time_diff_pct = 100 (T^JAX - T^IPOPT) / T^IPOPT``; ``max_path_dev_m`` is the largest distance
+from a point of either path to the other path (Hausdorff distance of the densified polylines).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import spatial
+from tqdm import tqdm
+
+from benchmarks import common, standin
+from benchmarks.config import BenchConfig
+from benchmarks.solve_time import Thunderhill
+from eval import closed_loop
+from eval import ocp as ocp_lib
+from jaxrace import env as env_lib
+from jaxrace import jmpc, metrics, mpc, references
+from jaxrace import track as track_lib
+
+PATH_STEP_M = 0.25  # [m] densification of the paths before the Hausdorff distance
+
+
+class JaxController:
+    """The JAX MPC (float32) as a controller ``(x (8,), u_prev (2,)) -> U (N, 2)``, keeping its warm start as
+    the training env does (:class:`jaxrace.env.CarState`); also :meth:`solve` for one given problem."""
+
+    def __init__(self, track64, vp, cfg: mpc.MPCConfig, solver: jmpc.SolverConfig, solve_fn=None):
+        self.vp, self.cfg, self.solver = vp, cfg, solver
+        fn = solve_fn or jmpc.solve
+        with common.x32():
+            self.track = common.track_as(track64, np.float32)
+        self._solve = jax.jit(lambda p, U: fn(p, U, vp, cfg, solver))
+        self._frames = jax.jit(mpc.track_frames)
+        self._start = jax.jit(
+            lambda trk, x: env_lib.initial_guess(trk, x, track_lib.frenet_state(trk, x), cfg.horizon, cfg.dt)
+        )
+        self.compile_s = None
+        self.reset()
+
+    def reset(self):
+        self.U_warm = self.X_warm = self.s_warm = None
+        self.fallbacks = 0
+
+    def solve(self, params: mpc.MPCParams, U_warm) -> jmpc.JSolution:
+        """One solve in float32 (``params`` and ``U_warm`` are cast); the first call compiles."""
+        with common.x32():
+            p = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v, np.float32)), params)
+            t0 = time.perf_counter()
+            sol = jax.block_until_ready(self._solve(p, jnp.asarray(np.asarray(U_warm, np.float32))))
+            if self.compile_s is None:
+                self.compile_s = time.perf_counter() - t0
+            return jax.device_get(sol)
+
+    def __call__(self, x, u_prev):
+        N = self.cfg.horizon
+        with common.x32():
+            x32 = jnp.asarray(np.asarray(x, np.float32))
+            if self.U_warm is None:
+                self.U_warm, self.X_warm, self.s_warm = self._start(self.track, x32)
+            lin = self._frames(self.track, self.X_warm, self.s_warm)
+            params = mpc.MPCParams(
+                x0=x32,
+                u_prev=jnp.asarray(np.asarray(u_prev, np.float32)),
+                lin=lin,
+                other=jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32),
+                ref=references.no_references(self.cfg),
+            )
+        sol = self.solve(params, self.U_warm)
+        with common.x32():
+            ok = bool(sol.finite)
+            self.fallbacks += int(not ok)
+            U = jnp.asarray(sol.U) if ok else self.U_warm
+            X = jnp.asarray(sol.X) if ok else self.X_warm
+            self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
+        return np.asarray(U, np.float64)
+
+
+def drive(track, vp, controller, distance_m: float, max_time_s: float, progress=None) -> dict:
+    """The ego alone on ``track`` from ``s = 0`` (as :func:`eval.closed_loop.solo_lap` starts it) until it
+    has covered ``distance_m`` or ``max_time_s`` has passed; ``controller(x, u_prev) -> U (N, 2)``.
+
+    Returns ``{"time_s" (NaN if the distance was not covered), "xy" (T+1, 2), "steps", "off_track_steps",
+    "wall_s"}``; the crossing time is interpolated linearly between control intervals.
+    """
+    sim = closed_loop.SimConfig()
+    with common.x64():
+        x = closed_loop.steady_state(track, 0.0, 0.0, closed_loop.start_speed(track, 0.0), vp)
+        fr = closed_loop.frenet(track, x, 0.0)
+    u, s, t, off, xy = np.zeros(2), 0.0, 0, 0, [x[:2].copy()]
+    crossed = math.nan
+    t0 = time.perf_counter()
+    while t * sim.dt < max_time_s:
+        U = controller(x, u)
+        u = np.array(U[0])
+        x = closed_loop.plant_step(x, u, vp, sim)
+        with common.x64():
+            fr_new = closed_loop.frenet(track, x, fr["s"])
+            s_new = s + float(_delta_s(track, jnp.asarray(fr_new["s"]), jnp.asarray(fr["s"])))
+        off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
+        t += 1
+        xy.append(x[:2].copy())
+        if progress is not None:
+            progress(s_new)
+        if s_new >= distance_m:
+            crossed = (t - 1 + (distance_m - s) / max(s_new - s, 1e-9)) * sim.dt
+            break
+        s, fr = s_new, fr_new
+    return {
+        "time_s": crossed,
+        "xy": np.asarray(xy),
+        "steps": t,
+        "off_track_steps": off,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+_delta_s = jax.jit(track_lib.delta_s)
+
+
+def densify(xy, step: float = PATH_STEP_M):
+    """Points along the polyline ``xy`` (T, 2) no more than ``step`` apart."""
+    out = [xy[:1]]
+    for a, b in zip(xy[:-1], xy[1:]):
+        n = max(int(math.ceil(np.hypot(*(b - a)) / step)), 1)
+        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    return np.concatenate(out)
+
+
+def hausdorff(xy_a, xy_b) -> float:
+    """Largest distance from a point of either path to the other path [m] (densified polylines)."""
+    a, b = densify(np.asarray(xy_a)), densify(np.asarray(xy_b))
+    d_ab = spatial.cKDTree(b).query(a)[0].max()
+    d_ba = spatial.cKDTree(a).query(b)[0].max()
+    return float(max(d_ab, d_ba))
+
+
+def _rollout64(x0, U, vp, cfg):
+    with common.x64():
+        return np.asarray(_rollout(jnp.asarray(x0), jnp.asarray(U), vp, cfg))
+
+
+_rollout = jax.jit(jmpc.rollout, static_argnames=("cfg",))
+_cost = jax.jit(
+    lambda X, U, params, vp, cfg: mpc.total_cost(X, U, params, vp, cfg),
+    static_argnames=("cfg",),
+)
+
+
+def _cost64(X, U, params, vp, cfg) -> float:
+    with common.x64():
+        p = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v, np.float64)), params)
+        return float(_cost(jnp.asarray(X), jnp.asarray(U), p, vp, cfg))
+
+
+def compare_states(ctrl: JaxController, records, cfg: BenchConfig) -> dict:
+    """JAX vs IPOPT on each record (module docstring)."""
+    vp, mcfg = ctrl.vp, ctrl.cfg
+    du, rms, gap, gap_no_term, viol, own_rel, lower = [], [], [], [], [], [], 0
+    bar = tqdm(records, desc="JAX MPC vs IPOPT per state", unit="state", disable=not cfg.progress)
+    for r in bar:
+        sol = ctrl.solve(r.params, r.warm.U)
+        U_j, X_j = np.asarray(sol.U, np.float64), np.asarray(sol.X, np.float64)
+        U_i, X_i = r.sol.U, r.sol.X
+        du.append(np.abs(U_j[0] - U_i[0]))
+        rms.append(float(np.sqrt(np.mean(np.sum((X_j[:, :2] - X_i[:, :2]) ** 2, axis=-1)))))
+        lam_cfg = dataclasses.replace(mcfg, lambda_ref=r.lambda_ref)
+        X_j64 = _rollout64(r.params.x0, U_j, vp, mcfg)
+        X_i64 = _rollout64(r.params.x0, U_i, vp, mcfg)
+        j_jax = _cost64(X_j64, U_j, r.params, vp, lam_cfg)
+        j_ipopt = _cost64(X_i64, U_i, r.params, vp, lam_cfg)
+        gap.append(100.0 * (j_jax - j_ipopt) / max(abs(j_ipopt), 1e-9))
+        # The same without the terminal speed penalty J_term (where the problem has one): separates what the
+        # solvers do from a term one of them may not model.
+        bare = (
+            dataclasses.replace(r.params, v_term=None)
+            if getattr(r.params, "v_term", None) is not None
+            else None
+        )
+        if bare is not None:
+            j_jax_b = _cost64(X_j64, U_j, bare, vp, lam_cfg)
+            j_ipopt_b = _cost64(X_i64, U_i, bare, vp, lam_cfg)
+            gap_no_term.append(100.0 * (j_jax_b - j_ipopt_b) / max(abs(j_ipopt_b), 1e-9))
+        # Does the JAX solver optimise total_cost of these params? (its own cost vs total_cost of its plan)
+        own_rel.append(common.relative_gap(float(sol.cost), _cost64(X_j, U_j, r.params, vp, lam_cfg)))
+        lower += int(j_jax < j_ipopt)
+        viol.append(float(sol.max_violation))
+    bar.close()
+    du, rms, gap = np.asarray(du), np.asarray(rms), np.asarray(gap)
+    spread = {
+        "first_input_abs_diff_p95": {
+            "steer_rate": float(np.percentile(du[:, 0], 95)),
+            "jerk": float(np.percentile(du[:, 1], 95)),
+        },
+        "first_input_abs_diff_max": {"steer_rate": float(du[:, 0].max()), "jerk": float(du[:, 1].max())},
+        "pred_rms_m_p95": float(np.percentile(rms, 95)),
+        "pred_rms_m_max": float(rms.max()),
+        "cost_gap_pct_median": float(np.median(gap)),
+        "cost_gap_pct_p95": float(np.percentile(gap, 95)),
+        "cost_gap_pct_min": float(gap.min()),
+        "cost_gap_pct_max": float(gap.max()),
+        "jax_cost_lower_fraction": lower / len(records),
+        "jax_max_violation_mean": float(np.mean(viol)),
+        "jax_max_violation_max": float(np.max(viol)),
+        "jax_own_cost_vs_total_cost_rel_median": float(np.median(own_rel)),
+        "jax_own_cost_vs_total_cost_rel_max": float(np.max(own_rel)),
+    }
+    if gap_no_term:
+        spread["cost_gap_pct_without_terminal_term"] = {
+            "mean": float(np.mean(gap_no_term)),
+            "median": float(np.median(gap_no_term)),
+            "n": len(gap_no_term),
+        }
+    return {
+        "first_input_abs_diff": {"steer_rate": float(du[:, 0].mean()), "jerk": float(du[:, 1].mean())},
+        "pred_rms_m": float(rms.mean()),
+        "cost_gap_pct": float(gap.mean()),
+        "spread": spread,
+    }
+
+
+def run(cfg: BenchConfig, th: Thunderhill) -> dict:
+    """The ``fidelity`` block of summary.json (issue 5 layout, plus ``details``)."""
+    cars, track = th.cars, th.track
+    duel_records = [r for r in th.duel()["records"] if r.sol.success]
+    distance = cfg.lap_distance_m or float(track.length)
+
+    # ---- the IPOPT solo lap (its solves join the pool of states) ----
+    start = len(th.recorder.records)
+    planner = ocp_lib.Planner(cars.ocp_ego, track)
+    no_other = np.zeros((cars.cfg_ego.horizon + 1, mpc.OTHER_DIM))
+    no_ref = np.zeros((cars.cfg_ego.num_refs, mpc.REF_DIM))
+
+    def ipopt(x, u):
+        with common.x64():
+            return planner.step(x, u, no_other, no_ref, 0.0).U
+
+    def bar_for(name):
+        b = tqdm(total=round(distance), desc=name, unit="m", disable=not cfg.progress)
+        return b, lambda s: b.update(max(0, min(round(s), round(distance)) - b.n))
+
+    bar, prog = bar_for("solo lap: IPOPT")
+    lap_i = drive(track, cars.vp_ego, ipopt, distance, cfg.lap_max_time_s, prog)
+    bar.close()
+    lap_records = [r for r in th.recorder.records[start:] if not r.init and r.sol.success]
+
+    # ---- the JAX MPC on sampled states ----
+    mcfg = dataclasses.replace(cars.cfg_ego, lambda_ref=0.0)  # the benchmark problem (no J_ref), as both laps
+    solve_fn = standin.solve if cfg.standin else None
+    ctrl = JaxController(track, cars.vp_ego, mcfg, jmpc.realtime_config(), solve_fn)
+    pool = duel_records + lap_records
+    rng = np.random.default_rng(cfg.seed)
+    n = min(cfg.fidelity_states, len(pool))
+    picked = sorted(int(i) for i in rng.choice(len(pool), n, replace=False))
+    chosen = [pool[i] for i in picked]
+    from_duel = sum(1 for i in picked if i < len(duel_records))
+    if any(r.lambda_ref != 0.0 for r in chosen):
+        raise ValueError("fidelity: the sampled problems must be benchmark (lambda_ref = 0) problems")
+    per_state = compare_states(ctrl, chosen, cfg)
+
+    # ---- the JAX solo lap ----
+    ctrl.reset()
+    bar, prog = bar_for("solo lap: JAX MPC")
+    lap_j = drive(track, cars.vp_ego, ctrl, distance, cfg.lap_max_time_s, prog)
+    bar.close()
+
+    t_i, t_j = lap_i["time_s"], lap_j["time_s"]
+    return {
+        "first_input_abs_diff": per_state["first_input_abs_diff"],
+        "pred_rms_m": per_state["pred_rms_m"],
+        "cost_gap_pct": per_state["cost_gap_pct"],
+        "lap_time_diff_pct": 100.0 * (t_j - t_i) / t_i,
+        "max_path_dev_m": hausdorff(lap_i["xy"], lap_j["xy"]),
+        "details": {
+            "jax_mpc": "jmpc.realtime_config() (3 iLQR iterations), float32, warm-started from the shifted "
+            "previous plan (IPOPT's, the one IPOPT started from)"
+            + (" [STAND-IN solver]" if cfg.standin else ""),
+            "states": n,
+            "states_from": {"duel": from_duel, "solo_lap": n - from_duel},
+            "jax_compile_s": round(ctrl.compile_s, 2) if ctrl.compile_s is not None else None,
+            "spread": per_state["spread"],
+            "lap_distance_m": distance,
+            "lap_time_s": {"ipopt": t_i, "jax": t_j},
+            "off_track_steps": {"ipopt": lap_i["off_track_steps"], "jax": lap_j["off_track_steps"]},
+            "lap_steps": {"ipopt": lap_i["steps"], "jax": lap_j["steps"]},
+            "lap_wall_s": {"ipopt": round(lap_i["wall_s"], 1), "jax": round(lap_j["wall_s"], 1)},
+            "jax_lap_fallbacks": ctrl.fallbacks,
+            "ipopt_lap_fallbacks": planner.num_fallbacks,
+        },
+    }

@@ -1,0 +1,191 @@
+"""summary.json and table.md: the required key layout of issue 5, JSON sanitising, atomic writes, the table."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+# The layout of issue 5: every leaf a finite number (the FATROP block may instead be {"status": "..."} where
+# FATROP does not reach the tuned optimum). Blocks may carry extra keys (``details``, ``status``, ...).
+TIME_KEYS = ("mean_ms", "std_ms", "max_ms", "p99_ms", "mean_iters")
+REQUIRED = {
+    "machine": {"cpu": str, "cores": None, "python": str, "jax": str, "casadi": str, "device": str},
+    "throughput": {
+        "jax_env_steps_per_s": {"1": None, "64": None, "256": None, "1024": None},
+        "compile_s": {"1": None, "64": None, "256": None, "1024": None},
+        "casadi_loop_env_steps_per_s": None,
+        "ratio_jax_best_over_casadi": None,
+    },
+    "solve_time": {
+        "tuned": dict.fromkeys(TIME_KEYS),
+        "naive": dict.fromkeys(TIME_KEYS),
+        "fatrop": dict.fromkeys(TIME_KEYS),
+        "ratio_naive_over_tuned": None,
+    },
+    "fidelity": {
+        "first_input_abs_diff": {"steer_rate": None, "jerk": None},
+        "pred_rms_m": None,
+        "cost_gap_pct": None,
+        "lap_time_diff_pct": None,
+        "max_path_dev_m": None,
+    },
+    "memory": {"train_peak_rss_mb": None},
+}
+SECTION_KEYS = ("throughput", "solve_time", "fidelity", "memory")
+
+
+def _is_finite_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def missing_or_bad(summary: dict, spec: dict = REQUIRED, prefix: str = "") -> list[str]:
+    """Dotted names of the required keys that are absent or not finite numbers (``str`` in the spec: a
+    non-empty string; a FATROP block with a ``status`` string instead of its timing keys is acceptable)."""
+    bad = []
+    for key, sub in spec.items():
+        name = f"{prefix}{key}"
+        if not isinstance(summary, dict) or key not in summary:
+            bad.append(name)
+            continue
+        v = summary[key]
+        if name == "solve_time.fatrop" and isinstance(v, dict) and isinstance(v.get("status"), str):
+            if not all(k in v for k in TIME_KEYS):
+                continue
+        if isinstance(sub, dict):
+            bad += missing_or_bad(v, sub, name + ".")
+        elif sub is str:
+            if not isinstance(v, str) or not v:
+                bad.append(name)
+        elif not _is_finite_number(v):
+            bad.append(name)
+    return bad
+
+
+def sanitize(obj):
+    """A JSON-safe copy: NumPy scalars/arrays to Python, non-finite floats to None, tuples to lists."""
+    if isinstance(obj, dict):
+        return {str(k): sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [sanitize(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return sanitize(obj.tolist())
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    return obj
+
+
+def atomic_write(path, text: str):
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="\n") as f:
+            f.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _get(d, dotted):
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return None
+        d = d[part]
+    return d
+
+
+def _fmt(v, digits=3) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, (int, float)):
+        if abs(v) >= 1000:
+            return f"{v:,.0f}"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+# (label, dotted key, unit, target text, check) — the targets of issue 5, informational.
+ROWS = [
+    ("JAX env steps/s, 1 env", "throughput.jax_env_steps_per_s.1", "1/s", "", None),
+    ("JAX env steps/s, 64 envs", "throughput.jax_env_steps_per_s.64", "1/s", "", None),
+    ("JAX env steps/s, 256 envs", "throughput.jax_env_steps_per_s.256", "1/s", "", None),
+    ("JAX env steps/s, 1024 envs", "throughput.jax_env_steps_per_s.1024", "1/s", "", None),
+    ("CasADi/IPOPT loop steps/s", "throughput.casadi_loop_env_steps_per_s", "1/s", "", None),
+    ("ratio JAX best / CasADi", "throughput.ratio_jax_best_over_casadi", "x", ">= 100", lambda v: v >= 100),
+    ("tuned MPC mean", "solve_time.tuned.mean_ms", "ms", "<= 20", lambda v: v <= 20),
+    ("tuned MPC p99", "solve_time.tuned.p99_ms", "ms", "<= 60", lambda v: v <= 60),
+    ("tuned MPC max", "solve_time.tuned.max_ms", "ms", "", None),
+    ("tuned MPC mean iterations", "solve_time.tuned.mean_iters", "", "", None),
+    ("tuned MPC fallbacks", "solve_time.tuned.fallback_fraction", "fraction", "<= 0.01", lambda v: v <= 0.01),
+    ("naive Opti mean", "solve_time.naive.mean_ms", "ms", "", None),
+    ("FATROP mean", "solve_time.fatrop.mean_ms", "ms", "", None),
+    ("ratio naive / tuned (medians)", "solve_time.ratio_naive_over_tuned", "x", ">= 3", lambda v: v >= 3),
+    ("first-input abs diff, steering rate", "fidelity.first_input_abs_diff.steer_rate", "rad/s", "", None),
+    ("first-input abs diff, jerk", "fidelity.first_input_abs_diff.jerk", "m/s^3", "", None),
+    ("predicted path RMS diff", "fidelity.pred_rms_m", "m", "", None),
+    ("cost gap JAX vs IPOPT", "fidelity.cost_gap_pct", "%", "", None),
+    ("solo lap time diff", "fidelity.lap_time_diff_pct", "%", "abs <= 2", lambda v: abs(v) <= 2),
+    ("max path deviation", "fidelity.max_path_dev_m", "m", "<= 1.0", lambda v: v <= 1.0),
+    ("training peak RSS", "memory.train_peak_rss_mb", "MB", "<= 8192", lambda v: v <= 8192),
+]
+
+
+def table(summary: dict) -> str:
+    """table.md: the figures, their targets (issue 5) and the machine."""
+    m = summary.get("machine", {})
+    run = summary.get("run", {})
+    lines = [
+        "# Benchmarks (`python -m benchmarks`)",
+        "",
+        f"Mode **{run.get('mode')}**, {run.get('wall_s')} s wall; {m.get('cpu')}, {m.get('cores')} cores "
+        f"({m.get('cores_usable')} usable), {m.get('device')}, Python {m.get('python')}, "
+        + ", ".join(f"{k} {v}" for k, v in (m.get("versions") or {}).items() if v)
+        + f"; load average {m.get('load_average_start')} at the start, {run.get('load_average_end')} at the end; "
+        f"{m.get('date_utc')}.",
+        "",
+        "Ratios are measured side by side in this one run; absolute times depend on the machine and its load.",
+        "",
+        "| figure | value | unit | target (issue 5) | met |",
+        "| --- | ---: | --- | --- | --- |",
+    ]
+    for label, key, unit, target, check in ROWS:
+        v = _get(summary, key)
+        met = ""
+        if check is not None and _is_finite_number(v):
+            met = "yes" if check(v) else "no"
+        lines.append(f"| {label} | {_fmt(v)} | {unit} | {target} | {met} |")
+    fatrop = _get(summary, "solve_time.fatrop.status")
+    if fatrop:
+        lines += ["", f"FATROP: {fatrop}."]
+    notes = run.get("notes") or []
+    if notes:
+        lines += ["", "Notes:", ""] + [f"* {n}" for n in notes]
+    return "\n".join(lines) + "\n"
+
+
+def write(out_dir, summary: dict) -> tuple[Path, Path]:
+    """Write ``summary.json`` and ``table.md`` into ``out_dir`` atomically; returns their paths."""
+    out = Path(out_dir)
+    clean = sanitize(summary)
+    js, md = out / "summary.json", out / "table.md"
+    atomic_write(js, json.dumps(clean, indent=1, allow_nan=False) + "\n")
+    atomic_write(md, table(clean))
+    return js, md
