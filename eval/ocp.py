@@ -15,7 +15,11 @@ Layout (stage-ordered, the order FATROP would also need)::
 ``F`` is :func:`jaxrace.vehicle.rk4_step` with ``cfg.substeps`` sub-steps, ``h`` is
 :func:`jaxrace.mpc.path_constraints` (slip angles inside the sliding angle, Fx inside the friction circle),
 the objective is ``J_prog + sum_k (J_input + J_smooth)(u_k) + sum_{k>=1} (J_safe + J_avoid)(x_k) +
-lambda_ref J_ref`` exactly as :func:`jaxrace.mpc.total_cost` sums it. ``lambda_ref`` is a parameter, so the
+lambda_ref J_ref + J_term(x_N)`` exactly as :func:`jaxrace.mpc.total_cost` sums it (``J_term`` the soft
+terminal speed limit of :func:`jaxrace.mpc.terminal_cost`, with ``v_term`` from
+:func:`jaxrace.mpc.terminal_speed_limit` at the warm start's last frame), plus the exact penalty of the slacks
+that soften the friction constraints of the first ``SolverOptions.soft_nodes`` nodes (appended to ``w`` after
+the stage-ordered block). ``lambda_ref`` is a parameter, so the
 benchmark (0) and the proposed controller share one compiled solver.
 
 Real-time rules (seed Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and

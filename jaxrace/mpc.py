@@ -4,7 +4,7 @@ fixed-iteration JAX solver (training) — seed eq. (15)–(16).
 The optimal control problem over ``N`` intervals of ``dt`` seconds, states ``x_0..x_N`` and inputs
 ``u_0..u_{N-1}``::
 
-    min  J_prog + J_safe + J_avoid + J_input + J_smooth + lambda_ref J_ref
+    min  J_prog + J_safe + J_avoid + J_input + J_smooth + lambda_ref J_ref + J_term
     s.t. x_0 = x_init,  x_{k+1} = RK4(x_k, u_k)                         (single-track + Fiala, eq. (3))
          |alpha_j(x_k)| <= alpha_sl,j(x_k),  |Fx_j(x_k)| <= mu_j Fz_j(x_k)   j in {f, r}   (friction, eq. (16))
          v_min <= vx_k <= v_max, |delta_k| <= delta_max, ax_min <= ax_k <= ax_max          (state bounds)
@@ -30,6 +30,12 @@ distance to the other car's predicted pose. ``J_input`` is ``u^T R u`` on inputs
 **J_ref (eq. (15)).** Reference points ``(X_i, Y_i)`` with tangent heading ``psi_i`` and weight ``w_i`` are
 attached to nodes ``k_i``; the error ``P_{k_i} - P_i`` is split into its tangential part (weight ``Q_s``) and
 normal part (``Q_d``), scaled by ``lambda_ref``. The benchmark is the same problem with ``lambda_ref = 0``.
+
+**Terminal speed (J_term).** A 3 s horizon without a terminal condition sees a hairpin after a long straight
+only with its last nodes, whose soft track violation costs less than the progress braking gives up: the car
+arrives too fast. ``J_term = w_terminal max(0, vx_N - v_term)^2`` with ``v_term`` the speed from which the
+road ``terminal_preview_m`` beyond the horizon can still be driven (:func:`terminal_speed_limit`) is a soft
+terminal set; it is active when ``MPCParams.v_term`` is given (the exact MPC of ``eval`` always gives it).
 
 Everything below is written against :mod:`jaxrace.backend` and evaluates on JAX arrays and CasADi symbols.
 """

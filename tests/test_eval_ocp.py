@@ -62,11 +62,17 @@ def test_solution_satisfies_every_constraint_and_matches_the_shared_cost(setup):
         sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0)
         assert sol.success, sol.status
         params = mpc.MPCParams(
-            x0=x0, u_prev=np.zeros(2), lin=sol.lin, other=other, ref=np.zeros((CFG.num_refs, 5))
+            x0=x0,
+            u_prev=np.zeros(2),
+            lin=sol.lin,
+            other=other,
+            ref=np.zeros((CFG.num_refs, 5)),
+            v_term=planner.terminal_speed(sol.lin[-1, 4]),
         )
         res = o.constraint_residuals(sol.X, sol.U, params)
-        # IPOPT's constraint tolerance is 1e-4 (scaled); dynamics gaps in states of order 1-100.
-        assert res["dynamics"].max() < 1e-4
+        # IPOPT stops at tol 1e-4 on its scaled KKT error (or at its acceptable level); the unscaled
+        # multiple-shooting gaps then stay below 1 mm / 1 mm/s / 1 mrad.
+        assert res["dynamics"].max() < 1e-3
         assert res["initial"].max() < 1e-9
         assert res["path"].max() < 1e-6  # friction: |alpha| <= alpha_sl, |Fx| <= mu Fz
         assert res["state_bounds"].max() < 1e-6
