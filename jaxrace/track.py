@@ -291,7 +291,10 @@ def from_centerline(
             return np.asarray(out[0]), np.asarray(out[1])
     else:
         bc = "periodic" if closed else "not-a-knot"
-        sx, sy = interpolate.CubicSpline(chord, xs, bc_type=bc), interpolate.CubicSpline(chord, ys, bc_type=bc)
+        sx, sy = (
+            interpolate.CubicSpline(chord, xs, bc_type=bc),
+            interpolate.CubicSpline(chord, ys, bc_type=bc),
+        )
 
         def ev(t, der=0):
             return sx(t, der), sy(t, der)
