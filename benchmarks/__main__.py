@@ -112,6 +112,14 @@ def run(cfg) -> dict:
     fatrop = (summary.get("solve_time") or {}).get("fatrop") or {}
     if isinstance(fatrop, dict) and "status" in fatrop:
         notes.append(f"FATROP: {fatrop['status']}")
+    spread = ((summary.get("fidelity") or {}).get("details") or {}).get("spread") or {}
+    own = spread.get("jax_own_cost_vs_total_cost_rel_median")
+    if isinstance(own, float) and own > 1e-3:
+        notes.append(
+            f"JAX MPC: its own cost differs from jaxrace.mpc.total_cost of its plan (median relative gap {own:.3g}): "
+            "it does not optimise a term these problems carry (such as J_term with MPCParams.v_term), so the "
+            "cost gap mixes model and solver; see fidelity.details.spread.cost_gap_pct_without_terminal_term."
+        )
     notes.append(
         "GPU (issue 5, item 5): measured only where a device machine is lent; see the README for such figures."
     )

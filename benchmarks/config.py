@@ -36,8 +36,8 @@ class BenchConfig:
       jax_repeats: timed runs per num_envs; train.bench.measure reports the fastest.
       casadi_steps: control steps of the CasADi/IPOPT duel on a generated track (step 0, the initialisation
         solves, is not timed).
-      casadi_windows: the timed CasADi steps are split into this many equal windows; the fastest window is
-        compared with the fastest JAX run (like for like), the mean rate is reported too.
+      casadi_windows: the timed CasADi steps are also reported as this many equal windows' rates (the work
+        per step changes along a duel; the reported rate is over all timed steps).
       codegen: compile the IPOPT MPCs' functions to C as eval does (cached in build/casadi; about 40 s per car
         when the cache is cold); off: CasADi's SX virtual machine.
       track: the shipped track of the solve-time and fidelity closed loops.

@@ -9,11 +9,14 @@
   that needs no trained file), the opponent's IPOPT MPC with its multi-start attack, the float64 plant —
   on a procedurally generated track (:func:`jaxrace.trackgen.generate`, the env's generator), one control
   step at a time in Python. Step 0 (the initialisation solves, made before the clock starts in eval) is not
-  timed; the other steps are split into ``casadi_windows`` windows and the fastest window's rate is compared
-  with the fastest JAX run (the same estimator on both sides); the mean rate is reported as well.
+  timed; the rate is the timed steps over their total time. Not the fastest window: the work per step
+  changes along a duel (the opponent solves three problems per step while it attacks, one otherwise), so a
+  window's rate measures the phase of the duel, not the machine's noise; the per-window rates
+  (``casadi_windows``) are reported for that reason.
 
 ``ratio_jax_best_over_casadi`` is the best JAX rate over ``num_envs`` divided by the CasADi rate, both
-measured in the same process minutes apart.
+measured in the same process minutes apart. ``details.env_only_minutes_for_2M_steps`` is the time the best
+JAX rate needs for the seed's 2M training steps without any SGD (a lower bound on the training time).
 """
 
 from __future__ import annotations
@@ -102,8 +105,8 @@ def casadi_loop(cfg: BenchConfig) -> dict:
     windows = np.array_split(step_s, cfg.casadi_windows)
     window_rates = [len(w) / float(np.sum(w)) for w in windows if len(w)]
     return {
-        "steps_per_s": max(window_rates),
-        "mean_steps_per_s": len(step_s) / float(np.sum(step_s)),
+        "steps_per_s": len(step_s) / float(np.sum(step_s)),
+        "fastest_window_steps_per_s": max(window_rates),
         "window_steps_per_s": window_rates,
         "timed_steps": int(len(step_s)),
         "build_s": round(build_s, 2),
@@ -134,7 +137,8 @@ def run(cfg: BenchConfig) -> dict:
             "jax_reset_compile_and_run_s": jx["reset_compile_and_run_s"],
             "jax_rows": jx["rows"],
             "casadi": ca_loop,
-            "ratio_jax_best_over_casadi_mean_rate": best / ca_loop["mean_steps_per_s"],
+            "casadi_estimator": "timed steps / their total time (steps 1..T-1 of one duel)",
+            "env_only_minutes_for_2M_steps": 2e6 / best / 60.0,
             "standin": cfg.standin,
         },
     }
