@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from jaxrace import trackio
 
 # The layout of issue 5: every leaf a finite number (the FATROP block may instead be {"status": "..."} where
 # FATROP does not reach the tuned optimum). Blocks may carry extra keys (``details``, ``status``, ...).
@@ -84,22 +84,8 @@ def sanitize(obj):
     return obj
 
 
-def atomic_write(path, text: str):
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="\n") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+# One atomic text writer for the project (temp file in the same folder, then os.replace).
+atomic_write = trackio.atomic_write_text
 
 
 def _get(d, dotted):

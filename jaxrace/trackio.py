@@ -300,7 +300,7 @@ def load_csv(path, closed: bool = True, ds: float = 1.0, name: str | None = None
 # --------------------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path, text: str):
+def atomic_write_text(path, text: str):
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -329,7 +329,7 @@ def write_points(path, x, y, w_right, w_left, xy_decimals: int = 6, width_decima
     """
     fmt = f"{{:.{xy_decimals}f}},{{:.{xy_decimals}f}},{{:.{width_decimals}f}},{{:.{width_decimals}f}}\n"
     body = "".join(fmt.format(*row) for row in zip(x, y, w_right, w_left, strict=True))
-    _atomic_write(path, HEADER + "\n" + body)
+    atomic_write_text(path, HEADER + "\n" + body)
 
 
 def save_csv(track, path, xy_decimals: int = 6, width_decimals: int = 4):
@@ -433,4 +433,4 @@ def save_segments(segments, path, comment: str = ""):
     """Write segments (a sequence of :class:`Segment`) as CSV, atomically; ``comment`` lines go on top."""
     head = "".join(f"# {ln}\n" for ln in comment.splitlines())
     body = "".join(f"{g.id},{g.start_s:.1f},{g.entry_s:.1f},{g.corner_s:.1f},{g.corner}\n" for g in segments)
-    _atomic_write(path, head + ",".join(SEGMENT_COLUMNS) + "\n" + body)
+    atomic_write_text(path, head + ",".join(SEGMENT_COLUMNS) + "\n" + body)
