@@ -20,13 +20,11 @@ warm-started from. Reported (means over the states; spreads in ``details``):
 start/finish line at :func:`eval.closed_loop.start_speed` in steady cornering, on the same float64 plant
 (:func:`eval.closed_loop.plant_step`): IPOPT through :class:`eval.ocp.Planner` exactly as
 :func:`eval.closed_loop.solo_lap` drives it (that function returns no trajectory, hence this loop), the JAX
-MPC wired as the training env wires it (:func:`jaxrace.env.initial_guess` on the first step, frames along the
-shifted previous plan by :func:`jaxrace.mpc.track_frames`, the shifted plan as the next warm start and the
-fallback; no terminal speed limit, as the env gives none). ``lap_time_diff_pct = 100 (T^JAX - T^IPOPT) /
+MPC wired as the training env wires it (:func:`jaxrace.env.initial_guess` on the first step, frames and
+terminal speed limit along the shifted previous plan by :func:`jaxrace.mpc.problem_frames` — the function
+eval's Planner calls —, the shifted plan as the next warm start and the fallback). ``lap_time_diff_pct = 100 (T^JAX - T^IPOPT) /
 T^IPOPT``; ``max_path_dev_m`` is the largest distance from a point of either path to the other path (Hausdorff
-distance of the densified polylines). A third lap, ``details.eval_frames_lap``, drives the JAX MPC with the
-frames taken as the eval Planner takes them (its projection window and step bound), to tell the wiring's
-share of the gap from the solver's.
+distance of the densified polylines).
 """
 
 from __future__ import annotations
@@ -63,7 +61,7 @@ class JaxController:
         with common.x32():
             self.track = common.track_as(track64, np.float32)
         self._solve = jax.jit(lambda p, U: fn(p, U, vp, cfg, solver))
-        self.set_frames()
+        self._frames = jax.jit(lambda trk, X, s: mpc.problem_frames(trk, X, s, vp, cfg))
         self._start = jax.jit(
             lambda trk, x: env_lib.initial_guess(trk, x, track_lib.frenet_state(trk, x), cfg.horizon, cfg.dt)
         )
@@ -73,13 +71,6 @@ class JaxController:
     def reset(self):
         self.U_warm = self.X_warm = self.s_warm = None
         self.fallbacks = 0
-
-    def set_frames(self, window: int | None = None, max_step: float | None = None):
-        """How the track frames are taken along the shifted previous plan: :func:`jaxrace.mpc.track_frames`
-        with its defaults (``window=None``: as the training env calls it) or with ``window`` and ``max_step``
-        (as :class:`eval.ocp.Planner` calls it). The compiled solver is kept."""
-        kw = {} if window is None else {"window": window, "max_step": max_step}
-        self._frames = jax.jit(lambda trk, X, s: mpc.track_frames(trk, X, s, **kw))
 
     def solve(self, params: mpc.MPCParams, U_warm) -> jmpc.JSolution:
         """One solve in float32 (``params`` and ``U_warm`` are cast); the first call compiles."""
@@ -97,13 +88,14 @@ class JaxController:
             x32 = jnp.asarray(np.asarray(x, np.float32))
             if self.U_warm is None:
                 self.U_warm, self.X_warm, self.s_warm = self._start(self.track, x32)
-            lin = self._frames(self.track, self.X_warm, self.s_warm)
+            lin, v_term = self._frames(self.track, self.X_warm, self.s_warm)
             params = mpc.MPCParams(
                 x0=x32,
                 u_prev=jnp.asarray(np.asarray(u_prev, np.float32)),
                 lin=lin,
                 other=jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32),
                 ref=references.no_references(self.cfg),
+                v_term=v_term,
             )
         sol = self.solve(params, self.U_warm)
         with common.x32():
@@ -304,14 +296,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     bar.close()
     jax_fallbacks = ctrl.fallbacks
 
-    # ---- diagnostic: the JAX MPC with eval's frames (the Planner's window and step bound) ----
-    ctrl.reset()
-    ctrl.set_frames(planner.frame_window, planner.frame_step_factor * cars.vp_ego.v_max * mcfg.dt)
-    bar, prog = bar_for("solo lap: JAX MPC, eval's frames")
-    lap_e = drive(track, cars.vp_ego, ctrl, distance, cfg.lap_max_time_s, prog)
-    bar.close()
-
-    t_i, t_j, t_e = lap_i["time_s"], lap_j["time_s"], lap_e["time_s"]
+    t_i, t_j = lap_i["time_s"], lap_j["time_s"]
     return {
         "first_input_abs_diff": per_state["first_input_abs_diff"],
         "pred_rms_m": per_state["pred_rms_m"],
@@ -333,15 +318,5 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "lap_wall_s": {"ipopt": round(lap_i["wall_s"], 1), "jax": round(lap_j["wall_s"], 1)},
             "ipopt_lap_fallbacks": planner.num_fallbacks,
             "jax_lap_fallbacks": jax_fallbacks,
-            "eval_frames_lap": {
-                "what": "the JAX MPC with the track frames taken as eval.ocp.Planner takes them (window "
-                f"{planner.frame_window}, step bound {planner.frame_step_factor} v_max dt) instead of as the "
-                "training env does: separates the wiring from the solver",
-                "lap_time_s": t_e,
-                "lap_time_diff_pct": 100.0 * (t_e - t_i) / t_i,
-                "max_path_dev_m": hausdorff(lap_i["xy"], lap_e["xy"]),
-                "off_track_steps": lap_e["off_track_steps"],
-                "fallbacks": ctrl.fallbacks,
-            },
         },
     }

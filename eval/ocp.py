@@ -579,7 +579,7 @@ def shift_duals(lam_x, lam_g, N: int):
     return new_lx, new_lg
 
 
-_frames = jax.jit(mpc.track_frames, static_argnames=("window", "max_step"))
+_problem_frames = jax.jit(mpc.problem_frames, static_argnames=("cfg",))
 _frenet = jax.jit(track_lib.frenet_state, static_argnames=("window",))
 _v_term = jax.jit(mpc.terminal_speed_limit, static_argnames=("cfg", "samples"))
 
@@ -630,9 +630,9 @@ class Planner:
       track: the track (JAX pytree; float64 leaves).
       reproject_first: after the initialisation solve, recompute the frames along its solution and solve
         once more, so the first plan is not linearised about the crude roll-forward guess.
-      frame_window: projection search half-width around the shifted previous frames [samples].
-      frame_step_factor: frames advance at most ``frame_step_factor * v_max * dt`` per node
-        (:func:`jaxrace.mpc.track_frames`' ``max_step``; 1.5 covers the inside of any bend here).
+
+    The frames and ``v_term`` come from :func:`jaxrace.mpc.problem_frames`, the function the training env
+    calls (projection window and step bound in :class:`jaxrace.mpc.MPCConfig`).
     """
 
     def __init__(
@@ -640,13 +640,9 @@ class Planner:
         ocp: Ocp,
         track: track_lib.Track,
         reproject_first: bool = True,
-        frame_window: int = 15,
-        frame_step_factor: float = 1.5,
         warm_from_iterate: bool = True,
     ):
         self.warm_from_iterate = warm_from_iterate
-        self.frame_window = frame_window
-        self.frame_step_factor = frame_step_factor
         self.ocp = ocp
         self.track = track
         self.reproject_first = reproject_first
@@ -660,14 +656,13 @@ class Planner:
         self.num_fallbacks = 0
         self.num_steps = 0
 
-    def frames(self, X, s_guess) -> np.ndarray:
-        """Local track frames (N+1, 7) along ``X`` (:func:`jaxrace.mpc.track_frames`)."""
-        cfg = self.ocp.cfg
-        max_step = self.frame_step_factor * self.ocp.vp.v_max * cfg.dt
-        lin = _frames(
-            self.track, jnp.asarray(X), jnp.asarray(s_guess), window=self.frame_window, max_step=max_step
+    def frames(self, X, s_guess) -> tuple[np.ndarray, float]:
+        """Local track frames (N+1, 7) along ``X`` and ``v_term`` at the last one
+        (:func:`jaxrace.mpc.problem_frames`)."""
+        lin, v_term = _problem_frames(
+            self.track, jnp.asarray(X), jnp.asarray(s_guess), self.ocp.vp, cfg=self.ocp.cfg
         )
-        return np.asarray(lin, np.float64)
+        return np.asarray(lin, np.float64), float(v_term)
 
     def terminal_speed(self, s_N) -> float:
         """:func:`jaxrace.mpc.terminal_speed_limit` at the warm start's last frame [m/s]."""
@@ -702,20 +697,20 @@ class Planner:
             # The previous plan, shifted; once its inputs are used up (N - 1 fallbacks in a row) there is no
             # plan left and the neutral input applies.
             plan = shift_primal(*self.plan)
-        lin = self.frames(warm.X, warm.s_bar)
+        lin, v_term = self.frames(warm.X, warm.s_bar)
         params = mpc.MPCParams(
             x0=x0,
             u_prev=np.asarray(u_prev, np.float64),
             lin=lin,
             other=np.asarray(other),
             ref=np.asarray(ref),
-            v_term=self.terminal_speed(lin[-1, 4]),
+            v_term=v_term,
         )
         sol = self.ocp.solve(params, warm, lambda_ref, fallback_plan=plan, init=init)
         if init and self.reproject_first and sol.success:
             # Re-linearise the frames about the first solution and solve again (one extra solve per run).
-            lin2 = self.frames(sol.X, lin[:, 4])
-            params2 = dataclasses.replace(params, lin=lin2, v_term=self.terminal_speed(lin2[-1, 4]))
+            lin2, v_term2 = self.frames(sol.X, lin[:, 4])
+            params2 = dataclasses.replace(params, lin=lin2, v_term=v_term2)
             sol2 = self.ocp.solve(params2, sol.guess, lambda_ref, init=True)
             sol2.solve_ms += sol.solve_ms
             sol2.cpu_ms += sol.cpu_ms

@@ -313,12 +313,14 @@ def ego_problem(
     """
     refs = references.action_to_references(action, ego_frenet, track, mpc_cfg, ref_cfg, vp)
     other = mpc.predict_constant_speed(track, opp_frenet, mpc_cfg.horizon, mpc_cfg.dt)
+    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
     params = mpc.MPCParams(
         x0=x0,
         u_prev=u_prev,
-        lin=mpc.track_frames(track, X_guess, s_guess),
+        lin=lin,
         other=mpc.with_activity(other),
         ref=refs["ref"].astype(x0.dtype),
+        v_term=v_term.astype(x0.dtype),
     )
     return params, refs
 
@@ -332,16 +334,19 @@ def opponent_problem(
     ego_plan_X,
     mpc_cfg: mpc.MPCConfig,
     preview_steps: int,
+    vp: vehicle.VehicleParams,
 ):
     """The opponent's MPC problem of one control step: no J_ref; the ego predicted by the first
     ``preview_steps`` nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed."""
     other = mpc.preview_prediction(track, ego_plan_X, mpc_cfg.horizon, mpc_cfg.dt, preview_steps)
+    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
     return mpc.MPCParams(
         x0=x0,
         u_prev=u_prev,
-        lin=mpc.track_frames(track, X_guess, s_guess),
+        lin=lin,
         other=mpc.with_activity(other),
         ref=references.no_references(mpc_cfg, x0.dtype),
+        v_term=v_term.astype(x0.dtype),
     )
 
 
@@ -510,8 +515,9 @@ class RaceEnv(brax_base.Env):
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             p_o = opponent_problem(
-                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, cfg.opp_mpc, cfg.preview_steps
-            )
+                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, cfg.opp_mpc, cfg.preview_steps,
+                cfg.opp_vehicle,
+            )  # fmt: skip
             sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, cfg.opp_mpc, cfg.opp_solver)
             U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
             X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
@@ -532,8 +538,10 @@ class RaceEnv(brax_base.Env):
             i, car, vp, ref = inp
             preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
             other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
-            lin = jnp.where(i == 0, p_e.lin, mpc.track_frames(track, car.X_warm, car.s_warm))
-            params = mpc.MPCParams(x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref)
+            lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
+            lin = jnp.where(i == 0, p_e.lin, lin_o)
+            v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
+            params = mpc.MPCParams(x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref, v_term=v_term)
             sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver)
             U = jnp.where(sol.finite, sol.U, car.U_warm)
             X = jnp.where(sol.finite, sol.X, car.X_warm)

@@ -11,7 +11,7 @@ iterative LQR (DDP without the dynamics' second derivatives):
   in the state, ``z_k = [x_k, v_{k-1}]`` (10,), ``z_{k+1} = [RK4(x_k, u_k), v_k]``, ``v_{-1} = u_prev/u_max``.
 * **Stage costs** ``l_k(z_k, v_k)`` for k = 0..N-1 and ``l_N(z_N)`` regroup the terms of
   :func:`jaxrace.mpc.total_cost` per node (``node_cost`` and ``reference_cost`` at x_k for k >= 1,
-  ``input_cost`` of interval k, ``progress_cost`` at N) plus the constraint penalty
+  ``input_cost`` of interval k, ``progress_cost`` and, with ``v_term``, ``terminal_cost`` at N) plus the constraint penalty
   ``P(x_k) = w_pen sum_j max(0, g_j(x_k))^2`` at nodes 1..N; :func:`merit` sums them and a test checks the
   sum against :func:`jaxrace.mpc.total_cost`. The smooth terms enter the backward pass with their full
   Hessians (``jax.hessian``, 12 x 12); the linear terminal progress term and the non-convex tube/avoidance
@@ -237,10 +237,14 @@ def _stage_cost(w_k, node, ref, scale, vp, cfg):
     return cost + mpc.input_cost(v_k * scale, vprev_k * scale, vp, cfg, XP)
 
 
-def _terminal_cost(x_N, node_N, x_0, lin_0, ref, vp, cfg):
-    """Smooth part of ``l_N``: the state terms at node N plus ``progress_cost``."""
+def _terminal_cost(x_N, node_N, x_0, lin_0, ref, v_term, vp, cfg):
+    """Smooth part of ``l_N``: the state terms at node N plus ``progress_cost`` and, when ``v_term`` is
+    given, the terminal speed penalty ``terminal_cost``."""
     cost = _state_cost(x_N, node_N, ref, vp, cfg)
-    return cost + mpc.progress_cost(x_N, node_N[0], x_0, lin_0, cfg, XP)
+    cost = cost + mpc.progress_cost(x_N, node_N[0], x_0, lin_0, cfg, XP)
+    if v_term is not None:
+        cost = cost + mpc.terminal_cost(x_N, v_term, cfg, XP)
+    return cost
 
 
 def _node_data(params: mpc.MPCParams, cfg: mpc.MPCConfig):
@@ -269,7 +273,7 @@ def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: Sol
     W = _stage_inputs(X, V, params.u_prev / scale)
     stage = jax.vmap(lambda w, nd: _stage_cost(w, nd, params.ref, scale, vp, cfg))
     J = jnp.sum(stage(W, _take(node, slice(0, N)))) + _terminal_cost(
-        X[N], _take(node, N), X[0], params.lin[0], params.ref, vp, cfg
+        X[N], _take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
     )
     P = jnp.sum(jax.vmap(lambda x: constraint_penalty(x, vp, cfg, solver))(X[1:]))
     return J, P
@@ -375,7 +379,7 @@ def _derivatives(X, V, params, scale, vp, cfg, solver):
     h = jax.vmap(jax.hessian(stage))(W, nodes)
 
     def term(x):
-        return _terminal_cost(x, _take(node, N), X[0], params.lin[0], params.ref, vp, cfg)
+        return _terminal_cost(x, _take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg)
 
     gx_N = jax.grad(term)(X[N])
     hx_N = jax.hessian(term)(X[N])

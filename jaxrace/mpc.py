@@ -86,6 +86,10 @@ class MPCConfig:
       terminal_grip: fraction of the front friction ``mu_f g`` assumed for cornering and braking beyond the
         horizon when computing ``v_term`` (:func:`terminal_speed_limit`) [-].
       terminal_preview_m: how far beyond the horizon's end the road is checked for ``v_term`` [m].
+      frame_window: projection search half-width of the track frames around the guess's arc lengths
+        [samples] (:func:`problem_frames`).
+      frame_step_factor: the frames advance at most ``frame_step_factor * v_max * dt`` per node
+        (:func:`track_frames`' ``max_step``; 1.5 covers the inside of every bend of the shipped tracks).
     """
 
     horizon: int = 30
@@ -111,6 +115,8 @@ class MPCConfig:
     w_terminal: float = 50.0
     terminal_grip: float = 0.85
     terminal_preview_m: float = 150.0
+    frame_window: int = 15
+    frame_step_factor: float = 1.5
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -127,6 +133,11 @@ class MPCConfig:
         if bad:
             raise ValueError(
                 f"MPCConfig.ref_nodes {self.ref_nodes}: nodes {bad} lie outside the horizon 1..{self.horizon}"
+            )
+        if self.frame_window < 1 or self.frame_step_factor <= 0:
+            raise ValueError(
+                f"MPCConfig.frame_window must be >= 1 and frame_step_factor > 0, got {self.frame_window}, "
+                f"{self.frame_step_factor}"
             )
         for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d", "w_terminal"):
             if getattr(self, name) < 0:
@@ -343,6 +354,16 @@ def terminal_speed_limit(
     kappa = jnp.abs(track_lib.interp(track, s_N + ds)["kappa"])
     v2 = a / jnp.maximum(kappa, 1e-6) + 2.0 * a * ds
     return jnp.minimum(jnp.sqrt(jnp.min(v2)), vp.v_max)
+
+
+def problem_frames(track: track_lib.Track, X_guess, s_guess, vp: vehicle.VehicleParams, cfg: MPCConfig):
+    """The track data of one solve, as both the training env and eval's IPOPT loop take it: the frames
+    (N+1, 7) along the guess ``X_guess`` (:func:`track_frames` with ``cfg.frame_window`` and the step bound
+    ``cfg.frame_step_factor * v_max * dt``) and ``v_term`` () at the last frame (:func:`terminal_speed_limit`).
+    One definition, so the training MPC and the evaluation MPC see the same problem."""
+    max_step = cfg.frame_step_factor * vp.v_max * cfg.dt
+    lin = track_frames(track, X_guess, s_guess, window=cfg.frame_window, max_step=max_step)
+    return lin, terminal_speed_limit(track, lin[-1, 4], vp, cfg)
 
 
 def predict_constant_speed(track: track_lib.Track, fr: dict, horizon: int, dt: float, start: int = 0):

@@ -559,6 +559,11 @@ def test_shared_wiring_matches_references_module(env):
     direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle)
     np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
     assert params.lin.shape == (cfg.ego_mpc.horizon + 1, mpc.LIN_DIM)
+    # The frames and the terminal speed limit are eval's: jaxrace.mpc.problem_frames (eval.ocp.Planner).
+    lin, v_term = mpc.problem_frames(tr, race.ego.X_warm, race.ego.s_warm, cfg.ego_vehicle, cfg.ego_mpc)
+    np.testing.assert_allclose(np.asarray(params.lin), np.asarray(lin), rtol=1e-6)
+    assert float(params.v_term) == pytest.approx(float(v_term))
+    assert 0.0 < float(v_term) <= float(cfg.ego_vehicle.v_max)
     assert params.other.shape == (cfg.ego_mpc.horizon + 1, mpc.OTHER_DIM)
     assert float(jnp.min(params.other[:, 3])) == 1.0
 

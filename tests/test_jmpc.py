@@ -112,12 +112,14 @@ def test_merit_equals_total_cost_with_every_term_active():
     # The other car sits on the plan (avoidance active at early and late nodes; only <= 12 count).
     other = jnp.concatenate([X[:, :3] + jnp.array([1.0, 0.5, 0.0]), jnp.ones((N + 1, 1))], axis=1)
     ref = jnp.stack([jnp.array([X[k, 0] + 2.0, X[k, 1] - 1.0, 1.0, 1.0, 1.0]) for k in cfg.ref_nodes])
-    p = mpc.MPCParams(x0=x0, u_prev=jnp.array([0.05, -3.0]), lin=lin, other=other, ref=ref)
+    # v_term below the terminal speed: the terminal speed penalty J_term is active too.
+    v_term = jnp.asarray(float(X[N, 3]) - 3.0, jnp.float32)
+    p = mpc.MPCParams(x0=x0, u_prev=jnp.array([0.05, -3.0]), lin=lin, other=other, ref=ref, v_term=v_term)
     J, P = jax.jit(jmpc.merit_terms, static_argnums=(4, 5))(X, U / jmpc.input_scale(VP), p, VP, cfg, SOLVER)
     expected = jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p, VP, cfg)
     assert float(J) == pytest.approx(float(expected), rel=1e-5, abs=1e-3)
-    # ... and the avoidance and reference terms really contributed.
-    p_off = p.replace(other=other.at[:, 3].set(0.0), ref=ref.at[:, 4].set(0.0))
+    # ... and the avoidance, reference and terminal terms really contributed.
+    p_off = p.replace(other=other.at[:, 3].set(0.0), ref=ref.at[:, 4].set(0.0), v_term=None)
     assert (
         abs(float(expected) - float(jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p_off, VP, cfg))) > 1.0
     )
