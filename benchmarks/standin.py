@@ -1,14 +1,15 @@
 """Cheap stand-ins for the smoke mode, so that the tests can run every code path of the benchmark in about a
-minute; the figures of such a run measure nothing.
+minute; the figures of such a run measure nothing. ``tests/test_env.py`` drives the env with the same ones.
 
 * :func:`solve` — an MPC "solver" with the :class:`jaxrace.jmpc.JSolution` contract (a lane-keeping feedback
-  law; the one of ``tests/test_env.py``), for the fidelity section's JAX controller.
+  law), for the fidelity section's JAX controller and the env tests.
 * :class:`ToyEnv` — a brax env with :class:`jaxrace.env.RaceEnv`'s interface (observation and action sizes,
   metric names, ``info["race"]`` for :class:`jaxrace.env.FreshResetWrapper`) but a two-line point-mass step:
   even with the stand-in solver and track, RaceEnv's wrapped step takes ~20 s of CPU to compile per batch
   size, and the throughput section compiles four sizes. :func:`patched_env` makes :func:`train.bench.measure`
   and :func:`train.run.run` (which build their env themselves) use it.
-* :func:`track`, :func:`env_config` — an analytic track and a small env configuration that fits it.
+* :func:`track`, :func:`env_config` — an analytic track (the env tests' too) and a small env configuration
+  that fits it.
 """
 
 from __future__ import annotations

@@ -3,13 +3,13 @@
 The default tier drives the env with cheap stand-ins for the two expensive pieces — the MPC solver
 (:func:`standin_solve`: a lane-keeping feedback law with the JSolution contract) and, except where the
 generator itself is under test, the track generator (:func:`standin_track`: an analytic S-curve) — so that
-the whole module compiles in seconds. The real jmpc/trackgen wiring runs in the ``slow`` tier.
+the whole module compiles in seconds; both are :mod:`benchmarks.standin`'s, which the benchmark's smoke mode
+uses too. The real jmpc/trackgen wiring runs in the ``slow`` tier.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -18,61 +18,18 @@ import pytest
 from brax.training import replay_buffers
 from brax.training import types as brax_types
 
+from benchmarks import standin
 from jaxrace import env as env_lib
 from jaxrace import jmpc, metrics, mpc, observation, references, rewards, trackgen, vehicle
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
-# Stand-ins (tests only)
+# Stand-ins: the benchmark smoke mode's (benchmarks/standin.py), one definition
 # --------------------------------------------------------------------------------------------------------
 
-
-def standin_solve(params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver):
-    """A stand-in for jmpc.solve with its contract: steer toward the centre line of the first node's frame
-    (heading and offset feedback plus curvature feed-forward) at constant acceleration; U constant over the
-    horizon; X its RK4 rollout. Cheap to compile."""
-    x = params.x0
-    lin0 = params.lin[0]
-    _, d = mpc.local_frenet(x[0], x[1], lin0, backend_jax())
-    dpsi = track_lib.wrap_angle(x[2] - lin0[2])
-    delta_target = jnp.arctan(vp.wheelbase * lin0[3]) - 0.5 * dpsi - 0.05 * d
-    u = jnp.stack(
-        [jnp.clip((delta_target - x[6]) / cfg.dt, -vp.steer_rate_max, vp.steer_rate_max), 0.0 * x[7]]
-    )
-    U = jnp.broadcast_to(u, U_warm.shape)
-    X = jmpc.rollout(x, U, vp, cfg)
-    finite = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
-    zero = jnp.zeros((), x.dtype)
-    return jmpc.JSolution(
-        U=U,
-        X=X,
-        cost=zero,
-        penalty=zero,
-        max_violation=zero,
-        iters=jnp.zeros((), jnp.int32),
-        converged=finite,
-        finite=finite,
-        merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
-    )
-
-
-def backend_jax():
-    from jaxrace import backend
-
-    return backend.JAX
-
-
-TRACK_SAMPLES = 500
-
-
-def standin_track(key):
-    """An open S-curve track (TRACK_SAMPLES m) with a random amplitude and phase (fixed shapes)."""
-    k_a, k_p = jax.random.split(key)
-    amp = jax.random.uniform(k_a, (), minval=0.002, maxval=0.01)
-    phase = jax.random.uniform(k_p, (), minval=0.0, maxval=2 * math.pi)
-    s = jnp.arange(TRACK_SAMPLES, dtype=jnp.float32)
-    kappa = amp * jnp.sin(2 * math.pi * s / 300.0 + phase)
-    return track_lib.from_curvature(kappa, 1.0, 6.0, 6.0, name="standin")
+standin_solve = standin.solve  # jmpc.solve's contract, a lane-keeping feedback law; cheap to compile
+standin_track = standin.track  # an open S-curve of TRACK_SAMPLES m
+TRACK_SAMPLES = standin.TRACK_SAMPLES
 
 
 def small_config(**overrides) -> env_lib.EnvConfig:
