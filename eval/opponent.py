@@ -12,7 +12,8 @@ the track (J_safe) and non-smooth control (J_input + J_smooth) are penalised as 
 the ego that is usually "follow it". Whenever the ego is ahead by less than ``attack_range_m`` (and the
 pass is not yet complete), the opponent also solves from two *passing-side* candidates, one per side, each
 pulled to a line ``side_offset_m`` beside the ego's predicted path by a small J_ref bias
-(``bias_lambda``). Every candidate is then scored by the **unbiased** objective, and the best one is applied:
+(``bias_lambda``; :func:`jaxrace.references.passing_references`, the training env's opponent uses the same
+points on one heuristically chosen side). Every candidate is then scored by the **unbiased** objective, and the best one is applied:
 the opponent passes when a pass is better for its own progress, never because of the bias. Each candidate
 keeps its own warm-start chain across steps (reset when the attack ends). The reported solve time of a step is
 the sum over its solves (they run one after another here).
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import ocp as ocp_lib
-from jaxrace import mpc
+from jaxrace import mpc, references
 from jaxrace import track as track_lib
 
 
@@ -38,33 +39,13 @@ class OpponentConfig:
     Attributes:
       preview_s: how much of the ego's latest plan the opponent sees [s] (seed: 1.0 s).
       multi_start: solve the passing-side candidates when attacking.
-      attack_range_m: attack (multi-start) while ``-attack_behind_m < s_ego - s_opp < attack_range_m`` [m].
-      attack_behind_m: ... and until the opponent is this far ahead [m].
-      side_offset_m: lateral distance of a candidate's bias line from the ego's predicted path [m] (car width
-        1.92 m + the 2.9 m avoidance semi-axis would be ~ 4 m; the usable half-width limits it anyway).
-      lead_m: the bias points sit this far ahead of the ego's predicted arc length [m] (alongside, nose ahead).
-      bias_lambda: J_ref weight of the side bias [-] (small: it only selects the side).
+      passing: the attack window and the bias points (:class:`jaxrace.references.PassingConfig`, shared
+        with the training env's opponent).
     """
 
     preview_s: float = 1.0
     multi_start: bool = True
-    attack_range_m: float = 40.0
-    attack_behind_m: float = 10.0
-    side_offset_m: float = 4.0
-    lead_m: float = 5.0
-    bias_lambda: float = 0.2
-
-
-@jax.jit
-def _frenet(track, x, s_guess):
-    return track_lib.frenet_state(track, x, s_guess)
-
-
-@jax.jit
-def _side_points(track, s_pts, d_pts):
-    x, y = track_lib.frenet_to_cartesian(track, s_pts, d_pts)
-    c = track_lib.interp(track, s_pts)
-    return x, y, c["psi"], c["w_left"], c["w_right"]
+    passing: references.PassingConfig = references.PassingConfig()
 
 
 class Opponent:
@@ -82,6 +63,11 @@ class Opponent:
         self.cfg = cfg or OpponentConfig()
         self.main = ocp_lib.Planner(ocp, track)
         self.sides = {+1: ocp_lib.Planner(ocp, track), -1: ocp_lib.Planner(ocp, track)}
+        self._passing_refs = jax.jit(
+            lambda trk, other, side: references.passing_references(
+                trk, other, side, ocp.cfg, ocp.vp, self.cfg.passing
+            )
+        )
         self.reset()
 
     @property
@@ -96,26 +82,11 @@ class Opponent:
         self.num_fallbacks = 0
         self.last_choice = 0
 
-    def _bias_refs(self, other, side: int, s_guess):
-        """Reference rows (N_p, 5) beside the ego's predicted poses at the reference nodes."""
-        mcfg = self.ocp.cfg
-        nodes = np.asarray(mcfg.ref_nodes)
-        pts = np.asarray(other)[nodes]
-        fr = _frenet(
-            self.track, jnp.asarray(np.concatenate([pts[:, :3], np.zeros((len(nodes), 5))], 1)), s_guess
-        )
-        s_pts = np.asarray(fr["s"]) + self.cfg.lead_m
-        d_raw = np.asarray(fr["d"]) + side * self.cfg.side_offset_m
-        half = 0.5 * self.ocp.vp.width + mcfg.tube_margin
-        x, y, psi, wl, wr = (
-            np.asarray(a) for a in _side_points(self.track, jnp.asarray(s_pts), jnp.asarray(d_raw))
-        )
-        d_pts = np.clip(d_raw, -(wr - half), wl - half)
-        x, y, psi, _, _ = (
-            np.asarray(a) for a in _side_points(self.track, jnp.asarray(s_pts), jnp.asarray(d_pts))
-        )
-        ones = np.ones_like(x)
-        return np.stack([x, y, psi, ones, ones], axis=-1)
+    def _bias_refs(self, other, side: int):
+        """Reference rows (N_p, 5) beside the ego's predicted poses at the reference nodes
+        (:func:`jaxrace.references.passing_references`)."""
+        refs = self._passing_refs(self.track, jnp.asarray(np.asarray(other)), side)
+        return np.asarray(refs, np.float64)
 
     def step(self, x0, u_prev, other, gap_m: float) -> tuple[ocp_lib.Solution, dict]:
         """One opponent step.
@@ -138,7 +109,7 @@ class Opponent:
             self.main.plan_age,
         )  # the follow chain's state at t - 1
         main = self.main.step(x0, u_prev, other, no_ref, 0.0)
-        attack = self.cfg.multi_start and (-self.cfg.attack_behind_m < gap_m < self.cfg.attack_range_m)
+        attack = self.cfg.multi_start and bool(references.attacking(gap_m, self.cfg.passing))
         if not attack:
             if self.attacking:
                 for p in self.sides.values():
@@ -152,13 +123,12 @@ class Opponent:
             for p in self.sides.values():
                 p.plan, p.guess, p.num_steps, p.plan_age = before
         self.attacking = True
-        s_guess = None
         costs = {0: main.cost if main.success else np.inf}
         sols = {0: main}
         total_ms, total_cpu, total_it = main.solve_ms, main.cpu_ms, main.iters
         for side, planner in self.sides.items():
-            ref = self._bias_refs(other, side, s_guess)
-            sol = planner.step(x0, u_prev, other, ref, self.cfg.bias_lambda)
+            ref = self._bias_refs(other, side)
+            sol = planner.step(x0, u_prev, other, ref, self.cfg.passing.bias_lambda)
             total_ms += sol.solve_ms
             total_cpu += sol.cpu_ms
             total_it += sol.iters

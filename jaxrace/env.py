@@ -99,6 +99,12 @@ class EnvConfig:
       episode_steps: control steps per episode (seed Table I: 200 steps = 20 s).
       sim_dt: integration step of the simulator [s] (0.01: ten RK4 sub-steps per 0.1 s control step).
       opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (seed: 1.0 s).
+      opp_attack: while within the attack window, the opponent's MPC gets the passing-side bias of
+        :func:`jaxrace.references.passing_references` on the side :func:`jaxrace.references.passing_side`
+        picks (one solve; ``eval``'s opponent solves both sides and keeps the better one). Without it a
+        warm-started gradient MPC behind the ego mostly follows it, and the policy learns that a slow ego
+        is never passed.
+      passing: the attack window and bias points (shared with ``eval``'s opponent).
       terminate_on_opp_off_track: end the episode (without penalty) when the opponent's centre leaves the
         track.
       track_end_margin: an episode ends (without penalty) when a car comes this close to the end of the
@@ -117,6 +123,8 @@ class EnvConfig:
     episode_steps: int = 200
     sim_dt: float = 0.01
     opp_preview_s: float = 1.0
+    opp_attack: bool = True
+    passing: references.PassingConfig = references.PassingConfig()
     terminate_on_opp_off_track: bool = True
     track_end_margin: float = 5.0
     reward: rewards.RewardConfig = rewards.RewardConfig()
@@ -335,19 +343,39 @@ def opponent_problem(
     mpc_cfg: mpc.MPCConfig,
     preview_steps: int,
     vp: vehicle.VehicleParams,
+    attack=None,
 ):
-    """The opponent's MPC problem of one control step: no J_ref; the ego predicted by the first
-    ``preview_steps`` nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed."""
+    """The opponent's MPC problem of one control step: the ego predicted by the first ``preview_steps``
+    nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed; J_ref carries the
+    passing-side bias ``attack = (on, side, passing_cfg, lambda_ref)`` (:func:`opponent_references`), or
+    nothing when ``attack`` is None."""
     other = mpc.preview_prediction(track, ego_plan_X, mpc_cfg.horizon, mpc_cfg.dt, preview_steps)
     lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
+    if attack is None:
+        ref = references.no_references(mpc_cfg, x0.dtype)
+    else:
+        ref = opponent_references(track, other, *attack, mpc_cfg, vp).astype(x0.dtype)
     return mpc.MPCParams(
         x0=x0,
         u_prev=u_prev,
         lin=lin,
         other=mpc.with_activity(other),
-        ref=references.no_references(mpc_cfg, x0.dtype),
+        ref=ref,
         v_term=v_term.astype(x0.dtype),
     )
+
+
+def opponent_references(
+    track, other, on, side, cfg: references.PassingConfig, lambda_ref: float, mpc_cfg, vp
+):
+    """The opponent's reference block (N_p, 5): the passing-side bias points of
+    :func:`jaxrace.references.passing_references` beside the ego's prediction ``other`` (N+1, >= 2), active
+    when ``on``, their weight column ``bias_lambda / lambda_ref`` so that the solve's ``lambda_ref`` (a
+    static MPC setting) applies ``bias_lambda`` in effect."""
+    ref = references.passing_references(track, other, side, mpc_cfg, vp, cfg)
+    weight = cfg.bias_lambda / max(lambda_ref, 1e-9)
+    on = jnp.asarray(on, ref.dtype)
+    return ref.at[:, 3].set(weight).at[:, 4].set(on)
 
 
 def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
@@ -489,6 +517,12 @@ class RaceEnv(brax_base.Env):
         same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
         return same and c.ego_solver == c.opp_solver
 
+    def _opp_solve_cfg(self) -> mpc.MPCConfig:
+        """The opponent's MPC as solved: with ``opp_attack`` its J_ref weight is 1 (the bias rows carry
+        ``bias_lambda``; outside the attack window they are inactive, so the problem is the configured one)."""
+        c = self.cfg
+        return dataclasses.replace(c.opp_mpc, lambda_ref=1.0) if c.opp_attack else c.opp_mpc
+
     def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action):
         """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
         then the opponent's (a preview of the ego's NEW plan). A non-finite solution falls back to the
@@ -510,15 +544,21 @@ class RaceEnv(brax_base.Env):
             cfg.refs,
             cfg.ego_vehicle,
         )
+        # The opponent's attack (passing-side bias): on within the attack window, on a heuristic side.
+        gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
+        attack_on = references.attacking(gap, cfg.passing) & cfg.opp_attack
+        side = references.passing_side(fr_e["d"], fr_o["d"], fr_e["w_left"], fr_e["w_right"], cfg.passing)
         if not self._fusable():
             sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver)
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
+            # J_ref's weight is static in the JAX solver: the bias rows carry bias_lambda / lambda_ref.
+            opp_cfg = self._opp_solve_cfg()
             p_o = opponent_problem(
-                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, cfg.opp_mpc, cfg.preview_steps,
-                cfg.opp_vehicle,
+                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
+                cfg.opp_vehicle, (attack_on, side, cfg.passing, opp_cfg.lambda_ref),
             )  # fmt: skip
-            sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, cfg.opp_mpc, cfg.opp_solver)
+            sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
             U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
             X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
             return (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o)
@@ -527,17 +567,16 @@ class RaceEnv(brax_base.Env):
         stack = lambda a, b: jax.tree_util.tree_map(
             lambda u, v: jnp.stack([jnp.asarray(u), jnp.asarray(v)]), a, b
         )  # noqa: E731
-        xs = (
-            jnp.arange(2),
-            stack(ego, opp),
-            stack(cfg.ego_vehicle, cfg.opp_vehicle),
-            jnp.stack([p_e.ref, references.no_references(mcfg, p_e.ref.dtype)]),
-        )
+        xs = (jnp.arange(2), stack(ego, opp), stack(cfg.ego_vehicle, cfg.opp_vehicle))
 
         def one(ego_plan, inp):
-            i, car, vp, ref = inp
+            i, car, vp = inp
             preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
             other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
+            ref_o = opponent_references(
+                track, preview, attack_on, side, cfg.passing, mcfg.lambda_ref, mcfg, vp
+            )
+            ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
             lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
             lin = jnp.where(i == 0, p_e.lin, lin_o)
             v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))

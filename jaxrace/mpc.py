@@ -35,7 +35,8 @@ normal part (``Q_d``), scaled by ``lambda_ref``. The benchmark is the same probl
 only with its last nodes, whose soft track violation costs less than the progress braking gives up: the car
 arrives too fast. ``J_term = w_terminal max(0, vx_N - v_term)^2`` with ``v_term`` the speed from which the
 road ``terminal_preview_m`` beyond the horizon can still be driven (:func:`terminal_speed_limit`) is a soft
-terminal set; it is active when ``MPCParams.v_term`` is given (the exact MPC of ``eval`` always gives it).
+terminal set; it is active when ``MPCParams.v_term`` is given. Both the training env and eval's exact MPC
+take the frames and ``v_term`` from :func:`problem_frames`, so the two solvers see one problem.
 
 Everything below is written against :mod:`jaxrace.backend` and evaluates on JAX arrays and CasADi symbols.
 """

@@ -85,6 +85,83 @@ def action_to_references(
     return {"ref": ref, "s": s_ref, "d": d_ref}
 
 
+@dataclasses.dataclass(frozen=True)
+class PassingConfig:
+    """The attacking car's passing-side bias (seed Sec. IV-A: the opponent "actively attempts an overtake
+    whenever one is feasible"), shared by ``eval``'s opponent and the training env's.
+
+    A gradient-based MPC behind the ego finds the local optimum of its warm start, usually "follow it". While
+    attacking, the opponent is also pulled by a small J_ref bias toward points beside the ego's predicted path.
+
+    Attributes:
+      attack_range_m: attack while ``-attack_behind_m < s_ego - s_opp < attack_range_m`` [m].
+      attack_behind_m: ... and until the opponent is this far ahead [m].
+      side_offset_m: lateral distance of the bias points from the ego's predicted path [m] (car width
+        1.92 m + the 2.9 m avoidance semi-axis would be ~ 4 m; the usable half-width limits it anyway).
+      lead_m: the bias points sit this far ahead of the ego's predicted arc length [m] (alongside, nose ahead).
+      bias_lambda: J_ref weight of the bias [-] (small: it selects a side, the progress term does the rest).
+      commit_m: (training env) the opponent keeps the side it is on once it is this far to one side of the
+        ego; closer to the ego's line it takes the side with more room [m].
+    """
+
+    attack_range_m: float = 40.0
+    attack_behind_m: float = 10.0
+    side_offset_m: float = 4.0
+    lead_m: float = 5.0
+    bias_lambda: float = 0.2
+    commit_m: float = 1.0
+
+    def __post_init__(self):
+        for name in (
+            "attack_range_m",
+            "attack_behind_m",
+            "side_offset_m",
+            "lead_m",
+            "bias_lambda",
+            "commit_m",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PassingConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def attacking(gap_m, cfg: PassingConfig):
+    """Whether the opponent attacks at ``gap_m = s_ego - s_opp`` [m] (> 0 while the ego leads)."""
+    return (gap_m > -cfg.attack_behind_m) & (gap_m < cfg.attack_range_m)
+
+
+def passing_references(
+    track: track_lib.Track,
+    other,
+    side,
+    mpc_cfg: mpc.MPCConfig,
+    vp: vehicle.VehicleParams,
+    cfg: PassingConfig,
+):
+    """Bias points (N_p, 5) ``[X, Y, psi_c, 1, 1]`` of the attacking car: at the reference nodes ``k_i``, the
+    ego's predicted pose ``other`` (N+1, >= 2) projected onto the centre line, moved ``lead_m`` ahead and
+    ``side * side_offset_m`` across (``side`` = +1 left, -1 right), clipped to the attacker's usable width
+    (half its body plus ``mpc_cfg.tube_margin`` from the edges). Weight 1: the caller scales J_ref by
+    ``bias_lambda``."""
+    nodes = jnp.asarray(mpc_cfg.ref_nodes)
+    pts = jnp.asarray(other)[nodes]
+    s_o, d_o = track_lib.cartesian_to_frenet(track, pts[:, 0], pts[:, 1])
+    s_pts = s_o + cfg.lead_m
+    c = track_lib.interp(track, s_pts)
+    half = 0.5 * vp.width + mpc_cfg.tube_margin
+    d_pts = jnp.clip(d_o + side * cfg.side_offset_m, -(c["w_right"] - half), c["w_left"] - half)
+    x, y = track_lib.frenet_to_cartesian(track, s_pts, d_pts)
+    ones = jnp.ones_like(x)
+    return jnp.stack([x, y, c["psi"], ones, ones], axis=-1)
+
+
+def passing_side(d_ego, d_opp, w_left, w_right, cfg: PassingConfig):
+    """The training opponent's side (+1 left, -1 right): the side it is already on once it is ``commit_m``
+    beside the ego's line, else the side of the ego with more room (``w_left - d_ego`` vs ``w_right +
+    d_ego``)."""
+    room = jnp.where(w_left - d_ego >= w_right + d_ego, 1.0, -1.0)
+    return jnp.where(jnp.abs(d_opp - d_ego) > cfg.commit_m, jnp.sign(d_opp - d_ego), room)
+
+
 def no_references(mpc_cfg: mpc.MPCConfig, dtype=jnp.float32):
     """An inactive reference block (N_p, 5) for controllers without J_ref."""
     return jnp.zeros((mpc_cfg.num_refs, mpc.REF_DIM), dtype)

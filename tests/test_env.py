@@ -549,6 +549,47 @@ def test_fused_and_separate_solves_agree(env):
     np.testing.assert_allclose(
         np.asarray(out_f[1][0].other[: k + 1, :2]), np.asarray(out_f[0][3][: k + 1, :2]), atol=1e-4
     )
+    # 8 m behind, the opponent attacks: its J_ref holds the passing-side bias (the same in both paths),
+    # on its own (right) side, side_offset_m beside the ego's predicted path, weighted bias_lambda.
+    ref_f, ref_s = np.asarray(out_f[1][0].ref), np.asarray(out_s[1][0].ref)
+    np.testing.assert_allclose(ref_f, ref_s, rtol=1e-5, atol=1e-4)
+    assert np.all(ref_f[:, 4] == 1.0)
+    np.testing.assert_allclose(ref_f[:, 3], cfg.passing.bias_lambda, rtol=1e-6)
+    ego_pred_d = np.asarray(out_f[1][0].other)[list(cfg.opp_mpc.ref_nodes), 1]  # y = d on the straight
+    np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.passing.side_offset_m, atol=0.05)
+
+
+def test_opponent_attacks_only_within_the_window(env):
+    """Out of the attack window (60 m behind) the opponent's reference block is inactive; with
+    ``opp_attack=False`` it is inactive everywhere."""
+    cfg = env.cfg
+    a = jnp.zeros(env.action_size)
+
+    def opp_ref(e, gap):
+        race = handmade_state(e, 100.0, 0.0, 100.0 - gap, 0.0).info["race"]
+        tr = race.track
+        fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
+        return np.asarray(jax.jit(e._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)[1][0].ref)
+
+    assert np.all(opp_ref(env, 60.0)[:, 4] == 0.0)
+    near = opp_ref(env, 10.0)
+    assert np.all(near[:, 4] == 1.0)
+    # Level with the ego's line, the opponent takes the side with more room (equal here: left).
+    assert np.all(near[:, 1] > 2.0)
+    calm = env_lib.RaceEnv(
+        dataclasses.replace(cfg, opp_attack=False), solve_fn=standin_solve, track_fn=standin_track
+    )
+    assert np.all(opp_ref(calm, 10.0)[:, 4] == 0.0)
+
+
+def test_passing_side_rule():
+    pc = references.PassingConfig()
+    side = lambda d_e, d_o, wl=5.0, wr=5.0: float(references.passing_side(d_e, d_o, wl, wr, pc))  # noqa: E731
+    assert side(0.0, -2.0) == -1.0 and side(0.0, 2.0) == 1.0  # committed to the side it is on
+    assert side(1.0, 1.5) == -1.0  # level: more room on the right of an ego left of centre
+    assert side(-1.0, -0.5) == 1.0
+    assert bool(references.attacking(10.0, pc)) and not bool(references.attacking(45.0, pc))
+    assert bool(references.attacking(-5.0, pc)) and not bool(references.attacking(-12.0, pc))
 
 
 # --------------------------------------------------------------------------------------------------------
