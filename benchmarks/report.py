@@ -145,20 +145,6 @@ ROWS = [
     ),
     ("solo lap time diff", "fidelity.lap_time_diff_pct", "%", "abs <= 2", lambda v: abs(v) <= 2),
     ("max path deviation", "fidelity.max_path_dev_m", "m", "<= 1.0", lambda v: v <= 1.0),
-    (
-        "solo lap time diff, JAX on eval's frames",
-        "fidelity.details.eval_frames_lap.lap_time_diff_pct",
-        "%",
-        "",
-        None,
-    ),
-    (
-        "max path deviation, JAX on eval's frames",
-        "fidelity.details.eval_frames_lap.max_path_dev_m",
-        "m",
-        "",
-        None,
-    ),
     ("training peak RSS", "memory.train_peak_rss_mb", "MB", "<= 8192", lambda v: v <= 8192),
 ]
 
