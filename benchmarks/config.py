@@ -2,7 +2,7 @@
 
 * ``full`` (default, ``make bench``) — the sizes issue 5 asks for; about 10-15 minutes on an idle 2-core
   machine (XLA compiles the MPC-carrying env step once per ``num_envs``; that is most of the time).
-* ``quick`` — the same measurements with fewer steps, states and solves, every key filled: a few minutes,
+* ``quick`` — the same measurements with fewer steps, states and solves, every key filled: about 6 minutes,
   still dominated by the four env compiles (``--compilation_cache`` makes reruns faster).
 * ``smoke`` — seconds of each code path for the tests: the JAX env and the training run use the cheap
   stand-in MPC and track of :mod:`benchmarks.standin`, the IPOPT/FATROP parts a handful of solves. Its figures
