@@ -20,7 +20,7 @@ from brax.training import types as brax_types
 
 from benchmarks import standin
 from jaxrace import env as env_lib
-from jaxrace import jmpc, metrics, mpc, observation, references, rewards, trackgen, vehicle
+from jaxrace import metrics, mpc, observation, references, rewards, vehicle
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
@@ -33,23 +33,9 @@ TRACK_SAMPLES = standin.TRACK_SAMPLES
 
 
 def small_config(**overrides) -> env_lib.EnvConfig:
-    """A short-horizon, short-episode env config that fits the stand-in track."""
-    horizon = 8
-    mcfg = dict(horizon=horizon, ref_nodes=(4, 8), ref_weights=(1.0, 1.0))
-    tg = trackgen.TrackGenConfig(n_samples=384, n_candidates=2, n_slots=4)
-    base = dict(
-        episode_steps=20,
-        opp_preview_s=0.5,
-        init=env_lib.InitConfig(start_s_range=(40.0, 80.0)),
-        obs=observation.ObsConfig(preview_distances=(10.0, 40.0, 80.0)),
-        ego_mpc=mpc.ego_config(**mcfg),
-        opp_mpc=mpc.opponent_config(**mcfg),
-        ego_solver=jmpc.SolverConfig(iterations=1),
-        opp_solver=jmpc.SolverConfig(iterations=1),
-        trackgen=tg,
-    )
-    base.update(overrides)
-    return env_lib.EnvConfig(**base)
+    """A short-horizon, short-episode env config that fits the stand-in track (:func:`benchmarks.standin.
+    env_config`), with ``overrides`` replaced."""
+    return dataclasses.replace(standin.env_config(), **overrides)
 
 
 @pytest.fixture(scope="module")
