@@ -508,12 +508,15 @@ class RaceEnv(brax_base.Env):
 
     # -- planning -------------------------------------------------------------------------------------------
     def _fusable(self) -> bool:
-        """Whether both MPCs are the same problem up to J_ref, so one compiled solver serves both cars.
+        """Whether both MPCs are the same problem up to J_ref's weight, so one compiled solver serves both.
 
-        The opponent's reference block is always inactive (``active = 0``), which zeroes its J_ref whatever
-        its ``lambda_ref``, ``q_s``, ``q_d``, ``ref_nodes`` and ``ref_weights`` say."""
+        The opponent's J_ref weight never matters (its bias rows carry ``bias_lambda / lambda_ref``). Without
+        ``opp_attack`` its reference block is always inactive, so its ``q_s``, ``q_d``, ``ref_nodes`` and
+        ``ref_weights`` do not matter either; with it they must equal the ego's."""
         c = self.cfg
-        ref_fields = ("lambda_ref", "q_s", "q_d", "ref_nodes", "ref_weights")
+        ref_fields = (
+            ("lambda_ref",) if c.opp_attack else ("lambda_ref", "q_s", "q_d", "ref_nodes", "ref_weights")
+        )
         same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
         return same and c.ego_solver == c.opp_solver
 
