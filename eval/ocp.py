@@ -87,6 +87,12 @@ class SolverOptions:
       cache_dir: folder of the compiled libraries (``build/`` is git-ignored).
       fail_solves: indices (0-based, counted per :class:`Ocp`) of solves to report as failed without
         calling IPOPT: the fault injection of the fallback tests. Empty in every real run.
+      structured_derivatives: hand IPOPT the constraint Jacobian and the Hessian of the Lagrangian
+        assembled from symbolic per-interval blocks (:func:`_stage_derivatives`) instead of CasADi's
+        automatic derivatives of the mapped graph. The same matrices (a test compares them); measured on
+        8 s of the segment-1 duel, compiled: 0.29 instead of 0.62 ms per Hessian, 0.19 instead of 0.32 ms
+        per Jacobian, 1.72 instead of 2.18 ms per IPOPT iteration in all.
+      ipopt_extra: further IPOPT options as ``(name, value)`` pairs (they override the ones above).
     """
 
     max_wall_time_s: float = 0.1
@@ -109,6 +115,8 @@ class SolverOptions:
         os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "build", "casadi"
     )
     fail_solves: tuple[int, ...] = ()
+    structured_derivatives: bool = True
+    ipopt_extra: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
         if not self.max_wall_time_s > 0:
@@ -387,7 +395,47 @@ def _stage_function(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig) -> ca.Functio
     return ca.Function("stage", [x, u, xn, ul, ln, on], [gap, h, cost])
 
 
-def _compiled_library(nlp: dict, name: str, opts: SolverOptions) -> str | None:
+def _stage_derivatives(stage: ca.Function) -> tuple[ca.Function, tuple, ca.Function, tuple]:
+    """Symbolic (SX) derivatives of one interval with respect to its variables ``z = (x_k, u_k, x_{k+1},
+    u_{k-1})``: the Jacobian of its constraints ``(gap, h)`` and the Hessian of its Lagrangian
+    ``lam_f cost + lam_gap' gap + lam_h' h``.
+
+    Each is returned as a Function of the interval's inputs giving the block's structural non-zeros as one
+    column, with the block's (row, column) pattern. IPOPT's exact derivatives of the whole NLP are these blocks
+    scattered to the variables' indices, plus the derivatives of the few terms outside the intervals
+    (:func:`_structured_derivatives`). Differentiating one SX interval symbolically gives much less work per
+    call than CasADi's colouring of the mapped MX graph (measured: 2.2x less Hessian time)."""
+    x, u, xn, ul = (ca.SX.sym(n, stage.size1_in(i)) for i, n in enumerate(("x", "u", "xn", "ul")))
+    ln, on = ca.SX.sym("lin", stage.size1_in(4)), ca.SX.sym("other", stage.size1_in(5))
+    lf, lgap, lh = ca.SX.sym("lf"), ca.SX.sym("lgap", NX), ca.SX.sym("lh", NH)
+    gap, h, cost = stage(x, u, xn, ul, ln, on)
+    z = ca.vertcat(x, u, xn, ul)
+    jac = ca.jacobian(ca.vertcat(gap, h), z)
+    hess = ca.hessian(lf * cost + ca.dot(lgap, gap) + ca.dot(lh, h), z)[0]
+    inputs = [x, u, xn, ul, ln, on]
+    jac_fn = ca.Function("stage_jac", inputs, [ca.vertcat(*jac.nonzeros())])
+    hess_fn = ca.Function("stage_hess", [*inputs, lf, lgap, lh], [ca.vertcat(*hess.nonzeros())])
+    return jac_fn, jac.sparsity().get_triplet(), hess_fn, hess.sparsity().get_triplet()
+
+
+def _scatter(blocks: ca.MX, pattern: tuple, row_of, col_of, shape: tuple[int, int]) -> ca.MX:
+    """Sum of the interval blocks as one sparse ``shape`` matrix: ``blocks`` (nnz, N) holds each interval's
+    non-zeros in ``pattern`` (rows, cols); ``row_of(k, r)`` / ``col_of(k, c)`` give interval ``k``'s global
+    index of a local row / column, or -1 where it is no variable (then the entry is dropped)."""
+    ra, cb = pattern
+    nnz, N = len(ra), blocks.shape[1]
+    rows, cols = [], []
+    for k in range(N):
+        for j, (r, c) in enumerate(zip(ra, cb)):
+            i_r, i_c = row_of(k, r), col_of(k, c)
+            if i_r >= 0 and i_c >= 0:
+                rows.append(i_c * shape[0] + i_r)  # column-major position in the (shape) matrix
+                cols.append(k * nnz + j)
+    scatter = ca.DM(ca.Sparsity.triplet(shape[0] * shape[1], N * nnz, rows, cols), [1.0] * len(rows))
+    return ca.reshape(ca.mtimes(scatter, ca.vec(blocks)), *shape)
+
+
+def _compiled_library(nlp: dict, name: str, opts: SolverOptions, extra: dict | None = None) -> str | None:
     """Generate C code for the NLP's functions, compile it once (cached by the hash of the code) and return
     the shared library's path; None where no C compiler is available."""
     import hashlib
@@ -398,16 +446,20 @@ def _compiled_library(nlp: dict, name: str, opts: SolverOptions) -> str | None:
     cc = shutil.which(opts.compiler)
     if cc is None:
         return None
+    extra = extra or {}
     cache = os.path.abspath(opts.cache_dir)
     os.makedirs(cache, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        probe = ca.nlpsol(name, "ipopt", nlp, {"print_time": False})
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            probe.generate_dependencies(f"{name}.c")
-        finally:
-            os.chdir(cwd)
+        probe = ca.nlpsol(name, "ipopt", nlp, {"print_time": False, **extra})
+        # The functions IPOPT calls, by the names nlpsol looks up in a library (a custom ``hess_lag`` is not
+        # among what ``generate_dependencies`` writes, so the generator is driven here).
+        gen = ca.CodeGenerator(f"{name}.c")
+        gen.add(probe.oracle())
+        for fn in ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_grad"):
+            gen.add(probe.get_function(fn))
+        gen.add(extra.get("jac_g") or probe.get_function("nlp_jac_g"))
+        gen.add(extra.get("hess_lag") or probe.get_function("nlp_hess_l"))
+        gen.generate(tmp + os.sep)
         src = os.path.join(tmp, f"{name}.c")
         with open(src, "rb") as f:
             digest = hashlib.sha256(f.read() + " ".join(opts.compiler_flags).encode()).hexdigest()[:16]
@@ -470,8 +522,10 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
 
     # ---- the N intervals: gaps, friction constraints, J_input + J_smooth + J_safe + J_avoid ----
     u_last = ca.horzcat(u_prev, U[:, : N - 1])
-    gaps, hs, costs = _stage_function(vp, cfg).map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
-    J = ca.sum2(costs)
+    stage_fn = _stage_function(vp, cfg)
+    gaps, hs, costs = stage_fn.map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
+    J_stages = ca.sum2(costs)
+    J = J_stages
     if n_soft:
         # Friction constraints of the first nodes are soft (exact L1 penalty): the current state alone may
         # violate them after a disturbance, which would make the NLP infeasible.
@@ -505,6 +559,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
         "acceptable_iter": opts.acceptable_iter,
         "mu_init": opts.mu_init,
         "linear_solver": "mumps",
+        **dict(opts.ipopt_extra),
     }
     if opts.warm_start:
         ipopt.update(
@@ -516,8 +571,15 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
             }
         )
     nlp = {"x": w, "p": P, "f": J, "g": g}
+    solver_extra = {}
+    if opts.structured_derivatives:
+        slack_part = ca.horzcat(-slack, ca.MX(NH, N - n_soft)) if n_soft else ca.MX(NH, N)
+        g_rest = ca.vertcat(X[:, 0] - x_init, ca.vec(ca.vertcat(ca.MX(NX, N), slack_part)))
+        solver_extra = _structured_derivatives(
+            w, P, g, g_rest, J - J_stages, stage_fn, (X, U, u_last, lin, other_next), x_idx, u_idx
+        )
     tag = f"mpc_{_fingerprint(vp, cfg)}"
-    lib = _compiled_library(nlp, tag, opts) if opts.codegen else None
+    lib = _compiled_library(nlp, tag, opts, solver_extra) if opts.codegen else None
 
     def make(name, limit_s, iters, warm_start):
         limit = "max_cpu_time" if opts.limit_clock == "cpu" else "max_wall_time"
@@ -526,9 +588,9 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
             for key in [k for k in o if k.startswith("warm_start")]:
                 del o[key]
             del o["mu_init"]  # a cold start: IPOPT's default barrier start
-        common = {"print_time": False, "error_on_fail": False, "ipopt": o}
+        common = {"print_time": False, "error_on_fail": False, "ipopt": o, **solver_extra}
         if lib is not None:
-            return ca.nlpsol(name, "ipopt", lib, common)
+            return ca.nlpsol(name, "ipopt", lib, {k: v for k, v in common.items() if k not in solver_extra})
         return ca.nlpsol(name, "ipopt", nlp, {**common, "expand": True})
 
     solver = make("mpc", opts.max_wall_time_s, opts.max_iter, opts.warm_start)
@@ -540,6 +602,46 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     )
     o.compiled = lib
     return o
+
+
+def _structured_derivatives(w, P, g, g_rest, J_rest, stage_fn, nodes, x_idx, u_idx) -> dict:
+    """IPOPT's ``jac_g`` ``(w, p) -> (g, dg/dw)`` and ``hess_lag`` ``(w, p, lam_f, lam_g) -> triu(Hessian of
+    the Lagrangian)``, assembled from the interval blocks of :func:`_stage_derivatives` plus the MX
+    derivatives of ``g_rest`` (the constraints' parts outside the intervals: the initial-state equality and
+    the slacks, both linear) and ``J_rest`` (the objective terms outside them: progress, J_ref, terminal,
+    slacks). The same derivatives as CasADi's automatic ones (a test compares them), with less work per call.
+    """
+    X, U, u_last, lin, other_next = nodes
+    N = U.shape[1]
+    n_w, n_g = w.shape[0], g.shape[0]
+    args = (X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
+    jac_fn, jac_pat, hess_fn, hess_pat = _stage_derivatives(stage_fn)
+
+    def var(k, i):  # interval k's local variable i -> index in w (-1: u_{-1} is the parameter u_prev)
+        if i < NX + NU:
+            return int(x_idx[k][i]) if i < NX else int(u_idx[k][i - NX])
+        if i < 2 * NX + NU:
+            return int(x_idx[k + 1][i - NX - NU])
+        return int(u_idx[k - 1][i - 2 * NX - NU]) if k else -1
+
+    def con(k, r):  # interval k's local constraint r -> row in g
+        return NX + k * (NX + NH) + r
+
+    jac = _scatter(jac_fn.map(N)(*args), jac_pat, con, var, (n_g, n_w)) + ca.jacobian(g_rest, w)
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_g)
+    lam = ca.reshape(lam_g[NX:], NX + NH, N)
+    blocks = hess_fn.map(N)(*args, lam_f, lam[:NX, :], lam[NX:, :])
+    hess = _scatter(blocks, hess_pat, var, var, (n_w, n_w)) + ca.hessian(lam_f * J_rest, w)[0]
+    return {
+        "jac_g": ca.Function("nlp_jac_g", [w, P], [g, jac], ["x", "p"], ["g", "jac_g_x"]),
+        "hess_lag": ca.Function(
+            "nlp_hess_l",
+            [w, P, lam_f, lam_g],
+            [ca.triu(hess)],
+            ["x", "p", "lam_f", "lam_g"],
+            ["triu_hess_gamma_x_x"],
+        ),
+    }
 
 
 def _fingerprint(vp, cfg) -> str:

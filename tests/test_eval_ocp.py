@@ -194,3 +194,41 @@ def test_nan_parameters_are_rejected_at_the_boundary(setup):
         params = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=lin, other=other, ref=np.zeros((3, 5)))
         with pytest.raises(ValueError, match="x0"):
             o.solve(params, warm, 0.0)
+
+
+def test_structured_derivatives_equal_casadis_automatic_ones(setup):
+    """The interval-block Jacobian and Hessian handed to IPOPT (``structured_derivatives``) equal CasADi's
+    automatic derivatives of the same NLP: same sparsity, same values at the solution and at random points
+    (including the J_ref and slack terms outside the intervals)."""
+    with jax.enable_x64(True):
+        track, o = setup
+        auto = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, structured_derivatives=False))
+        x0, other = _problem(track, o, other_s=25.0)
+        sol = ocp.Planner(o, track).step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0)
+        assert sol.success, sol.status
+        rng = np.random.default_rng(3)
+        ja, jb = (s.solver.get_function("nlp_jac_g") for s in (auto, o))
+        ha, hb = (s.solver.get_function("nlp_hess_l") for s in (auto, o))
+        assert ja.sparsity_out(1) == jb.sparsity_out(1)
+        assert ha.sparsity_out(0) == hb.sparsity_out(0)
+        points = [rng.normal(size=o.n_w) for _ in range(3)]
+        for w in points:
+            w[o.x_idx[:, 3]] = 10.0 + np.abs(w[o.x_idx[:, 3]])  # positive speeds
+        params = [rng.normal(size=ja.size1_in(1)) for _ in points]
+        for p in params:
+            p[-2] = 1.0  # lambda_ref: J_ref active
+        # J_ref active: reference points 1 m beside the plan's nodes k_i (X, Y, psi_c, weight, active)
+        ref = np.array(
+            [[sol.X[k, 0] + 1.0, sol.X[k, 1] - 0.5, sol.lin[k, 2], 1.0, 1.0] for k in CFG.ref_nodes]
+        )
+        real = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=sol.lin, other=other, ref=ref, v_term=20.0)
+        points.append(o.pack(sol.X, sol.U))
+        params.append(ocp.flatten_params(real, 1.0, CFG))
+        for w, p in zip(points, params):
+            lam_f, lam_g = 0.7, rng.normal(size=ha.size1_in(3))
+            g_a, J_a = ja(w, p)
+            g_b, J_b = jb(w, p)
+            np.testing.assert_allclose(np.asarray(g_b), np.asarray(g_a), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(J_b.full()), np.asarray(J_a.full()), rtol=1e-12, atol=1e-10)
+            H_a, H_b = ha(w, p, lam_f, lam_g).full(), hb(w, p, lam_f, lam_g).full()
+            np.testing.assert_allclose(H_b, H_a, rtol=1e-10, atol=1e-9 * np.abs(H_a).max())
