@@ -2,8 +2,10 @@
 
 * ``full`` (default, ``make bench``) — the sizes issue 5 asks for; about 10-15 minutes on an idle 2-core
   machine (XLA compiles the MPC-carrying env step once per ``num_envs``; that is most of the time).
-* ``quick`` — the same measurements with fewer steps, states and solves, every key filled: about 6 minutes,
-  still dominated by the four env compiles (``--compilation_cache`` makes reruns faster).
+* ``quick`` — the same measurements with fewer steps, states and solves, every key filled, with JAX's
+  persistent compilation cache in ``build/jax_cache``: measured 5 min 46 s with a cold cache and 3 min 5 s with
+  a warm one (then the four env compiles are cache loads, and tracing the env step, 10-15 s per batch size,
+  is most of what is left).
 * ``smoke`` — seconds of each code path for the tests: the JAX env and the training run use the cheap
   stand-in MPC and track of :mod:`benchmarks.standin`, the IPOPT/FATROP parts a handful of solves. Its figures
   measure nothing; it exists so that the benchmark cannot rot.
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import os
 import re
 import typing
 
@@ -111,6 +114,7 @@ def preset(mode: str) -> BenchConfig:
             memory_num_envs=32,
             memory_replay_size=100_000,
             memory_vector_steps=2,
+            compilation_cache=os.path.join("build", "jax_cache"),
         )
     if mode == "smoke":
         return dataclasses.replace(
