@@ -17,21 +17,13 @@ import traceback
 EXIT_BAD_INPUT = 2
 
 
-def _enable_compilation_cache(path: str):
-    import jax
-
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-
-
 def run(cfg) -> dict:
     """Run the benchmark of :class:`benchmarks.config.BenchConfig` ``cfg``; returns the summary (also
     written to ``cfg.out``)."""
     from benchmarks import machine, report
+    from train.run import enable_compilation_cache
 
-    if cfg.compilation_cache:
-        _enable_compilation_cache(cfg.compilation_cache)
+    enable_compilation_cache(cfg.compilation_cache)
     t_start = time.perf_counter()
     notes = []
     if cfg.standin:

@@ -45,7 +45,7 @@ from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
 from eval import ocp as ocp_lib
 from jaxrace import env as env_lib
-from jaxrace import jmpc, metrics, mpc, references
+from jaxrace import jmpc, mpc, references
 from jaxrace import track as track_lib
 
 PATH_STEP_M = 0.25  # [m] densification of the paths before the Hausdorff distance
@@ -108,45 +108,17 @@ class JaxController:
 
 
 def drive(track, vp, controller, distance_m: float, max_time_s: float, progress=None) -> dict:
-    """The ego alone on ``track`` from ``s = 0`` (as :func:`eval.closed_loop.solo_lap` starts it) until it
-    has covered ``distance_m`` or ``max_time_s`` has passed; ``controller(x, u_prev) -> U (N, 2)``.
-
-    Returns ``{"time_s" (NaN if the distance was not covered), "xy" (T+1, 2), "steps", "off_track_steps",
-    "wall_s"}``; the crossing time is interpolated linearly between control intervals.
-    """
-    sim = closed_loop.SimConfig()
+    """:func:`eval.closed_loop.drive_alone` in float64 with ``controller(x, u_prev) -> U (N, 2)`` (its first
+    input applied) and ``progress(s)``."""
     with common.x64():
-        x = closed_loop.steady_state(track, 0.0, 0.0, closed_loop.start_speed(track, 0.0), vp)
-        fr = closed_loop.frenet(track, x, 0.0)
-    u, s, t, off, xy = np.zeros(2), 0.0, 0, 0, [x[:2].copy()]
-    crossed = math.nan
-    t0 = time.perf_counter()
-    while t * sim.dt < max_time_s:
-        U = controller(x, u)
-        u = np.array(U[0])
-        x = closed_loop.plant_step(x, u, vp, sim)
-        with common.x64():
-            fr_new = closed_loop.frenet(track, x, fr["s"])
-            s_new = s + float(_delta_s(track, jnp.asarray(fr_new["s"]), jnp.asarray(fr["s"])))
-        off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
-        t += 1
-        xy.append(x[:2].copy())
-        if progress is not None:
-            progress(s_new)
-        if s_new >= distance_m:
-            crossed = (t - 1 + (distance_m - s) / max(s_new - s, 1e-9)) * sim.dt
-            break
-        s, fr = s_new, fr_new
-    return {
-        "time_s": crossed,
-        "xy": np.asarray(xy),
-        "steps": t,
-        "off_track_steps": off,
-        "wall_s": time.perf_counter() - t0,
-    }
-
-
-_delta_s = jax.jit(track_lib.delta_s)
+        return closed_loop.drive_alone(
+            track,
+            vp,
+            lambda x, u, t: np.asarray(controller(x, u))[0],
+            distance_m,
+            max_time_s=max_time_s,
+            progress=None if progress is None else (lambda t, s: progress(s)),
+        )
 
 
 def densify(xy, step: float = PATH_STEP_M):

@@ -371,6 +371,55 @@ def summarize(record: dict, cars: Cars, sim: SimConfig, mcfg: metrics.MetricConf
 # --------------------------------------------------------------------------------------------------------
 
 
+def drive_alone(
+    track,
+    vp: vehicle.VehicleParams,
+    control,
+    distance_m: float,
+    start: StartConfig = StartConfig(),
+    sim: SimConfig = SimConfig(),
+    max_time_s: float = 300.0,
+    progress=None,
+) -> dict:
+    """One car alone on ``track`` from the start/finish line at :func:`start_speed`, on the plant, until it
+    has covered ``distance_m`` of arc length or ``max_time_s`` has passed.
+
+    Args:
+      control: ``control(x, u_prev, t) -> u`` (2,), the input of control step ``t``.
+      progress: called as ``progress(t, s)`` after each step (``s`` the distance covered [m]).
+    Returns:
+      ``{"time_s"`` (the crossing of ``distance_m``, interpolated linearly between control intervals; NaN
+      if not covered), ``"xy"`` (T+1, 2), ``"steps"``, ``"off_track_steps"``, ``"wall_s"}``.
+    """
+    x = steady_state(track, 0.0, 0.0, start_speed(track, 0.0, start), vp)
+    u = np.zeros(2)
+    fr = frenet(track, x, 0.0)
+    s, t, off, xy = 0.0, 0, 0, [x[:2].copy()]
+    crossed = float("nan")
+    t0 = time.perf_counter()
+    while t * sim.dt < max_time_s:
+        u = np.array(control(x, u, t), np.float64)
+        x = plant_step(x, u, vp, sim)
+        fr_new = frenet(track, x, fr["s"])
+        s_new = s + _unwrap_step(track, fr_new["s"], fr["s"])
+        off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
+        t += 1
+        xy.append(x[:2].copy())
+        if progress is not None:
+            progress(t, s_new)
+        if s_new >= distance_m:
+            crossed = (t - 1 + (distance_m - s) / max(s_new - s, 1e-9)) * sim.dt
+            break
+        s, fr = s_new, fr_new
+    return {
+        "time_s": float(crossed),
+        "xy": np.asarray(xy),
+        "steps": t,
+        "off_track_steps": off,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
 def solo_lap(
     cars: Cars,
     which: str,
@@ -379,53 +428,44 @@ def solo_lap(
     max_time_s: float = 300.0,
     progress=None,
 ) -> dict:
-    """One car alone around the track with its MPC, from the start/finish line at :func:`start_speed`.
+    """One car alone around the track with its MPC (:func:`drive_alone` over one lap length).
 
-    Returns ``{"lap_time_s", "solve_ms" (stats), "fallbacks", "off_track_steps", "mean_iters"}``; the
-    crossing of ``s = length`` is interpolated linearly between control intervals.
+    Returns ``{"lap_time_s", "solve_ms" (stats), "fallbacks", "off_track_steps", "mean_iters", "steps",
+    "wall_s"}``; ``progress(t)`` is called after each step.
     """
-    track = cars.track
     vp, ocp = (cars.vp_ego, cars.ocp_ego) if which == "ego" else (cars.vp_opp, cars.ocp_opp)
     cfg = ocp.cfg
-    planner = ocp_lib.Planner(ocp, track)
-    length = float(track.length)
-    x = steady_state(track, 0.0, 0.0, start_speed(track, 0.0, start), vp)
-    u = np.zeros(2)
-    fr = frenet(track, x, 0.0)
-    s = 0.0
+    planner = ocp_lib.Planner(ocp, cars.track)
     other = np.zeros((cfg.horizon + 1, mpc.OTHER_DIM))
     ref = np.zeros((cfg.num_refs, mpc.REF_DIM))
-    ms, iters, fb, off = [], [], 0, 0
-    t = 0
-    t0 = time.perf_counter()
-    while t * sim.dt < max_time_s:
+    ms, iters, fb = [], [], [0]
+
+    def control(x, u, t):
         sol = planner.step(x, u, other, ref, 0.0)
-        if t > 0:
+        if t > 0:  # step 0 is the initialisation solve
             ms.append(sol.solve_ms)
             iters.append(sol.iters)
-        fb += int(sol.fallback)
-        u = np.array(sol.U[0])
-        x = plant_step(x, u, vp, sim)
-        fr_new = frenet(track, x, fr["s"])
-        s_new = s + _unwrap_step(track, fr_new["s"], fr["s"])
-        off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
-        t += 1
-        if progress is not None:
-            progress(t)
-        if s_new >= length:
-            lap = (t - 1 + (length - s) / max(s_new - s, 1e-9)) * sim.dt
-            break
-        s, fr = s_new, fr_new
-    else:
-        lap = float("nan")
+        fb[0] += int(sol.fallback)
+        return sol.U[0]
+
+    out = drive_alone(
+        cars.track,
+        vp,
+        control,
+        float(cars.track.length),
+        start,
+        sim,
+        max_time_s,
+        None if progress is None else (lambda t, s: progress(t)),
+    )
     return {
-        "lap_time_s": float(lap),
+        "lap_time_s": out["time_s"],
         "solve_ms": metrics.solve_time_stats(ms),
         "mean_iters": float(np.mean(iters)) if iters else float("nan"),
-        "fallbacks": fb,
-        "off_track_steps": off,
-        "steps": t,
-        "wall_s": time.perf_counter() - t0,
+        "fallbacks": fb[0],
+        "off_track_steps": out["off_track_steps"],
+        "steps": out["steps"],
+        "wall_s": out["wall_s"],
     }
 
 

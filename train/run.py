@@ -48,7 +48,9 @@ def _atomic_json(path: str, obj):
     policy_lib._atomic_write(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
-def _enable_compilation_cache(path: str):
+def enable_compilation_cache(path: str):
+    """Turn on JAX's persistent compilation cache in folder ``path`` ("" leaves it off); programs that take
+    under 2 s to compile are not stored."""
     if not path:
         return
     os.makedirs(path, exist_ok=True)
@@ -125,7 +127,7 @@ def run(
     config_lib.validate(cfg)
     out_dir = cfg.out_dir
     os.makedirs(out_dir, exist_ok=True)
-    _enable_compilation_cache(cfg.compilation_cache)
+    enable_compilation_cache(cfg.compilation_cache)
     metrics_path = os.path.join(out_dir, METRICS)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
 
