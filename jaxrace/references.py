@@ -3,14 +3,19 @@
 One mapping, used by the training env and by ``eval``'s ``proposed`` controller alike::
 
     mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np] in [-1, 1]^(2 Np)      (SAC's tanh-squashed action)
-    s_i  = s_bar_i + ds_max * mu_i,     s_bar_i = s_e + max(v_s^e, 0) * k_i * dt   (nominal node)
+    s_bar_i = s_e + max(v_s^e, pace_floor) * k_i * dt                              (nominal node)
+    s_i  = max(s_bar_i + ds_max * mu_i,  s_e + max(min_ahead, v_min * k_i * dt))
     d_i  = clip(d_e + dd_max * mu_{Np+i}, track limits)
     R    = {(s_i, d_i, w_i)},  i = 1..Np,  attached to MPC nodes k_i (``MPCConfig.ref_nodes``)
 
-``s_bar_i`` is where the ego would be at node ``k_i`` if it held its current arc-length speed, so
-``mu = 0`` asks for "carry on at this pace on this line"; negative ``ds`` pulls the point back and makes the MPC
-brake, ``dd`` moves the car across the track. Reference points never lie behind the car, nor beyond the
-usable track width. The weights ``w_i`` are fixed (``MPCConfig.ref_weights``).
+``s_bar_i`` is where the ego would be at node ``k_i`` if it held its current arc-length speed (at least
+``pace_floor``), so ``mu = 0`` asks for "carry on at this pace on this line"; negative ``ds`` pulls the point
+back and makes the MPC brake, ``dd`` moves the car across the track. The floor keeps repeated braking actions
+from compounding: with ``s_bar_i`` following the current speed alone, each brake moves the next step's
+nominal points closer, and a policy could (and did) drive the car down to a crawl. Reference points never lie
+behind what the MPC's own speed bound ``v_min`` reaches by node ``k_i`` (a point the car cannot get back to
+makes the NLP degenerate: measured, IPOPT then hit its time limit on most steps), nor beyond the usable track
+width. The weights ``w_i`` are fixed (``MPCConfig.ref_weights``).
 """
 
 from __future__ import annotations
@@ -31,13 +36,15 @@ class ReferenceConfig:
       ds_max: largest longitudinal shift of a reference point from its nominal node [m].
       dd_max: largest lateral shift of a reference point from the ego's current offset [m].
       edge_margin: clearance between the body's side and the track edge kept by every point [m].
-      min_ahead: smallest distance of a reference point ahead of the ego [m].
+      min_ahead: smallest distance of a reference point ahead of the ego [m] (at least ``v_min t_i``).
+      pace_floor: smallest speed of the nominal nodes ``s_bar_i`` [m/s] (module docstring).
     """
 
     ds_max: float = 25.0
     dd_max: float = 6.0
     edge_margin: float = 0.3
     min_ahead: float = 2.0
+    pace_floor: float = 10.0
 
     def __post_init__(self):
         for name in ("ds_max", "dd_max"):
@@ -45,6 +52,8 @@ class ReferenceConfig:
                 raise ValueError(f"ReferenceConfig.{name} must be > 0 m, got {getattr(self, name)}")
         if self.edge_margin < 0 or self.min_ahead < 0:
             raise ValueError("ReferenceConfig.edge_margin and min_ahead must be >= 0 m")
+        if self.pace_floor < 0:
+            raise ValueError(f"ReferenceConfig.pace_floor must be >= 0 m/s, got {self.pace_floor}")
 
 
 def action_dim(mpc_cfg: mpc.MPCConfig) -> int:
@@ -74,8 +83,10 @@ def action_to_references(
     if a.shape[-1] != 2 * npts:
         raise ValueError(f"action has {a.shape[-1]} entries, expected 2 * N_p = {2 * npts}")
     k = jnp.asarray(mpc_cfg.ref_nodes, a.dtype)
-    s_nominal = ego_frenet["s"] + jnp.maximum(ego_frenet["v_s"], 0.0) * k * mpc_cfg.dt
-    s_ref = jnp.maximum(s_nominal + ref_cfg.ds_max * a[:npts], ego_frenet["s"] + ref_cfg.min_ahead)
+    t = k * mpc_cfg.dt
+    s_nominal = ego_frenet["s"] + jnp.maximum(ego_frenet["v_s"], ref_cfg.pace_floor) * t
+    reach = jnp.maximum(ref_cfg.min_ahead, mpc_cfg.v_min * t)  # what the speed bound covers by node k_i
+    s_ref = jnp.maximum(s_nominal + ref_cfg.ds_max * a[:npts], ego_frenet["s"] + reach)
     c = track_lib.interp(track, s_ref)
     half = 0.5 * vp.width + ref_cfg.edge_margin
     d_ref = jnp.clip(ego_frenet["d"] + ref_cfg.dd_max * a[npts:], -(c["w_right"] - half), c["w_left"] - half)
