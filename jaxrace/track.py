@@ -122,15 +122,29 @@ def interp(track: Track, s) -> dict:
         i, u = _segment(track, s)
         j = _next(track, i)
         h = track.ds
-        psi_i = track.psi[i]
-        dpsi = wrap_angle(track.psi[j] - psi_i)
+        # Indices are in range by construction (_segment, _next): one cached gather per array and end.
+        at_i = lambda v: jnp.take(v, i, mode="clip")  # noqa: E731
+        at_j = lambda v: jnp.take(v, j, mode="clip")  # noqa: E731
+        psi_i = at_i(track.psi)
+        dpsi = wrap_angle(at_j(track.psi) - psi_i)
         u2, u3 = u * u, u * u * u
         h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
-        x = h00 * track.x[i] + h10 * h * jnp.cos(psi_i) + h01 * track.x[j] + h11 * h * jnp.cos(psi_i + dpsi)
-        y = h00 * track.y[i] + h10 * h * jnp.sin(psi_i) + h01 * track.y[j] + h11 * h * jnp.sin(psi_i + dpsi)
+        x = (
+            h00 * at_i(track.x)
+            + h10 * h * jnp.cos(psi_i)
+            + h01 * at_j(track.x)
+            + h11 * h * jnp.cos(psi_i + dpsi)
+        )
+        y = (
+            h00 * at_i(track.y)
+            + h10 * h * jnp.sin(psi_i)
+            + h01 * at_j(track.y)
+            + h11 * h * jnp.sin(psi_i + dpsi)
+        )
 
         def lin(v):
-            return v[i] + u * (v[j] - v[i])
+            vi = at_i(v)
+            return vi + u * (at_j(v) - vi)
 
         return {
             "x": x,

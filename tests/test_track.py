@@ -116,7 +116,9 @@ def test_batched_equals_unbatched(thunderhill):
         xk, yk = frenet_to_cartesian(t, s[k], d[k])
         sk, dk = cartesian_to_frenet(t, xk, yk, s_guess=s[k] + 2.0, window=40)
         np.testing.assert_allclose([xb[k], yb[k]], [xk, yk], rtol=0, atol=1e-5)
-        np.testing.assert_allclose([sb[k], db[k]], [sk, dk], rtol=0, atol=1e-4)
+        # float32 spacing at s ~ 2,000 m is 1.2e-4 m: jitted-vmapped and eager may differ by a unit there.
+        np.testing.assert_allclose(sb[k], sk, rtol=0, atol=2.5e-4)
+        np.testing.assert_allclose(db[k], dk, rtol=0, atol=1e-4)
 
 
 def test_vmap_over_tracks_equals_each_track():
