@@ -67,6 +67,13 @@ class SolverOptions:
         warm start is already near-optimal. Measured on 150 solo steps of Thunderhill West: 1e-3 -> 15.3
         iterations (mean), 1e-4 -> 8.2, 1e-5 -> 6.2 (median 5), with the identical closed loop. The
         initialisation solve (cold) uses IPOPT's default 0.1.
+      mu_strategy: IPOPT's barrier update, ``"adaptive"`` (Nocedal, Wächter & Waltz's free mode with a
+        globalising monotone fallback) or ``"monotone"`` (Fiacco–McCormick, IPOPT's default). The parameters
+        change every step (the other car moves, the policy's reference points move), so a warm start is
+        close in the primal but not always in the complementarity, and a monotone barrier decreasing from a
+        tiny ``mu_init`` stalls there. Measured with ``python -m eval --workers 2`` (9 segments, same
+        policy), monotone -> adaptive: proposed 22.9 -> 15.4 IPOPT iterations, 44.5 -> 35.0 ms mean
+        solve, 34.6 -> 12.6 fallbacks per run; benchmark 11.8 -> 10.5 iterations, 10.3 -> 13.8 fallbacks.
       warm_start: primal-dual warm start (``warm_start_init_point``); False gives cold starts.
       bound_push: IPOPT's ``warm_start_bound_push`` / ``warm_start_mult_bound_push`` [-].
       init_wall_time_s: wall-clock limit of the initialisation solve [s]: the first solve of a run, made
@@ -102,6 +109,7 @@ class SolverOptions:
     acceptable_tol: float = 1e-2
     acceptable_iter: int = 5
     mu_init: float = 1e-5
+    mu_strategy: str = "adaptive"
     warm_start: bool = True
     bound_push: float = 1e-6
     init_wall_time_s: float = 5.0
@@ -123,6 +131,10 @@ class SolverOptions:
             raise ValueError(f"SolverOptions.max_wall_time_s must be > 0 s, got {self.max_wall_time_s}")
         if self.limit_clock not in ("cpu", "wall"):
             raise ValueError(f"SolverOptions.limit_clock must be 'cpu' or 'wall', got {self.limit_clock!r}")
+        if self.mu_strategy not in ("adaptive", "monotone"):
+            raise ValueError(
+                f"SolverOptions.mu_strategy must be 'adaptive' or 'monotone', got {self.mu_strategy!r}"
+            )
         if self.max_iter < 1:
             raise ValueError(f"SolverOptions.max_iter must be >= 1, got {self.max_iter}")
 
@@ -558,6 +570,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
         "acceptable_tol": opts.acceptable_tol,
         "acceptable_iter": opts.acceptable_iter,
         "mu_init": opts.mu_init,
+        "mu_strategy": opts.mu_strategy,
         "linear_solver": "mumps",
         **dict(opts.ipopt_extra),
     }

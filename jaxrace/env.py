@@ -101,9 +101,15 @@ class EnvConfig:
       opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (seed: 1.0 s).
       opp_attack: while within the attack window, the opponent's MPC gets the passing-side bias of
         :func:`jaxrace.references.passing_references` on the side :func:`jaxrace.references.passing_side`
-        picks (one solve; ``eval``'s opponent solves both sides and keeps the better one). Without it a
-        warm-started gradient MPC behind the ego mostly follows it, and the policy learns that a slow ego
-        is never passed.
+        picks. Without it a warm-started gradient MPC behind the ego mostly follows it, and the policy
+        learns that a slow ego is never passed.
+      opp_choose: with ``opp_attack``, the opponent solves twice per step, once without the bias (follow)
+        and once with it (attack), and applies the plan whose **unbiased** cost ``J + P``
+        (:func:`jaxrace.jmpc.merit_terms`, J_ref inactive) is lower: ``eval``'s rule (:mod:`eval.opponent`,
+        which solves follow, left and right), with the heuristic side only. It passes when passing is better
+        for its own progress, never because of the bias: with the bias alone it is pulled into an ego that
+        blocks the chosen side (the JAX duels on Thunderhill ended in collisions that way). One more solve
+        per step. False: the biased solve alone.
       passing: the attack window and bias points (shared with ``eval``'s opponent).
       terminate_on_opp_off_track: end the episode (without penalty) when the opponent's centre leaves the
         track.
@@ -124,6 +130,7 @@ class EnvConfig:
     sim_dt: float = 0.01
     opp_preview_s: float = 1.0
     opp_attack: bool = True
+    opp_choose: bool = True
     passing: references.PassingConfig = references.PassingConfig()
     terminate_on_opp_off_track: bool = True
     track_end_margin: float = 5.0
@@ -551,34 +558,46 @@ class RaceEnv(brax_base.Env):
         gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
         attack_on = references.attacking(gap, cfg.passing) & cfg.opp_attack
         side = references.passing_side(fr_e["d"], fr_o["d"], fr_e["w_left"], fr_e["w_right"], cfg.passing)
+        # Opponent candidates: the biased attack solve alone, or (opp_choose) follow and attack.
+        choose = cfg.opp_attack and cfg.opp_choose
+        attack_flags = (jnp.asarray(False), attack_on) if choose else (attack_on,)
+        opp_cfg = self._opp_solve_cfg()
+
         if not self._fusable():
             sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver)
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             # J_ref's weight is static in the JAX solver: the bias rows carry bias_lambda / lambda_ref.
-            opp_cfg = self._opp_solve_cfg()
-            p_o = opponent_problem(
-                track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
-                cfg.opp_vehicle, (attack_on, side, cfg.passing, opp_cfg.lambda_ref),
-            )  # fmt: skip
-            sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
-            U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
-            X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
-            return (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o)
+            cands = []
+            for on in attack_flags:
+                p_o = opponent_problem(
+                    track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
+                    cfg.opp_vehicle, (on, side, cfg.passing, opp_cfg.lambda_ref),
+                )  # fmt: skip
+                sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
+                U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
+                X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
+                cands.append((p_o, sol_o, U_o, X_o))
+            opp_out = self._choose(cands, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
+            return (p_e, sol_e, U_e, X_e), opp_out
 
         mcfg = cfg.ego_mpc
-        stack = lambda a, b: jax.tree_util.tree_map(
-            lambda u, v: jnp.stack([jnp.asarray(u), jnp.asarray(v)]), a, b
+        n_cars = 1 + len(attack_flags)
+        stack = lambda *trees: jax.tree_util.tree_map(
+            lambda *v: jnp.stack([jnp.asarray(a) for a in v]), *trees
         )  # noqa: E731
-        xs = (jnp.arange(2), stack(ego, opp), stack(cfg.ego_vehicle, cfg.opp_vehicle))
+        xs = (
+            jnp.arange(n_cars),
+            stack(ego, *([opp] * len(attack_flags))),
+            stack(cfg.ego_vehicle, *([cfg.opp_vehicle] * len(attack_flags))),
+            jnp.stack([jnp.asarray(False), *attack_flags]),
+        )
 
         def one(ego_plan, inp):
-            i, car, vp = inp
+            i, car, vp, on = inp
             preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
             other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
-            ref_o = opponent_references(
-                track, preview, attack_on, side, cfg.passing, mcfg.lambda_ref, mcfg, vp
-            )
+            ref_o = opponent_references(track, preview, on, side, cfg.passing, mcfg.lambda_ref, mcfg, vp)
             ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
             lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
             lin = jnp.where(i == 0, p_e.lin, lin_o)
@@ -589,12 +608,28 @@ class RaceEnv(brax_base.Env):
             X = jnp.where(sol.finite, sol.X, car.X_warm)
             return jnp.where(i == 0, X, ego_plan), (params, sol, U, X)
 
-        _, (params, sol, U, X) = jax.lax.scan(one, ego.X_warm, xs)
+        _, out = jax.lax.scan(one, ego.X_warm, xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
-        return (
-            (pick(params, 0), pick(sol, 0), U[0], X[0]),
-            (pick(params, 1), pick(sol, 1), U[1], X[1]),
-        )
+        cands = [pick(out, i) for i in range(1, n_cars)]
+        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver)
+
+    def _choose(self, cands, vp, mpc_cfg, solver_cfg):
+        """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has
+        the lower unbiased cost ``J + P`` (J_ref switched off; a non-finite candidate never wins)."""
+        if len(cands) == 1:
+            return cands[0]
+        scale = jmpc.input_scale(vp)
+
+        def unbiased(c):
+            params, sol, U, X = c
+            J, P = jmpc.merit_terms(X, U / scale, params.replace(ref=params.ref.at[:, 4].set(0.0)), vp,
+                                    mpc_cfg, solver_cfg)  # fmt: skip
+            m = J + P
+            return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
+
+        merits = jnp.stack([unbiased(c) for c in cands])
+        best = jnp.argmin(merits)  # ties (outside the attack window both solves are one problem): follow
+        return jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
 
     # -- step -----------------------------------------------------------------------------------------------
     def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:

@@ -20,7 +20,7 @@ from brax.training import types as brax_types
 
 from benchmarks import standin
 from jaxrace import env as env_lib
-from jaxrace import metrics, mpc, observation, references, rewards, vehicle
+from jaxrace import jmpc, metrics, mpc, observation, references, rewards, vehicle
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
@@ -536,7 +536,14 @@ def test_fused_and_separate_solves_agree(env):
         np.asarray(out_f[1][0].other[: k + 1, :2]), np.asarray(out_f[0][3][: k + 1, :2]), atol=1e-4
     )
     # 8 m behind, the opponent attacks: its J_ref holds the passing-side bias (the same in both paths),
-    # on its own (right) side, side_offset_m beside the ego's predicted path, weighted bias_lambda.
+    # on its own (right) side, side_offset_m beside the ego's predicted path, weighted bias_lambda. (With
+    # opp_choose the stand-in, blind to J_ref, makes follow and attack tie, and the tie applies follow; the
+    # attack candidate alone is the opp_choose=False env's.)
+    attack_only = lambda c: env_lib.RaceEnv(  # noqa: E731
+        dataclasses.replace(c, opp_choose=False), solve_fn=standin_solve, track_fn=standin_track
+    )
+    out_f = jax.jit(attack_only(cfg)._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
+    out_s = jax.jit(attack_only(sep_cfg)._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
     ref_f, ref_s = np.asarray(out_f[1][0].ref), np.asarray(out_s[1][0].ref)
     np.testing.assert_allclose(ref_f, ref_s, rtol=1e-5, atol=1e-4)
     assert np.all(ref_f[:, 4] == 1.0)
@@ -545,10 +552,49 @@ def test_fused_and_separate_solves_agree(env):
     np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.passing.side_offset_m, atol=0.05)
 
 
+def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env):
+    """opp_choose: of the follow and the attack solve, the plan with the lower J + P with J_ref switched off
+    is applied; the bias itself never decides, and a non-finite candidate never wins."""
+    cfg = env.cfg
+    race = handmade_state(env, 100.0, 1.0, 92.0, -1.5, v_o=24.0).info["race"]
+    tr = race.track
+    fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
+    a = jnp.zeros(env.action_size)
+    attack_env = env_lib.RaceEnv(
+        dataclasses.replace(cfg, opp_choose=False), solve_fn=standin_solve, track_fn=standin_track
+    )
+    attack = jax.jit(attack_env._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)[1]
+    assert np.all(np.asarray(attack[0].ref[:, 4]) == 1.0)  # the biased problem
+    vp, mcfg = cfg.opp_vehicle, env._opp_solve_cfg()
+    # A worse follow plan: the same problem, the opponent braking hard instead.
+    U_bad = jnp.broadcast_to(jnp.array([0.0, -vp.jerk_max]), attack[2].shape)
+    X_bad = jmpc.rollout(attack[0].x0, U_bad, vp, mcfg)
+    follow = (attack[0].replace(ref=attack[0].ref.at[:, 4].set(0.0)), attack[1], U_bad, X_bad)
+
+    def unbiased(c):
+        J, P = jmpc.merit_terms(c[3], c[2] / jmpc.input_scale(vp), c[0].replace(ref=c[0].ref.at[:, 4].set(0.0)),
+                                vp, mcfg, cfg.opp_solver)  # fmt: skip
+        return float(J + P)
+
+    assert unbiased(attack) < unbiased(follow)
+    choose = jax.jit(lambda c: env._choose(c, vp, mcfg, cfg.opp_solver))
+    picked = choose([follow, attack])
+    np.testing.assert_array_equal(np.asarray(picked[2]), np.asarray(attack[2]))
+    # A heavy bias on the attack plan changes nothing: only the unbiased cost counts.
+    heavy = (attack[0].replace(ref=attack[0].ref.at[:, 3].set(1e6)), *attack[1:])
+    np.testing.assert_array_equal(np.asarray(choose([follow, heavy])[2]), np.asarray(attack[2]))
+    # A non-finite attack solve never wins.
+    broken = (attack[0], attack[1].replace(finite=jnp.asarray(False)), *attack[2:])
+    np.testing.assert_array_equal(np.asarray(choose([follow, broken])[2]), np.asarray(U_bad))
+
+
 def test_opponent_attacks_only_within_the_window(env):
     """Out of the attack window (60 m behind) the opponent's reference block is inactive; with
     ``opp_attack=False`` it is inactive everywhere."""
-    cfg = env.cfg
+    cfg = dataclasses.replace(
+        env.cfg, opp_choose=False
+    )  # the attack solve alone (the stand-in ignores J_ref)
+    env = env_lib.RaceEnv(cfg, solve_fn=standin_solve, track_fn=standin_track)
     a = jnp.zeros(env.action_size)
 
     def opp_ref(e, gap):
