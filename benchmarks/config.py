@@ -56,6 +56,9 @@ class BenchConfig:
       fidelity_states: states sampled from the Thunderhill closed loops for JAX MPC vs IPOPT.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].
+      policy: the policy file of the JAX-world duels (fidelity section, :mod:`benchmarks.jax_duels`).
+      jax_duel_segments: segment ids of those duels (empty: every segment of ``track``).
+      jax_duel_steps: steps per JAX-world duel (0: the policy's episode length, 200).
       memory_num_envs: env lanes of the training run whose peak RSS is measured.
       memory_replay_size: its replay buffer capacity [transitions].
       memory_vector_steps: vectorised env steps of that run (one compiled chunk).
@@ -87,6 +90,9 @@ class BenchConfig:
     fidelity_states: int = 500
     lap_distance_m: float = 0.0
     lap_max_time_s: float = 300.0
+    policy: str = "policies/proposed.npz"
+    jax_duel_segments: tuple[int, ...] = ()
+    jax_duel_steps: int = 0
     memory_num_envs: int = 256
     memory_replay_size: int = 1_000_000
     memory_vector_steps: int = 4
@@ -133,6 +139,8 @@ def preset(mode: str) -> BenchConfig:
             fidelity_states=4,
             lap_distance_m=25.0,
             lap_max_time_s=10.0,
+            jax_duel_segments=(1,),
+            jax_duel_steps=3,
             memory_num_envs=4,
             memory_replay_size=1_000,
             memory_vector_steps=1,
@@ -179,6 +187,12 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         raise ValueError("--fatrop_same_fraction must lie in (0, 1] and --cost_rtol be > 0")
     if cfg.lap_distance_m < 0 or not cfg.lap_max_time_s > 0:
         raise ValueError("--lap_distance_m must be >= 0 and --lap_max_time_s > 0")
+    if cfg.jax_duel_steps < 0:
+        raise ValueError(f"--jax_duel_steps must be >= 0 (0: the episode length), got {cfg.jax_duel_steps}")
+    if not os.path.isfile(cfg.policy) and "fidelity" in cfg.sections:
+        raise ValueError(
+            f"--policy {cfg.policy!r}: no such file (the JAX-world duels of the fidelity section)"
+        )
     if cfg.memory_replay_size < 256:
         raise ValueError(f"--memory_replay_size must be >= 256 (one batch), got {cfg.memory_replay_size}")
     if cfg.controller not in ("benchmark", "hold_inside"):

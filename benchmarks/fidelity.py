@@ -268,6 +268,17 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     bar.close()
     jax_fallbacks = ctrl.fallbacks
 
+    # ---- eval's duels in the training world ----
+    from benchmarks import jax_duels
+
+    duels = jax_duels.run(
+        cfg.track,
+        cfg.policy,
+        solve_fn=solve_fn,
+        segments=set(cfg.jax_duel_segments) or None,
+        max_steps=cfg.jax_duel_steps or None,
+    )
+
     t_i, t_j = lap_i["time_s"], lap_j["time_s"]
     return {
         "first_input_abs_diff": per_state["first_input_abs_diff"],
@@ -290,5 +301,6 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "lap_wall_s": {"ipopt": round(lap_i["wall_s"], 1), "jax": round(lap_j["wall_s"], 1)},
             "ipopt_lap_fallbacks": planner.num_fallbacks,
             "jax_lap_fallbacks": jax_fallbacks,
+            "jax_duels": duels,
         },
     }

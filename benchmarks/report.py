@@ -145,6 +145,19 @@ ROWS = [
     ),
     ("solo lap time diff", "fidelity.lap_time_diff_pct", "%", "abs <= 2", lambda v: abs(v) <= 2),
     ("max path deviation", "fidelity.max_path_dev_m", "m", "<= 1.0", lambda v: v <= 1.0),
+    (
+        "JAX-world duels (eval's starts): benchmark overtaken",
+        "fidelity.details.jax_duels.benchmark.overtaken",
+        "duels",
+        "",
+        None,
+    ),
+    ("... benchmark collision", "fidelity.details.jax_duels.benchmark.collision", "duels", "", None),
+    ("... benchmark ego off track", "fidelity.details.jax_duels.benchmark.off_track", "duels", "", None),
+    ("... proposed overtaken", "fidelity.details.jax_duels.proposed.overtaken", "duels", "", None),
+    ("... proposed collision", "fidelity.details.jax_duels.proposed.collision", "duels", "", None),
+    ("... proposed ego off track", "fidelity.details.jax_duels.proposed.off_track", "duels", "", None),
+    ("... proposed survived the episode", "fidelity.details.jax_duels.proposed.survived", "duels", "", None),
     ("training peak RSS", "memory.train_peak_rss_mb", "MB", "<= 8192", lambda v: v <= 8192),
 ]
 

@@ -195,6 +195,13 @@ def _check_run(out_dir, mode):
     assert isinstance(fatrop.get("status"), str)
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
+    duels = summary["fidelity"]["details"]["jax_duels"]
+    for ctrl in ("benchmark", "proposed"):
+        d = duels[ctrl]
+        ends = d["survived"] + sum(
+            d[k] for k in ("overtaken", "collision", "off_track", "opp_off_track", "nan")
+        )
+        assert d["duels"] >= 1 and ends <= d["duels"] and len(d["per_segment"]) == d["duels"]
     return summary
 
 
