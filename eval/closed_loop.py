@@ -138,19 +138,14 @@ def start_speed(track, start_s: float, cfg: StartConfig = StartConfig()) -> floa
 
 
 def plant_step(x, u, vp, sim: SimConfig):
-    """The plant: one control interval of RK4 at ``dt / sim_substeps`` (NumPy float64), with actuators that
-    saturate: the input is clipped to its bounds (Table I) and, after every sub-step, the steering angle to
-    ``|delta| <= steer_max`` and the acceleration command to ``[ax_min, ax_max]`` (the MPC keeps inside these
-    bounds itself; the clip only matters for the inputs of an exhausted fallback plan)."""
-    lo, hi = mpc.input_bounds(vp)
-    u = np.clip(np.asarray(u, np.float64), lo, hi)
-    x = np.asarray(x, np.float64)
-    h = sim.dt / sim.sim_substeps
-    for _ in range(sim.sim_substeps):
-        x = vehicle.rk4_step(x, u, vp, h, 1, backend.NUMPY)
-        x[6] = min(max(x[6], -vp.steer_max), vp.steer_max)
-        x[7] = min(max(x[7], vp.ax_min), vp.ax_max)
-    return x
+    """The plant: one control interval of :func:`jaxrace.vehicle.plant_step` (NumPy float64; the training env's
+    simulator too): the input clipped to its bounds (Table I), RK4 at ``dt / sim_substeps``, and after every
+    sub-step the actuator and standstill limits of :func:`jaxrace.vehicle.saturate` (the MPC keeps inside
+    them itself; they matter only for the inputs of an exhausted fallback plan)."""
+    x_next, _ = vehicle.plant_step(
+        np.asarray(x, np.float64), np.asarray(u, np.float64), vp, sim.dt, sim.sim_substeps, backend.NUMPY
+    )
+    return np.asarray(x_next, np.float64)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ benchmark (0) and the proposed controller share one compiled solver.
 Real-time rules (seed Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and
 dual) and bounded to ``SolverOptions.max_wall_time_s``; when IPOPT fails, times out or returns a non-finite
 point, the shifted previous plan is kept and its next input applied (a *fallback*); with no plan at all the
-neutral input ``u = 0`` is applied.
+neutral input of :func:`neutral_input` (hold the wheel, release the pedals) is applied.
 """
 
 from __future__ import annotations
@@ -282,7 +282,7 @@ class Ocp:
           warm: initial guess (primal, and dual if it has multipliers).
           lambda_ref: weight of J_ref (default ``cfg.lambda_ref``); 0 is the benchmark.
           fallback_plan: ``(X, U)`` kept on a failure, its ``U[0]`` applied (the shifted previous plan);
-            default ``(warm.X, warm.U)`` when ``warm.is_plan``, else none (the neutral input ``u = 0``).
+            default ``(warm.X, warm.U)`` when ``warm.is_plan``, else none (the neutral input).
           init: use the initialisation solver (``SolverOptions.init_wall_time_s``), for the first solve of a
             run, before the clock starts.
         """
@@ -343,7 +343,7 @@ class Ocp:
             has_plan = True
         else:
             # No plan exists: the neutral input, and the guess as the nominal prediction.
-            X, U = np.array(warm.X), np.zeros_like(warm.U)
+            X, U = np.array(warm.X), neutral_input(warm.X[0], self.vp, self.cfg.dt, warm.U.shape[0])
             has_plan = False
             status = f"{status}/neutral"
         return Solution(
@@ -389,6 +389,19 @@ class Ocp:
             "state_bounds": np.maximum(np.maximum(lo - X[1:], X[1:] - hi), 0.0),
             "input_bounds": np.maximum(np.maximum(ulo - U, U - uhi), 0.0),
         }
+
+
+def neutral_input(x0, vp: vehicle.VehicleParams, dt: float, n: int) -> np.ndarray:
+    """The input sequence (n, 2) applied when no plan exists: hold the wheel (``delta_dot = 0``) and release
+    the pedals (the jerk that brings the acceleration command ``ax`` to 0 as fast as ``|jx| <= jerk_max``
+    allows, then 0). The seed's "neutral control input"; with inputs that are rates, ``u = 0`` would instead
+    hold whatever braking the last plan commanded, down to a standstill."""
+    U = np.zeros((n, NU))
+    ax = float(x0[7])
+    for k in range(n):
+        U[k, 1] = np.clip(-ax / dt, -vp.jerk_max, vp.jerk_max)
+        ax += U[k, 1] * dt
+    return U
 
 
 def _stage_function(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig) -> ca.Function:

@@ -38,7 +38,7 @@ from brax.envs import base as brax_base
 from brax.envs.wrappers import training as brax_training
 from flax import struct
 
-from jaxrace import jmpc, metrics, mpc, observation, references, rewards, vehicle
+from jaxrace import backend, jmpc, metrics, mpc, observation, references, rewards, vehicle
 from jaxrace import track as track_lib
 from jaxrace import trackgen as trackgen_lib
 
@@ -387,12 +387,10 @@ def opponent_references(
 
 
 def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
-    """Advance the simulator one control step: ``u`` (2,) clipped to the input bounds and held for ``dt``,
-    ``substeps`` RK4 steps of ``dt / substeps`` (a ``lax.fori_loop``, so it does not unroll)."""
-    lo, hi = mpc.input_bounds(vp)
-    u = jnp.clip(u, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
-    h = dt / substeps
-    return jax.lax.fori_loop(0, substeps, lambda _, xk: vehicle.rk4_step(xk, u, vp, h), x), u
+    """Advance the simulator one control step (:func:`jaxrace.vehicle.plant_step`, eval's plant too): ``u``
+    (2,) clipped to the input bounds and held for ``dt``, ``substeps`` RK4 steps of ``dt / substeps`` each
+    followed by the actuator and standstill limits. Returns ``(x_next, u_applied)``."""
+    return vehicle.plant_step(x, u, vp, dt, substeps, backend.JAX)
 
 
 # --------------------------------------------------------------------------------------------------------

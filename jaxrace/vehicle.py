@@ -266,6 +266,56 @@ def rk4_step(x, u, p: VehicleParams, dt: float, substeps: int = 1, xp=None):
     return x
 
 
+def saturate(x, p: VehicleParams, xp=None):
+    """The simulator's physical limits on a state (..., 8): the steering angle inside ``|delta| <= steer_max``
+    and the acceleration command inside ``[ax_min, ax_max]`` (the actuators saturate), and no reversing: a
+    car that brakes to a stop (``vx < 0`` after a step) stands still (``vx = vy = r = 0``, a braking command
+    released to 0). The MPCs keep inside these limits themselves (``v >= v_min``); the limits matter only
+    when an exhausted fallback plan or the neutral input drives the car, which the model alone would let
+    brake into reverse."""
+    xp = xp or backend.of(x)
+    px, py, psi, vx, vy, r, delta, ax = backend.unstack(x, STATE_DIM, xp)
+    stopped = vx < 0.0
+    zero = 0.0 * vx
+    delta = xp.fmin(xp.fmax(delta, -p.steer_max), p.steer_max)
+    ax = xp.fmin(xp.fmax(ax, p.ax_min), p.ax_max)
+    return backend.stack(
+        [
+            px,
+            py,
+            psi,
+            xp.fmax(vx, 0.0),
+            xp.where(stopped, zero, vy),
+            xp.where(stopped, zero, r),
+            delta,
+            xp.where(stopped, xp.fmax(ax, 0.0), ax),
+        ],
+        xp,
+    )
+
+
+def plant_step(x, u, p: VehicleParams, dt: float, substeps: int, xp=None):
+    """The simulator of both ``eval`` and the training env: ``u`` (2,) clipped to the input bounds (Table I)
+    and held for ``dt``, ``substeps`` RK4 steps of ``dt / substeps``, each followed by :func:`saturate`.
+    Returns ``(x_next, u_applied)``. A Python loop (NumPy) or a ``lax.fori_loop`` (JAX, not unrolled)."""
+    xp = xp or backend.of(x, u)
+    lo = [-p.steer_rate_max, -p.jerk_max]
+    hi = [p.steer_rate_max, p.jerk_max]
+    u = backend.stack([xp.fmin(xp.fmax(u[..., i], lo[i]), hi[i]) for i in range(INPUT_DIM)], xp)
+    h = dt / substeps
+
+    def one(xk):
+        return saturate(rk4_step(xk, u, p, h, 1, xp), p, xp)
+
+    if xp is backend.JAX:
+        import jax
+
+        return jax.lax.fori_loop(0, substeps, lambda _, xk: one(xk), x), u
+    for _ in range(substeps):
+        x = one(x)
+    return x, u
+
+
 def friction_utilization(x, p: VehicleParams, xp=None):
     """Per-axle friction utilisation ``sqrt(Fx^2 + Fy^2) / (mu Fz)`` [-], returned as ``(front, rear)``.
 

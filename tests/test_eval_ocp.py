@@ -175,10 +175,16 @@ def test_failure_without_any_plan_applies_the_neutral_input(setup):
             ocp.SolverOptions(codegen=False, max_wall_time_s=30.0, init_wall_time_s=30.0, fail_solves=(0,)),
         )
         x0, other = _problem(track, o)
+        x0 = np.array(x0)
+        x0[7] = -4.0  # braking at 4 m/s^2
         planner = ocp.Planner(o, track)
         sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, 5)), 0.0)
         assert sol.fallback and not sol.has_plan
-        np.testing.assert_array_equal(sol.U, np.zeros((CFG.horizon, 2)))
+        # Hold the wheel, release the brake as fast as the jerk bound allows (30 m/s^3: 0.1 s, 0.033 s).
+        np.testing.assert_array_equal(sol.U[:, 0], 0.0)
+        ax = x0[7] + np.cumsum(sol.U[:, 1]) * CFG.dt
+        np.testing.assert_allclose(ax[1:], 0.0, atol=1e-12)
+        assert sol.U[0, 1] == VP.jerk_max and np.all(np.abs(sol.U[:, 1]) <= VP.jerk_max)
         assert sol.status.endswith("/neutral")
         assert planner.num_fallbacks == 1 and planner.plan is None
 

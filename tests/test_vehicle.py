@@ -234,3 +234,26 @@ def test_steady_state_lateral_acceleration_is_capped_by_friction():
     assert np.max(np.abs(vehicle.dynamics(x, np.zeros(2), p)[3:6])) < 1e-6
     uf, ur = vehicle.friction_utilization(x, p)
     assert 0.9 < max(uf, ur) <= 1.0
+
+
+def test_plant_brakes_to_a_standstill_and_never_reverses():
+    """Full braking held (the rate inputs at 0) stops the car at vx = 0 instead of driving it backwards; the
+    NumPy plant (eval) and the JAX plant (training env) agree; the actuators saturate."""
+    p = vehicle.ego_params()
+    x = np.array([0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0, p.ax_min])
+    xs = [x]
+    for _ in range(20):
+        x, _ = vehicle.plant_step(x, np.zeros(2), p, 0.1, 10, backend.NUMPY)
+        xs.append(x)
+    xs = np.array(xs)
+    assert np.all(xs[:, 3] >= 0.0) and xs[-1, 3] == 0.0 and xs[-1, 7] == 0.0
+    travelled = xs[-1, 0]
+    assert travelled == pytest.approx(3.0**2 / (2 * -p.ax_min), rel=0.1)  # v^2 / 2a
+    assert np.all(np.diff(xs[:, 0]) >= 0.0)  # never backwards
+    xj, uj = jax.jit(vehicle.plant_step, static_argnums=(2, 3, 4))(
+        jnp.asarray(xs[0], jnp.float32), jnp.array([1.0, -100.0], jnp.float32), p, 0.1, 10
+    )
+    xn, un = vehicle.plant_step(xs[0], np.array([1.0, -100.0]), p, 0.1, 10, backend.NUMPY)
+    np.testing.assert_allclose(np.asarray(uj), [p.steer_rate_max, -p.jerk_max], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(xj), xn, rtol=1e-4, atol=1e-4)
+    assert abs(xn[6]) <= p.steer_max and p.ax_min <= xn[7] <= p.ax_max
