@@ -15,7 +15,7 @@ is handed to the solver:
   FATROP needs the variables in stage order ``[x_0, u_0, x_1, u_1, sigma_1, ..., x_N]`` and the
   constraints in stage order ``[gap_0, stage-0 constraints, gap_1, stage-1 constraints, ..., gap_{N-1},
   stage-(N-1) constraints, stage-N constraints]`` with ``gap_k = x_{k+1} - F(x_k, u_k)`` (its structure
-  detection starts a stage at each gap; a slack is a "control" of the node whose friction constraints it
+  detection starts a stage at each gap; a slack is a "control" of the node whose path constraints it
   relaxes), which is the order :func:`build` declares them in.
 
 ``Opti`` orders decision variables and constraints as they are declared, so one builder serves both.
@@ -146,7 +146,7 @@ def build(
         "v_term": o.parameter(),  # terminal speed limit of J_term
     }
 
-    # ---- decision variables in stage order: x_k, u_k, then the slack of node k's friction constraints ----
+    # ---- decision variables in stage order: x_k, u_k, then the slack of node k's path constraints ----
     X, U, slacks, slack_of = [], [], [], {}
     for k in range(N + 1):
         X.append(o.variable(NX))
@@ -178,7 +178,9 @@ def build(
         if k == 0:
             o.subject_to(X[0] == p["x_init"])  # initial state
         else:
-            h = ca.vertcat(*mpc.path_constraints(X[k], vp, cfg, xp))  # friction, eq. (16)
+            h = ca.vertcat(
+                *mpc.path_constraints(X[k], p["lin"][:, k], vp, cfg, xp)
+            )  # friction, edges, eq. (16)
             if k in slack_of:
                 o.subject_to(h - slack_of[k] <= 0)  # soft on the first nodes
                 o.subject_to(slack_of[k] >= 0)

@@ -7,18 +7,19 @@ Layout (stage-ordered, the order FATROP would also need)::
 
     w = [x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N]              (8 (N+1) + 2 N,)
     g = [x_0 - x_init,                                                 (8,)     == 0
-         x_1 - F(x_0, u_0), h(x_1),                                    (8 + 6,) == 0, <= 0
+         x_1 - F(x_0, u_0), h(x_1),                                    (8 + 8,) == 0, <= 0
          ...,
          x_N - F(x_{N-1}, u_{N-1}), h(x_N)]
     p = [x_init (8), u_prev (2), lin (N+1, 7), other (N+1, 4), ref (N_p, 5), lambda_ref, v_term]   (row-major)
 
 ``F`` is :func:`jaxrace.vehicle.rk4_step` with ``cfg.substeps`` sub-steps, ``h`` is
-:func:`jaxrace.mpc.path_constraints` (slip angles inside the sliding angle, Fx inside the friction circle),
+:func:`jaxrace.mpc.path_constraints` (slip angles inside the sliding angle, Fx inside the friction circle,
+the body inside the track edges),
 the objective is ``J_prog + sum_k (J_input + J_smooth)(u_k) + sum_{k>=1} (J_safe + J_avoid)(x_k) +
 lambda_ref J_ref + J_term(x_N)`` exactly as :func:`jaxrace.mpc.total_cost` sums it (``J_term`` the soft
 terminal speed limit of :func:`jaxrace.mpc.terminal_cost`, with ``v_term`` from
 :func:`jaxrace.mpc.terminal_speed_limit` at the warm start's last frame), plus the exact penalty of the slacks
-that soften the friction constraints of the first ``SolverOptions.soft_nodes`` nodes (appended to ``w`` after
+that soften the path constraints (friction, track edges) of the first ``SolverOptions.soft_nodes`` nodes (appended to ``w`` after
 the stage-ordered block). ``lambda_ref`` is a parameter, so the
 benchmark (0) and the proposed controller share one compiled solver.
 
@@ -45,7 +46,7 @@ from jaxrace import track as track_lib
 
 NX = vehicle.STATE_DIM
 NU = vehicle.INPUT_DIM
-NH = 6  # path constraints per node (jaxrace.mpc.path_constraints)
+NH = mpc.NUM_PATH_CONSTRAINTS  # path constraints per node (jaxrace.mpc.path_constraints)
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -80,10 +81,14 @@ class SolverOptions:
         before the clock starts (a car on the grid has its first plan ready), so it is not bound to the
         control interval. It is recorded but kept out of the per-step solve-time statistics.
       init_max_iter: iteration limit of the initialisation solve.
-      soft_nodes: the friction constraints of nodes 1..soft_nodes get slacks ``sigma >= 0`` with the exact
-        penalty ``soft_weight (sum sigma + sum sigma^2)``: the current state alone may violate them after a
-        disturbance (the first node can hardly move away from it), and a hard constraint would make the NLP
-        infeasible. With a feasible problem the slacks are 0 and the solution is that of the hard one.
+      soft_nodes: the path constraints (friction, track edges) of nodes 1..soft_nodes get slacks
+        ``sigma >= 0`` with the exact penalty ``soft_weight (sum sigma + sum sigma^2)`` (in the constraints'
+        normalised units: 1e4 per metre of track-edge violation). With a feasible problem the slacks are 0
+        and the solution is that of the hard one; without them the NLP is infeasible whenever the current
+        state cannot keep every node inside (after a disturbance, or a car pushed wide), and IPOPT then fails
+        step after step. The default, 30, softens every node of the default horizon: measured with ``python -m
+        eval --controllers benchmark`` (9 segments), slacks on nodes 1-2 only gave 78 and 113 off-track
+        steps with 140 fallbacks in two segments (a cascade of failed solves), every node 0 off-track steps.
       soft_weight: the slacks' penalty weight [-] (well above the constraints' multipliers).
       codegen: compile the NLP's functions to C (once per vehicle/MPC configuration, cached in
         ``cache_dir`` by the hash of the generated code) instead of running them in CasADi's SX virtual
@@ -114,7 +119,7 @@ class SolverOptions:
     bound_push: float = 1e-6
     init_wall_time_s: float = 5.0
     init_max_iter: int = 500
-    soft_nodes: int = 2
+    soft_nodes: int = 30
     soft_weight: float = 1e3
     codegen: bool = True
     compiler: str = "gcc"
@@ -365,17 +370,18 @@ class Ocp:
     def constraint_residuals(self, X, U, params: mpc.MPCParams) -> dict:
         """Violations of every constraint at ``(X, U)`` (all >= 0; 0 means satisfied).
 
-        Returns ``{"dynamics": (N, 8) |x_{k+1} - F(x_k, u_k)|, "initial": (8,), "path": (N, 6)
-        max(h, 0), "state_bounds": (N+1, 8), "input_bounds": (N, 2)}``.
+        Returns ``{"dynamics": (N, 8) |x_{k+1} - F(x_k, u_k)|, "initial": (8,), "path": (N, 8)
+        max(h, 0) (friction and track edges, normalised as :func:`jaxrace.mpc.path_constraints` gives them), "state_bounds": (N+1, 8), "input_bounds": (N, 2)}``.
         """
         N = self.cfg.horizon
         X, U = np.asarray(X, np.float64), np.asarray(U, np.float64)
+        lin = np.asarray(params.lin, np.float64)
         x_next = np.stack(
             [vehicle.rk4_step(X[k], U[k], self.vp, self.cfg.dt, self.cfg.substeps) for k in range(N)]
         )
         path = np.array(
             [
-                [float(h) for h in mpc.path_constraints(X[k], self.vp, self.cfg, backend.NUMPY)]
+                [float(h) for h in mpc.path_constraints(X[k], lin[k], self.vp, self.cfg, backend.NUMPY)]
                 for k in range(1, N + 1)
             ]
         )
@@ -407,15 +413,15 @@ def neutral_input(x0, vp: vehicle.VehicleParams, dt: float, n: int) -> np.ndarra
 def _stage_function(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig) -> ca.Function:
     """One interval of the NLP as an SX Function (so the NLP is N calls of it, mapped):
 
-    ``(x_k, u_k, x_{k+1}, u_{k-1}, lin_{k+1}, other_{k+1}) -> (gap (8,), h(x_{k+1}) (6,), cost)`` with
-    ``gap = x_{k+1} - RK4(x_k, u_k)`` (``cfg.substeps`` sub-steps of eq. (3)), ``h`` the friction path
-    constraints and ``cost = (J_input + J_smooth)(u_k) + (J_safe + J_avoid)(x_{k+1})``.
+    ``(x_k, u_k, x_{k+1}, u_{k-1}, lin_{k+1}, other_{k+1}) -> (gap (8,), h(x_{k+1}) (8,), cost)`` with
+    ``gap = x_{k+1} - RK4(x_k, u_k)`` (``cfg.substeps`` sub-steps of eq. (3)), ``h`` the path
+    constraints (friction, track edges) and ``cost = (J_input + J_smooth)(u_k) + (J_safe + J_avoid)(x_{k+1})``.
     """
     xp = backend.CASADI
     x, u, xn = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("xn", NX)
     ul, ln, on = ca.SX.sym("ul", NU), ca.SX.sym("lin", mpc.LIN_DIM), ca.SX.sym("other", mpc.OTHER_DIM)
     gap = xn - vehicle.rk4_step(x, u, vp, cfg.dt, cfg.substeps, xp)  # multiple-shooting gap
-    h = ca.vertcat(*mpc.path_constraints(xn, vp, cfg, xp))  # friction (eq. (16))
+    h = ca.vertcat(*mpc.path_constraints(xn, ln, vp, cfg, xp))  # friction and track edges (eq. (16))
     cost = mpc.input_cost(u, ul, vp, cfg, xp) + mpc.node_cost(xn, ln, on, vp, cfg, xp, True)
     return ca.Function("stage", [x, u, xn, ul, ln, on], [gap, h, cost])
 
@@ -524,7 +530,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     w = ca.MX.sym("w", N * stage + NX + n_soft * NH)
     body = ca.reshape(w[: N * stage], stage, N)
     X = ca.horzcat(body[:NX, :], w[N * stage : N * stage + NX])  # (8, N+1)
-    slack = ca.reshape(w[N * stage + NX :], NH, n_soft)  # (6, n_soft) >= 0, after the stage-ordered block
+    slack = ca.reshape(w[N * stage + NX :], NH, n_soft)  # (NH, n_soft) >= 0, after the stage-ordered block
     U = body[NX:, :]  # (2, N)
     x_idx = np.array([[k * stage + i for i in range(NX)] for k in range(N + 1)])
     u_idx = np.array([[k * stage + NX + i for i in range(NU)] for k in range(N)])
@@ -545,7 +551,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     mask = ca.DM([[1.0 if k < n_avoid else 0.0 for k in range(N)]])
     other_next = ca.vertcat(other[:3, 1:], other[3, 1:] * mask)
 
-    # ---- the N intervals: gaps, friction constraints, J_input + J_smooth + J_safe + J_avoid ----
+    # ---- the N intervals: gaps, path constraints (friction, track edges), J_input + J_smooth + J_safe + J_avoid ----
     u_last = ca.horzcat(u_prev, U[:, : N - 1])
     stage_fn = _stage_function(vp, cfg)
     gaps, hs, costs = stage_fn.map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)

@@ -24,7 +24,8 @@ iterative LQR (DDP without the dynamics' second derivatives):
 * **Constraints.** Input bounds exactly, by projection: the backward pass fixes an input component whose
   Newton step leaves the box at the bound and re-solves for the other (box-DDP on a 2-D box); the forward
   pass clips. Path constraints and state bounds as quadratic penalties, each ``g`` in normalised units
-  (path constraints as :func:`jaxrace.mpc.path_constraints` returns them: slip angles in rad, Fx in m g;
+  (path constraints as :func:`jaxrace.mpc.path_constraints` returns them: slip angles in rad, Fx in m g,
+  track edges in ``edge_scale``;
   state bounds divided by the bound's magnitude).
 * **Backward pass** (Riccati recursion of the quadratic model, ``V'`` the next node's value)::
 
@@ -160,11 +161,11 @@ def input_scale(vp: vehicle.VehicleParams):
     return jnp.stack([jnp.asarray(vp.steer_rate_max), jnp.asarray(vp.jerk_max)]).astype(jnp.float32)
 
 
-def constraint_values(x_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig):
-    """Normalised inequalities ``g(x_k) <= 0`` of one node (12,): the six path constraints of
-    :func:`jaxrace.mpc.path_constraints`, then ``vx >= v_min``, ``vx <= v_max``, ``|delta| <= steer_max``
+def constraint_values(x_k, lin_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig):
+    """Normalised inequalities ``g(x_k) <= 0`` of one node (14,): the eight path constraints of
+    :func:`jaxrace.mpc.path_constraints` (friction, and the track edges of the node's frame ``lin_k``), then ``vx >= v_min``, ``vx <= v_max``, ``|delta| <= steer_max``
     (two), ``ax >= ax_min``, ``ax <= ax_max``, divided by v_max, steer_max, |ax_min|, ax_max [-]."""
-    g_path = mpc.path_constraints(x_k, vp, cfg, XP)
+    g_path = mpc.path_constraints(x_k, lin_k, vp, cfg, XP)
     lo, hi = mpc.state_bounds(vp, cfg)
     # Scales: v_max for both speed bounds (v_min may be 0), the bound itself for steering and acceleration.
     scales = {3: (vp.v_max, vp.v_max), 6: (vp.steer_max, vp.steer_max), 7: (-vp.ax_min, vp.ax_max)}
@@ -175,9 +176,9 @@ def constraint_values(x_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig):
     return jnp.stack([jnp.asarray(g, x_k.dtype) for g in g_path + g_box])
 
 
-def constraint_penalty(x_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver: SolverConfig):
+def constraint_penalty(x_k, lin_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver: SolverConfig):
     """``P(x_k) = w_pen sum_j max(0, g_j(x_k))^2`` [-]."""
-    viol = jnp.maximum(constraint_values(x_k, vp, cfg), 0.0)
+    viol = jnp.maximum(constraint_values(x_k, lin_k, vp, cfg), 0.0)
     return solver.w_penalty * jnp.sum(viol * viol)
 
 
@@ -275,7 +276,7 @@ def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: Sol
     J = jnp.sum(stage(W, _take(node, slice(0, N)))) + _terminal_cost(
         X[N], _take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
     )
-    P = jnp.sum(jax.vmap(lambda x: constraint_penalty(x, vp, cfg, solver))(X[1:]))
+    P = jnp.sum(jax.vmap(lambda x, ln: constraint_penalty(x, ln, vp, cfg, solver))(X[1:], params.lin[1:]))
     return J, P
 
 
@@ -385,8 +386,10 @@ def _derivatives(X, V, params, scale, vp, cfg, solver):
     hx_N = jax.hessian(term)(X[N])
 
     # Gauss-Newton penalty at nodes 1..N.
-    gval = jax.vmap(lambda x: constraint_values(x, vp, cfg))(X[1:])
-    G = jax.vmap(jax.jacfwd(lambda x: constraint_values(x, vp, cfg)))(X[1:])  # (N, 12, 8)
+    gval = jax.vmap(lambda x, ln: constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
+    G = jax.vmap(jax.jacfwd(lambda x, ln: constraint_values(x, ln, vp, cfg)))(
+        X[1:], params.lin[1:]
+    )  # (N, 14, 8)
     viol = jnp.maximum(gval, 0.0)
     active = (gval > -solver.hessian_margin).astype(dtype)
     pen_g = 2.0 * solver.w_penalty * jnp.einsum("kjx,kj->kx", G, viol)
@@ -586,7 +589,9 @@ def solve(
             iteration, init, None, length=solver.iterations
         )
         U = V * scale
-        viol = jnp.max(jnp.maximum(jax.vmap(lambda x: constraint_values(x, vp, cfg))(X[1:]), 0.0))
+        viol = jnp.max(
+            jnp.maximum(jax.vmap(lambda x, ln: constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:]), 0.0)
+        )
         finite = jnp.isfinite(J) & jnp.isfinite(P) & jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
         converged = finite & (expected <= solver.tol * (1.0 + jnp.abs(J + P)))
         return JSolution(

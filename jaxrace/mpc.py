@@ -7,6 +7,7 @@ The optimal control problem over ``N`` intervals of ``dt`` seconds, states ``x_0
     min  J_prog + J_safe + J_avoid + J_input + J_smooth + lambda_ref J_ref + J_term
     s.t. x_0 = x_init,  x_{k+1} = RK4(x_k, u_k)                         (single-track + Fiala, eq. (3))
          |alpha_j(x_k)| <= alpha_sl,j(x_k),  |Fx_j(x_k)| <= mu_j Fz_j(x_k)   j in {f, r}   (friction, eq. (16))
+         -(w_right,k - b) <= d(x_k) <= w_left,k - b                          (track boundary, g(x_k) <= 0)
          v_min <= vx_k <= v_max, |delta_k| <= delta_max, ax_min <= ax_k <= ax_max          (state bounds)
          |delta_dot_k| <= 0.15 rad/s, |jx_k| <= 30 m/s^3                                    (input bounds)
 
@@ -16,6 +17,13 @@ literal constraint ``(Fx/mu Fz)^2 + (Fy/mu Fz)^2 <= 1`` is degenerate wherever a
 in the slip angle vanishes), which made IPOPT hit its iteration limit in a prototype. We impose the
 well-posed equivalent: the slip angle stays on the rising part of the curve (``|alpha| <= alpha_sl``) and Fx
 inside the circle. At ``|alpha| = alpha_sl`` the tyre delivers exactly its full (derated) capacity.
+
+**Track boundary.** Eq. (16)'s ``g(x_k) <= 0`` "enforce[s] the physical and track-boundary constraints": the
+body stays on the track, ``|d| <= w - b`` with ``b = width/2 + edge_clearance``, a hard constraint at every
+node (the exact solver softens it, like friction, only on the first nodes, which the current state fixes).
+The soft tube ``J_safe`` below shapes the line inside it. Without the hard edge, Table I's weights let the
+avoidance term (w_avoid = 1500) buy a dive off the track at the tube's price (w_tube = 10 per m^2): the
+benchmark's centre left Thunderhill for 14–55 steps in four of nine segments.
 
 **Track envelope without a reference path.** Each node ``k`` carries a local track frame computed outside the
 NLP from the warm start (``s_bar_k`` = projection of the previous plan onto the centre line): centre point
@@ -91,6 +99,10 @@ class MPCConfig:
         [samples] (:func:`problem_frames`).
       frame_step_factor: the frames advance at most ``frame_step_factor * v_max * dt`` per node
         (:func:`track_frames`' ``max_step``; 1.5 covers the inside of every bend of the shipped tracks).
+      edge_clearance: clearance the hard track-boundary constraint keeps between the body's side and the
+        edge [m] (:func:`path_constraints`; 0: the body may touch the edge).
+      edge_scale: length by which the boundary constraint is normalised [m]: its value is the violation in
+        units of ``edge_scale`` (this sets its weight in the JAX solver's penalty and in the slacks' penalty).
     """
 
     horizon: int = 30
@@ -118,6 +130,8 @@ class MPCConfig:
     terminal_preview_m: float = 150.0
     frame_window: int = 15
     frame_step_factor: float = 1.5
+    edge_clearance: float = 0.0
+    edge_scale: float = 0.1
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -139,6 +153,11 @@ class MPCConfig:
             raise ValueError(
                 f"MPCConfig.frame_window must be >= 1 and frame_step_factor > 0, got {self.frame_window}, "
                 f"{self.frame_step_factor}"
+            )
+        if self.edge_clearance < 0 or not self.edge_scale > 0:
+            raise ValueError(
+                f"MPCConfig.edge_clearance must be >= 0 m and edge_scale > 0 m, got {self.edge_clearance}, "
+                f"{self.edge_scale}"
             )
         for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d", "w_terminal"):
             if getattr(self, name) < 0:
@@ -265,10 +284,17 @@ def terminal_cost(x_N, v_term, cfg: MPCConfig, xp):
     return cfg.w_terminal * over * over
 
 
-def path_constraints(x_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp) -> list:
-    """Inequalities ``g(x_k) <= 0`` of one node: slip angles inside the sliding angle and Fx inside the
-    friction circle, per axle (the well-posed form of eq. (16)'s friction circle; see module docstring)."""
+NUM_PATH_CONSTRAINTS = 8  # len(path_constraints(...)): 4 slip angle, 2 Fx, 2 track edge
+
+
+def path_constraints(x_k, lin_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp) -> list:
+    """Inequalities ``g(x_k) <= 0`` of one node (:data:`NUM_PATH_CONSTRAINTS`, normalised): slip angles inside
+    the sliding angle [rad] and Fx inside the friction circle [m g], per axle (the well-posed form of eq.
+    (16)'s friction circle; see module docstring), then the body inside the left and the right track edge of
+    the node's frame ``lin_k`` [``edge_scale``]."""
     t = vehicle.tire_state(x_k, vp, xp)
+    _, d = local_frenet(x_k[0], x_k[1], lin_k, xp)
+    b = 0.5 * vp.width + cfg.edge_clearance
     return [
         t.alpha_f - cfg.alpha_margin * t.alpha_sl_f,
         -t.alpha_f - cfg.alpha_margin * t.alpha_sl_f,
@@ -276,6 +302,8 @@ def path_constraints(x_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp) -> list
         -t.alpha_r - cfg.alpha_margin * t.alpha_sl_r,
         (xp.abs(t.fx_f) - cfg.fx_margin * vp.mu_f * t.fz_f) / (vp.m * vehicle.GRAVITY),
         (xp.abs(t.fx_r) - cfg.fx_margin * vp.mu_r * t.fz_r) / (vp.m * vehicle.GRAVITY),
+        (d - (lin_k[5] - b)) / cfg.edge_scale,
+        (-d - (lin_k[6] - b)) / cfg.edge_scale,
     ]
 
 
