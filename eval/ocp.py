@@ -86,9 +86,9 @@ class SolverOptions:
         normalised units: 1e4 per metre of track-edge violation). With a feasible problem the slacks are 0
         and the solution is that of the hard one; without them the NLP is infeasible whenever the current
         state cannot keep every node inside (after a disturbance, or a car pushed wide), and IPOPT then fails
-        step after step. The default, 30, softens every node of the default horizon: measured with ``python -m
-        eval --controllers benchmark`` (9 segments), slacks on nodes 1-2 only gave 78 and 113 off-track
-        steps with 140 fallbacks in two segments (a cascade of failed solves), every node 0 off-track steps.
+        step after step. The default, 30, softens every node of the default horizon. Measured with
+        ``python -m eval --controllers benchmark`` (9 segments, monotone barrier): slacks on nodes 1-2 only
+        gave 78 and 113 off-track steps with 140 fallbacks in two segments (a cascade of failed solves).
       soft_weight: the slacks' penalty weight [-] (well above the constraints' multipliers).
       codegen: compile the NLP's functions to C (once per vehicle/MPC configuration, cached in
         ``cache_dir`` by the hash of the generated code) instead of running them in CasADi's SX virtual

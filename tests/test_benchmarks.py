@@ -162,7 +162,7 @@ def test_opti_objective_equals_the_tuned_nlp_objective():
         expected = float(tuned.cost_fn(tuned.pack(X, U), p))
         o = naive.opti
         assign = [x == X[k] for k, x in enumerate(naive.X)] + [u == U[k] for k, u in enumerate(naive.U)]
-        assign += [s == np.zeros(6) for s in naive.slacks]
+        assign += [s == np.zeros(ocp.NH) for s in naive.slacks]
         for name, value in (
             ("x_init", X[0]),
             ("u_prev", U[0] * 0.5),

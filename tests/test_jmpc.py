@@ -38,9 +38,10 @@ def circle_track():
 
 @jax.jit
 def make_params(track, x0, u_prev, X_guess, s_guess, ref):
-    lin = mpc.track_frames(track, X_guess, s_guess)
+    """The problem as the env poses it: frames and the terminal speed limit from mpc.problem_frames."""
+    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, VP, CFG)
     other = jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32)
-    return mpc.MPCParams(x0=x0, u_prev=u_prev, lin=lin, other=other, ref=ref)
+    return mpc.MPCParams(x0=x0, u_prev=u_prev, lin=lin, other=other, ref=ref, v_term=v_term)
 
 
 NO_REF = jnp.zeros((CFG.num_refs, mpc.REF_DIM), jnp.float32)
@@ -228,7 +229,8 @@ def test_circle_runs_at_the_friction_limited_speed(circle_run):
     v_limit = math.sqrt(min(VP.mu_f, VP.mu_r) * vehicle.GRAVITY * R_CIRCLE)  # 28.4 m/s
     speed = np.hypot(np.asarray(xs[:, 3]), np.asarray(xs[:, 4]))
     v_steady = speed[-20:].mean()
-    # Measured: ~27.7 m/s (0.97 v_limit): the car moves towards the inner edge, which maximises progress.
+    # Near v_limit: the car moves towards the inner edge, which maximises progress; the terminal speed limit
+    # (J_term, terminal_grip 0.85 of mu_f g) keeps the horizon's end a little below it.
     assert abs(v_steady / v_limit - 1.0) < 0.10, (v_steady, v_limit)
     assert np.all(np.abs(np.asarray(fr["d"])) + 0.5 * VP.width <= HALF_WIDTH)
     util_f, util_r = vehicle.friction_utilization(xs, VP)
