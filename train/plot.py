@@ -55,8 +55,11 @@ def plot_learning_curve(rows: list[dict], out_png: str, title: str = "") -> str 
         ax.set_title(name)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
+    from matplotlib import ticker
+
     for ax in axes[1]:
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k" if v else "0"))
     fig.suptitle(title or "SAC training episodes on fresh procedural tracks (per chunk)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
