@@ -8,7 +8,7 @@ One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
     ego: MPC with J_ref(R), other car = constant-speed prediction of the opponent      -> U^e, X^e
     opp: its own MPC (no J_ref), other car = 1.0 s preview of X^e, then constant speed -> U^o, X^o
          (within the attack window: a follow and a passing-side-biased solve, the lower unbiased cost wins)
-    both cars: u = U[0] held for dt, integrated with vehicle.rk4_step at sim_dt = 0.01 s
+    both cars: u = U[0] held for dt, integrated by vehicle.plant_step (RK4) at sim_dt = 0.01 s
     reward eq. (12)-(14) (jaxrace.rewards), termination, ξ_{t+1} (jaxrace.observation.build)
 
 Termination (``done = 1``): collision (``metrics.body_overlap``, penalty λ3), the ego's centre off the
