@@ -60,7 +60,7 @@ class JaxController:
         fn = solve_fn or jmpc.solve
         with common.x32():
             self.track = common.track_as(track64, np.float32)
-        self._solve = jax.jit(lambda p, U: fn(p, U, vp, cfg, solver))
+        self._solve = jax.jit(lambda p, U, lam: fn(p, U, vp, cfg, solver, lam))
         self._frames = jax.jit(lambda trk, X, s: mpc.problem_frames(trk, X, s, vp, cfg))
         self._start = jax.jit(
             lambda trk, x: env_lib.initial_guess(trk, x, track_lib.frenet_state(trk, x), cfg.horizon, cfg.dt)
@@ -70,14 +70,19 @@ class JaxController:
 
     def reset(self):
         self.U_warm = self.X_warm = self.s_warm = None
+        with common.x32():
+            self.lam_warm = jnp.zeros((self.cfg.horizon, jmpc.NUM_CONSTRAINTS), jnp.float32)
         self.fallbacks = 0
 
-    def solve(self, params: mpc.MPCParams, U_warm) -> jmpc.JSolution:
-        """One solve in float32 (``params`` and ``U_warm`` are cast); the first call compiles."""
+    def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> jmpc.JSolution:
+        """One solve in float32 (``params``, ``U_warm`` and the multipliers ``lam`` are cast; None: zeros);
+        the first call compiles."""
         with common.x32():
             p = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v, np.float32)), params)
             t0 = time.perf_counter()
-            sol = jax.block_until_ready(self._solve(p, jnp.asarray(np.asarray(U_warm, np.float32))))
+            lam = jnp.zeros((self.cfg.horizon, jmpc.NUM_CONSTRAINTS), jnp.float32) if lam is None else lam
+            lam = jnp.asarray(np.asarray(lam, np.float32))
+            sol = jax.block_until_ready(self._solve(p, jnp.asarray(np.asarray(U_warm, np.float32)), lam))
             if self.compile_s is None:
                 self.compile_s = time.perf_counter() - t0
             return jax.device_get(sol)
@@ -97,13 +102,14 @@ class JaxController:
                 ref=references.no_references(self.cfg),
                 v_term=v_term,
             )
-        sol = self.solve(params, self.U_warm)
+        sol = self.solve(params, self.U_warm, self.lam_warm)
         with common.x32():
             ok = bool(sol.finite)
             self.fallbacks += int(not ok)
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm
             self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
+            self.lam_warm = mpc.shift(jnp.asarray(sol.multipliers) if ok else jnp.zeros_like(self.lam_warm))
         return np.asarray(U, np.float64)
 
 

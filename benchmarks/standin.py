@@ -30,7 +30,9 @@ TRACK_SAMPLES = 500
 _SOLVER = jmpc.SolverConfig()
 
 
-def solve(params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: jmpc.SolverConfig = _SOLVER):
+def solve(
+    params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: jmpc.SolverConfig = _SOLVER, lam=None
+):
     """Stand-in for :func:`jaxrace.jmpc.solve`: steer toward the centre line of the first node's frame
     (heading and offset feedback plus curvature feed-forward) at constant acceleration; U constant over the
     horizon, X its RK4 rollout."""
@@ -56,6 +58,7 @@ def solve(params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: jmpc.So
         converged=finite,
         finite=finite,
         merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
+        multipliers=jnp.zeros((cfg.horizon, jmpc.NUM_CONSTRAINTS), x.dtype),
     )
 
 

@@ -229,6 +229,9 @@ class CarState:
       U_warm: shifted previous MPC inputs (N, 2), the next solve's warm start.
       X_warm: shifted previous MPC prediction (N+1, 8), where the next solve's track frames are taken.
       s_warm: arc lengths of ``X_warm`` (N+1,) [m], seeds of its projection.
+      lam_warm: shifted augmented-Lagrangian multipliers of the previous solve (N,
+        :data:`jaxrace.jmpc.NUM_CONSTRAINTS`), zeros unless the solver has
+        :attr:`jaxrace.jmpc.SolverConfig.multipliers`.
     """
 
     x: jax.Array
@@ -237,6 +240,12 @@ class CarState:
     U_warm: jax.Array
     X_warm: jax.Array
     s_warm: jax.Array
+    lam_warm: jax.Array
+
+
+def _next_multipliers(sol: jmpc.JSolution):
+    """The next solve's multipliers: the solution's, shifted with the plan; zeros after a failed solve."""
+    return mpc.shift(jnp.where(sol.finite, sol.multipliers, 0.0))
 
 
 @struct.dataclass
@@ -472,7 +481,8 @@ class RaceEnv(brax_base.Env):
         fr = track_lib.frenet_state(track, x)
         U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
         u_prev = jnp.zeros(vehicle.INPUT_DIM, x.dtype)
-        return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0), fr
+        lam0 = jnp.zeros((mpc_cfg.horizon, jmpc.NUM_CONSTRAINTS), x.dtype)
+        return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0, lam_warm=lam0), fr
 
     def reset(self, rng: jax.Array) -> brax_base.State:
         """Draw a new track and initial conditions (seed Sec. IV-A; :class:`InitConfig`)."""
@@ -563,7 +573,7 @@ class RaceEnv(brax_base.Env):
         opp_cfg = self._opp_solve_cfg()
 
         if not self._fusable():
-            sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver)
+            sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             # J_ref's weight is static in the JAX solver: the bias rows carry bias_lambda / lambda_ref.
@@ -573,11 +583,11 @@ class RaceEnv(brax_base.Env):
                     track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
                     cfg.opp_vehicle, (on, side, cfg.passing, opp_cfg.lambda_ref),
                 )  # fmt: skip
-                sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
+                sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
                 U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
                 X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
                 cands.append((p_o, sol_o, U_o, X_o))
-            opp_out = self._choose(cands, cfg.opp_vehicle, opp_cfg, cfg.opp_solver)
+            opp_out = self._choose(cands, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
             return (p_e, sol_e, U_e, X_e), opp_out
 
         mcfg = cfg.ego_mpc
@@ -602,7 +612,7 @@ class RaceEnv(brax_base.Env):
             lin = jnp.where(i == 0, p_e.lin, lin_o)
             v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
             params = mpc.MPCParams(x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref, v_term=v_term)
-            sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver)
+            sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver, car.lam_warm)
             U = jnp.where(sol.finite, sol.U, car.U_warm)
             X = jnp.where(sol.finite, sol.X, car.X_warm)
             return jnp.where(i == 0, X, ego_plan), (params, sol, U, X)
@@ -610,11 +620,12 @@ class RaceEnv(brax_base.Env):
         _, out = jax.lax.scan(one, ego.X_warm, xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
         cands = [pick(out, i) for i in range(1, n_cars)]
-        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver)
+        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, opp.lam_warm)
 
-    def _choose(self, cands, vp, mpc_cfg, solver_cfg):
+    def _choose(self, cands, vp, mpc_cfg, solver_cfg, lam=None):
         """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has
-        the lower unbiased cost ``J + P`` (J_ref switched off; a non-finite candidate never wins)."""
+        the lower unbiased cost ``J + P`` (J_ref switched off; a non-finite candidate never wins; P with the
+        multipliers ``lam`` both candidates were solved with)."""
         if len(cands) == 1:
             return cands[0]
         scale = jmpc.input_scale(vp)
@@ -622,7 +633,7 @@ class RaceEnv(brax_base.Env):
         def unbiased(c):
             params, sol, U, X = c
             J, P = jmpc.merit_terms(X, U / scale, params.replace(ref=params.ref.at[:, 4].set(0.0)), vp,
-                                    mpc_cfg, solver_cfg)  # fmt: skip
+                                    mpc_cfg, solver_cfg, lam if solver_cfg.multipliers else None)  # fmt: skip
             m = J + P
             return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
 
@@ -682,6 +693,7 @@ class RaceEnv(brax_base.Env):
                 U_warm=mpc.shift(U_e),
                 X_warm=mpc.shift(X_e),
                 s_warm=mpc.shift(p_e.lin[:, 4]),
+                lam_warm=_next_multipliers(sol_e),
             ),
             opp=CarState(
                 x=xo_next,
@@ -690,6 +702,7 @@ class RaceEnv(brax_base.Env):
                 U_warm=mpc.shift(U_o),
                 X_warm=mpc.shift(X_o),
                 s_warm=mpc.shift(p_o.lin[:, 4]),
+                lam_warm=_next_multipliers(sol_o),
             ),
             t=race.t + 1,
             s_origin=race.s_origin,

@@ -26,7 +26,11 @@ iterative LQR (DDP without the dynamics' second derivatives):
   pass clips. Path constraints and state bounds as quadratic penalties, each ``g`` in normalised units
   (path constraints as :func:`jaxrace.mpc.path_constraints` returns them: slip angles in rad, Fx in m g,
   track edges in ``edge_scale``;
-  state bounds divided by the bound's magnitude).
+  state bounds divided by the bound's magnitude). Opt-in (:attr:`SolverConfig.multipliers`): an augmented
+  Lagrangian whose multipliers the caller carries from control step to control step (the env shifts them
+  with the plan, :attr:`jaxrace.env.CarState.lam_warm`), and a weight on the friction rows
+  (:attr:`SolverConfig.friction_weight`). Both are off by default: the committed policy was trained
+  without them.
 * **Backward pass** (Riccati recursion of the quadratic model, ``V'`` the next node's value)::
 
       Q_z  = l_z + A^T V'_z          Q_v  = l_v + B^T V'_z
@@ -58,6 +62,10 @@ from jaxrace import backend, mpc, vehicle
 XP = backend.JAX  # the backend namespace of jaxrace.mpc / jaxrace.vehicle for JAX arrays
 
 AUG_DIM = vehicle.STATE_DIM + vehicle.INPUT_DIM  # z = [x (8), v_prev (2)]
+NUM_CONSTRAINTS = (
+    mpc.NUM_PATH_CONSTRAINTS + 6
+)  # len(constraint_values(...)): path constraints, 6 state bounds
+NUM_FRICTION = 6  # the first rows of mpc.path_constraints: 4 slip angle, 2 Fx
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +87,19 @@ class SolverConfig:
         :func:`cold_config` uses 0.
       tol: relative tolerance for :attr:`JSolution.converged`: the last model-predicted decrease is at most
         ``tol (1 + |J + P|)``.
+      multipliers: augmented Lagrangian instead of the pure quadratic penalty. The penalty becomes
+        ``P = 1/(2 rho) sum (max(0, lam + rho c)^2 - lam^2)`` (``rho = 2 w_pen``, ``c = w_j g_j`` the weighted
+        constraint) with multipliers ``lam`` (N, :data:`NUM_CONSTRAINTS`) for nodes 1..N passed in by the
+        caller; after the iterations they take one first-order step ``lam <- clip(lam + rho c, 0,
+        lam_max)`` (:attr:`JSolution.multipliers`). Carried from control step to control step (shifted with
+        the plan, as the env does), a constraint that stays violated builds up its multiplier, so the
+        constraint is met without the huge ``w_pen`` that makes 3-iteration steps stiff. With ``lam = 0``
+        the penalty equals the quadratic one.
+      lam_max: upper bound of a multiplier [-] (a bounded price for an infeasible plan).
+      friction_weight: weight ``w_j`` of the 6 friction rows (slip angles, Fx) against the track-edge and
+        state-bound rows (weight 1) in the penalty; the feasible set is unchanged. The rows come in
+        different units (rad, m g, ``edge_scale``), so with weight 1 a 0.05 rad slip violation costs what a
+        0.5 cm edge violation does.
     """
 
     iterations: int = 3
@@ -91,6 +112,9 @@ class SolverConfig:
     w_penalty: float = 1e3
     hessian_margin: float = 0.01
     tol: float = 1e-4
+    multipliers: bool = False
+    lam_max: float = 1e4
+    friction_weight: float = 1.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -106,6 +130,12 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.mu_factor must be > 1, got {self.mu_factor}")
         if self.w_penalty < 0 or self.eig_floor < 0 or self.tol < 0:
             raise ValueError("SolverConfig.w_penalty, eig_floor and tol must be >= 0")
+        if self.multipliers and not self.w_penalty > 0:
+            raise ValueError(f"SolverConfig.multipliers needs w_penalty > 0, got {self.w_penalty}")
+        if not self.lam_max > 0 or not self.friction_weight > 0:
+            raise ValueError(
+                f"SolverConfig.lam_max and friction_weight must be > 0, got {self.lam_max}, {self.friction_weight}"
+            )
 
 
 def realtime_config(**overrides) -> SolverConfig:
@@ -133,6 +163,8 @@ class JSolution:
       finite: all of X, U, cost and penalty are finite (False only for a non-finite ``x0``/params; U is then
         still finite and inside the input bounds: the warm start, non-finite entries zeroed, clipped).
       merit_history: ``J + P`` of the warm start and after each iteration (iterations + 1,), non-increasing.
+      multipliers: the updated augmented-Lagrangian multipliers (N, :data:`NUM_CONSTRAINTS`) for nodes 1..N
+        (:attr:`SolverConfig.multipliers`; zeros without it), finite and in ``[0, lam_max]``.
     """
 
     U: jax.Array
@@ -144,6 +176,7 @@ class JSolution:
     converged: jax.Array
     finite: jax.Array
     merit_history: jax.Array
+    multipliers: jax.Array
 
     @property
     def ok(self):
@@ -176,10 +209,24 @@ def constraint_values(x_k, lin_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig)
     return jnp.stack([jnp.asarray(g, x_k.dtype) for g in g_path + g_box])
 
 
-def constraint_penalty(x_k, lin_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver: SolverConfig):
-    """``P(x_k) = w_pen sum_j max(0, g_j(x_k))^2`` [-]."""
-    viol = jnp.maximum(constraint_values(x_k, lin_k, vp, cfg), 0.0)
-    return solver.w_penalty * jnp.sum(viol * viol)
+def row_weights(solver: SolverConfig, dtype=jnp.float32):
+    """Penalty weights ``w_j`` (:data:`NUM_CONSTRAINTS`,) of the rows of :func:`constraint_values`."""
+    w = [solver.friction_weight] * NUM_FRICTION + [1.0] * (NUM_CONSTRAINTS - NUM_FRICTION)
+    return jnp.asarray(w, dtype)
+
+
+def constraint_penalty(
+    x_k, lin_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver: SolverConfig, lam_k=None
+):
+    """``P(x_k) = 1/(2 rho) sum_j (max(0, lam_j + rho w_j g_j(x_k))^2 - lam_j^2)``, ``rho = 2 w_pen`` [-];
+    with ``lam_k = None`` (or 0) the quadratic penalty ``w_pen sum_j max(0, w_j g_j)^2``."""
+    c = row_weights(solver, x_k.dtype) * constraint_values(x_k, lin_k, vp, cfg)
+    if lam_k is None:
+        viol = jnp.maximum(c, 0.0)
+        return solver.w_penalty * jnp.sum(viol * viol)
+    rho = 2.0 * solver.w_penalty
+    m = jnp.maximum(lam_k + rho * c, 0.0)
+    return jnp.sum(m * m - lam_k * lam_k) / (2.0 * rho)
 
 
 def input_box(x_k, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig):
@@ -264,10 +311,10 @@ def _stage_inputs(X, V, v_prev):
     return jnp.concatenate([X[:-1], Vprev, V], axis=-1)
 
 
-def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: SolverConfig):
+def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: SolverConfig, lam=None):
     """``(J, P)`` of a trajectory: J, the objective of :func:`jaxrace.mpc.total_cost` summed node by node
-    (vectorised over nodes), and the constraint penalty P over nodes 1..N. ``X`` (N+1, 8), ``V`` (N, 2)
-    scaled inputs."""
+    (vectorised over nodes), and the constraint penalty P over nodes 1..N (:func:`constraint_penalty`,
+    multipliers ``lam`` (N, :data:`NUM_CONSTRAINTS`) or None). ``X`` (N+1, 8), ``V`` (N, 2) scaled inputs."""
     scale = input_scale(vp).astype(X.dtype)
     N = cfg.horizon
     node = _node_data(params, cfg)
@@ -276,7 +323,11 @@ def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: Sol
     J = jnp.sum(stage(W, _take(node, slice(0, N)))) + _terminal_cost(
         X[N], _take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
     )
-    P = jnp.sum(jax.vmap(lambda x, ln: constraint_penalty(x, ln, vp, cfg, solver))(X[1:], params.lin[1:]))
+    if lam is None:
+        lam = jnp.zeros((N, NUM_CONSTRAINTS), X.dtype)
+    P = jnp.sum(
+        jax.vmap(lambda x, ln, lk: constraint_penalty(x, ln, vp, cfg, solver, lk))(X[1:], params.lin[1:], lam)
+    )
     return J, P
 
 
@@ -348,12 +399,13 @@ def rollout(x0, U, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig):
 # --------------------------------------------------------------------------------------------------------
 
 
-def _derivatives(X, V, params, scale, vp, cfg, solver):
+def _derivatives(X, V, params, scale, vp, cfg, solver, lam):
     """Dynamics Jacobians and stage-cost gradients/Hessians along the nominal trajectory, in the augmented
     coordinates ``z = [x, v_prev]``.
 
     The smooth cost terms get their full Hessians (``jax.hessian``); the penalty its Gauss–Newton form
-    ``2 w_pen G^T diag(g > 0) G`` with ``G = dg/dx`` (exact gradient ``2 w_pen G^T max(0, g)``).
+    ``rho G^T diag(lam + rho c > 0) G`` with ``c = w g``, ``G = dc/dx``, ``rho = 2 w_pen`` (exact gradient
+    ``G^T max(0, lam + rho c)``; ``lam = 0`` without multipliers).
 
     Returns ``A`` (N, 10, 10), ``B`` (N, 10, 2), ``lz`` (N, 10), ``lv`` (N, 2), ``lzz`` (N, 10, 10),
     ``lvz`` (N, 2, 10), ``lvv`` (N, 2, 2), terminal ``lz_N`` (10,), ``lzz_N`` (10, 10), and the input-box
@@ -386,14 +438,19 @@ def _derivatives(X, V, params, scale, vp, cfg, solver):
     hx_N = jax.hessian(term)(X[N])
 
     # Gauss-Newton penalty at nodes 1..N.
-    gval = jax.vmap(lambda x, ln: constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
-    G = jax.vmap(jax.jacfwd(lambda x, ln: constraint_values(x, ln, vp, cfg)))(
-        X[1:], params.lin[1:]
-    )  # (N, 14, 8)
-    viol = jnp.maximum(gval, 0.0)
-    active = (gval > -solver.hessian_margin).astype(dtype)
-    pen_g = 2.0 * solver.w_penalty * jnp.einsum("kjx,kj->kx", G, viol)
-    pen_h = 2.0 * solver.w_penalty * jnp.einsum("kjx,kj,kjy->kxy", G, active, G)
+    w = row_weights(solver, dtype)
+
+    def cons(x, ln):
+        return w * constraint_values(x, ln, vp, cfg)
+
+    gval = jax.vmap(cons)(X[1:], params.lin[1:])
+    G = jax.vmap(jax.jacfwd(cons))(X[1:], params.lin[1:])  # (N, 14, 8)
+    rho = 2.0 * solver.w_penalty
+    shifted = gval + lam / rho if solver.multipliers else gval  # lam / rho + c: the penalty's argument
+    viol = jnp.maximum(shifted, 0.0)
+    active = (shifted > -solver.hessian_margin).astype(dtype)
+    pen_g = rho * jnp.einsum("kjx,kj->kx", G, viol)
+    pen_h = rho * jnp.einsum("kjx,kj,kjy->kxy", G, active, G)
     zero_g = jnp.zeros((1, nx), dtype)
     zero_h = jnp.zeros((1, nx, nx), dtype)
     pen_g_st = jnp.concatenate([zero_g, pen_g[: N - 1]], axis=0)  # stage k carries node k (k = 0..N-1)
@@ -527,6 +584,7 @@ def solve(
     vp: vehicle.VehicleParams,
     cfg: mpc.MPCConfig,
     solver: SolverConfig = SolverConfig(),
+    lam: jax.Array | None = None,
 ) -> JSolution:
     """Solve one MPC problem with ``solver.iterations`` iLQR iterations from the warm start ``U_warm``.
 
@@ -538,6 +596,9 @@ def solve(
       vp: the car's parameters (a pytree; may be traced).
       cfg: the car's MPC configuration (static).
       solver: iteration budget and numerics (static).
+      lam: augmented-Lagrangian multipliers (N, :data:`NUM_CONSTRAINTS`) when ``solver.multipliers``, e.g.
+        ``mpc.shift`` of the previous solution's :attr:`JSolution.multipliers`; None for zeros. Ignored
+        (taken as zeros) without ``solver.multipliers``; non-finite or negative entries are taken as 0.
     Returns:
       :class:`JSolution`; its merit ``cost + penalty`` is never above the (projected) warm start's.
     """
@@ -554,16 +615,23 @@ def solve(
         zeros_K = jnp.zeros((N, vehicle.INPUT_DIM, AUG_DIM), dtype)
         X_nan = jnp.zeros((N + 1, vehicle.STATE_DIM), dtype)
         X0, V0 = _forward(0.0, X_nan, V_warm, zeros_k, zeros_K, x0, v_prev, scale, vp, cfg)
-        J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver)
+        J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver, lam)
+        n_con = (N, NUM_CONSTRAINTS)
+        if lam is None or not solver.multipliers:
+            lam = jnp.zeros(n_con, dtype)
+        elif lam.shape != n_con:
+            raise ValueError(f"lam has shape {lam.shape}, expected (horizon, NUM_CONSTRAINTS) = {n_con}")
+        else:
+            lam = jnp.clip(jnp.where(jnp.isfinite(lam), lam, 0.0).astype(dtype), 0.0, solver.lam_max)
         alphas = jnp.asarray(solver.line_search, dtype)
         inf = jnp.asarray(jnp.inf, dtype)
 
         def iteration(carry, _):
             X, V, J, P, mu, n_acc, _ = carry
-            derivs = _derivatives(X, V, params, scale, vp, cfg, solver)
+            derivs = _derivatives(X, V, params, scale, vp, cfg, solver, lam)
             k, K, dv = _backward(derivs, V, mu, solver)
             Xc, Vc = jax.vmap(lambda a: _forward(a, X, V, k, K, x0, v_prev, scale, vp, cfg))(alphas)
-            Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+            Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver, lam))(Xc, Vc)
             Mc = Jc + Pc
             good = (
                 jnp.isfinite(Mc)
@@ -589,9 +657,13 @@ def solve(
             iteration, init, None, length=solver.iterations
         )
         U = V * scale
-        viol = jnp.max(
-            jnp.maximum(jax.vmap(lambda x, ln: constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:]), 0.0)
-        )
+        g_sol = jax.vmap(lambda x, ln: constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
+        viol = jnp.max(jnp.maximum(g_sol, 0.0))
+        if solver.multipliers:
+            lam_new = lam + 2.0 * solver.w_penalty * row_weights(solver, dtype) * g_sol
+            lam_new = jnp.clip(jnp.where(jnp.isfinite(lam_new), lam_new, 0.0), 0.0, solver.lam_max)
+        else:
+            lam_new = jnp.zeros(n_con, dtype)
         finite = jnp.isfinite(J) & jnp.isfinite(P) & jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
         converged = finite & (expected <= solver.tol * (1.0 + jnp.abs(J + P)))
         return JSolution(
@@ -604,6 +676,7 @@ def solve(
             converged=converged,
             finite=finite,
             merit_history=jnp.concatenate([(J0 + P0)[None], merits]),
+            multipliers=lam_new,
         )
 
 

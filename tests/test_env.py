@@ -72,7 +72,10 @@ def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
         x = jnp.array([s, d, 0.0, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
         fr = track_lib.frenet_state(track, x)
         U, X, sw = env_lib.initial_guess(track, x, fr, mcfg.horizon, mcfg.dt)
-        return env_lib.CarState(x=x, u_prev=jnp.zeros(2), s=fr["s"], U_warm=U, X_warm=X, s_warm=sw)
+        lam = jnp.zeros((mcfg.horizon, jmpc.NUM_CONSTRAINTS))
+        return env_lib.CarState(
+            x=x, u_prev=jnp.zeros(2), s=fr["s"], U_warm=U, X_warm=X, s_warm=sw, lam_warm=lam
+        )
 
     race = env_lib.RaceState(
         track=track,
@@ -645,3 +648,45 @@ def test_real_mpc_env_runs_finite_episodes():
     assert fails == 0.0
     assert float(jnp.sum(s.metrics["nan"])) == 0.0
     assert vehicle.STATE_DIM == s.info["race"].ego.x.shape[-1]
+
+
+def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan():
+    """With SolverConfig.multipliers each car's solve receives the previous solve's multipliers, shifted by
+    one node; a failed solve hands on zeros. A stand-in returns ``lam + node index + 1`` so the plumbing is
+    visible."""
+    cfg0 = small_config()
+    solver = dataclasses.replace(cfg0.ego_solver, multipliers=True)
+    cfg = dataclasses.replace(cfg0, ego_solver=solver, opp_solver=solver)
+    N = cfg.ego_mpc.horizon
+    seen = []
+
+    def solve(params, U_warm, vp, mcfg, solver_cfg, lam=None):
+        sol = standin_solve(params, U_warm, vp, mcfg, solver_cfg)
+        seen.append(lam is not None)
+        bump = jnp.arange(1.0, N + 1.0)[:, None] * jnp.ones((1, jmpc.NUM_CONSTRAINTS))
+        return sol.replace(multipliers=lam + bump)
+
+    env = env_lib.RaceEnv(cfg, solve_fn=solve, track_fn=standin_track)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    for car in (s.info["race"].ego, s.info["race"].opp):
+        assert (
+            car.lam_warm.shape == (N, jmpc.NUM_CONSTRAINTS) and float(jnp.max(jnp.abs(car.lam_warm))) == 0.0
+        )
+    step = jax.jit(env.step)
+    a = jnp.zeros(env.action_size)
+    s1 = step(s, a)
+    s2 = step(s1, a)
+    assert all(seen)
+    k = jnp.arange(1.0, N + 1.0)
+    once = jnp.concatenate([k[1:], k[-1:]])  # shift(0 + bump)
+    twice = jnp.concatenate([once[1:] + k[1:], once[-1:] + k[-1:]])  # shift(shift(bump) + bump)
+    for car in (s2.info["race"].ego, s2.info["race"].opp):
+        np.testing.assert_allclose(np.asarray(car.lam_warm[:, 0]), np.asarray(twice), rtol=1e-6)
+    # A failed solve hands on zeros.
+    z = jnp.zeros(())
+    bad = jmpc.JSolution(
+        U=jnp.zeros((N, 2)), X=jnp.zeros((N + 1, 8)), cost=z, penalty=z, max_violation=z, iters=z,
+        converged=jnp.asarray(False), finite=jnp.asarray(False), merit_history=jnp.zeros(2),
+        multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)),
+    )  # fmt: skip
+    assert float(jnp.max(jnp.abs(env_lib._next_multipliers(bad)))) == 0.0

@@ -255,3 +255,56 @@ def test_reference_points_pull_the_car_sideways():
     y_without = np.asarray(without[-1].X[nodes, 1])
     assert np.all(np.abs(y_without) < 0.3)
     assert np.all(np.abs(y_with - d_ref) < 0.5 * np.abs(y_without - d_ref)), (y_with, y_without)
+
+
+def test_multipliers_drive_a_violated_constraint_towards_zero_where_the_penalty_alone_does_not():
+    """Augmented Lagrangian (SolverConfig.multipliers): the same problem solved repeatedly, multipliers
+    carried from call to call. A weak penalty alone settles at a violating plan; the multipliers grow on the
+    violated rows and bring the violation down. With lam = 0 the first call is the penalty solve."""
+    track = circle_track()
+    v0 = 26.0  # below sqrt(mu g R) = 28.4 m/s: progress pulls the plan past the friction limit
+    x0 = jnp.array(
+        [R_CIRCLE, 0.0, 0.5 * np.pi, v0, 0.0, v0 / R_CIRCLE, math.atan(VP.wheelbase / R_CIRCLE), 0.0]
+    )
+    x0 = x0.astype(jnp.float32)
+    s_guess = jnp.arange(N + 1) * CFG.dt * v0
+    X_guess = jax.vmap(
+        lambda s: jnp.concatenate([jnp.stack(track_lib.frenet_to_cartesian(track, s, 0.0)), x0[2:]])
+    )(s_guess)
+    params = make_params(track, x0, jnp.zeros(2, jnp.float32), X_guess, s_guess, NO_REF)
+    weak = jmpc.SolverConfig(w_penalty=10.0)
+    al = jmpc.SolverConfig(w_penalty=10.0, multipliers=True)
+    solve_weak = jax.jit(lambda U: jmpc.solve(params, U, VP, CFG, weak))
+    solve_al = jax.jit(lambda U, lam: jmpc.solve(params, U, VP, CFG, al, lam))
+    U_w = U_a = jnp.zeros((N, 2), jnp.float32)
+    lam = jnp.zeros((N, jmpc.NUM_CONSTRAINTS), jnp.float32)
+    for i in range(16):
+        sw, sa = solve_weak(U_w), solve_al(U_a, lam)
+        if i == 0:
+            m_a, m_w = float(sa.cost + sa.penalty), float(sw.cost + sw.penalty)
+            assert abs(m_a - m_w) <= 1e-3 * (1.0 + abs(m_w)), (m_a, m_w)  # equal up to float32 rounding
+        U_w, U_a, lam = sw.U, sa.U, sa.multipliers
+        assert bool(sw.finite) and bool(sa.finite)
+    lam = np.asarray(lam)
+    assert np.all(lam >= 0.0) and np.all(lam <= al.lam_max) and lam.max() > 0.0
+    assert float(sw.max_violation) > 0.05, float(sw.max_violation)  # the weak penalty leaves a real violation
+    # (measured: 0.081 rad of slip-angle violation against 0.021 with the multipliers)
+    assert float(sa.max_violation) < 0.5 * float(sw.max_violation), (
+        float(sa.max_violation),
+        float(sw.max_violation),
+    )
+    assert np.all(np.asarray(jmpc.solve(params, U_w, VP, CFG, weak).multipliers) == 0.0)  # off: zeros
+
+
+def test_friction_weight_scales_only_the_friction_rows_of_the_penalty():
+    x = state(0.0, 0.0, 0.0, 30.0).at[4].set(6.0)  # a sideslip: slip-angle rows violated
+    lin = jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5], jnp.float32)  # edges 0.5 m away: edge rows violated
+    g = jmpc.constraint_values(x, lin, VP, CFG)
+    assert float(jnp.max(g[: jmpc.NUM_FRICTION])) > 0 and float(jnp.max(g[jmpc.NUM_FRICTION :])) > 0
+    p1 = jmpc.constraint_penalty(x, lin, VP, CFG, jmpc.SolverConfig())
+    p10 = jmpc.constraint_penalty(x, lin, VP, CFG, jmpc.SolverConfig(friction_weight=10.0))
+    viol = np.maximum(np.asarray(g), 0.0)
+    fric, rest = np.sum(viol[: jmpc.NUM_FRICTION] ** 2), np.sum(viol[jmpc.NUM_FRICTION :] ** 2)
+    w = jmpc.SolverConfig().w_penalty
+    np.testing.assert_allclose(float(p1), w * (fric + rest), rtol=1e-5)
+    np.testing.assert_allclose(float(p10), w * (100.0 * fric + rest), rtol=1e-5)
