@@ -4,9 +4,10 @@ iLQR of :mod:`jaxrace.jmpc`, float32) is from its evaluation world (IPOPT in flo
 **Per state.** States are sampled (``fidelity_states``, fixed seed) from the timed ego solves of the
 Thunderhill closed loops — the solve-time duel and the IPOPT solo lap below. For each, the JAX MPC solves the
 very problem IPOPT solved (its parameters: state, previous input, track frames, the other car's prediction,
-references) with the **real-time configuration** (:func:`jaxrace.jmpc.realtime_config`, 3 iterations)
-**warm-started as in training**: from the shifted previous plan — here IPOPT's, the one IPOPT itself was
-warm-started from. Reported (means over the states; spreads in ``details``):
+references) with the **training env's solver** (``EnvConfig().ego_solver``, :func:`jaxrace.jmpc.
+training_config`: 3 iterations, augmented Lagrangian) **warm-started as in training**: from the shifted
+previous plan — here IPOPT's, the one IPOPT itself was warm-started from — with zero multipliers (a single
+state has no multiplier history; the solo lap below carries them as the env does). Reported (means over the states; spreads in ``details``):
 
 * ``first_input_abs_diff``: ``|u_0^JAX - u_0^IPOPT|`` per input — steering rate [rad/s], jerk [m/s^3];
 * ``pred_rms_m``: RMS over the horizon's nodes of the distance between the two predicted positions [m];
@@ -256,7 +257,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     # ---- the JAX MPC on sampled states ----
     mcfg = dataclasses.replace(cars.cfg_ego, lambda_ref=0.0)  # the benchmark problem (no J_ref), as both laps
     solve_fn = standin.solve if cfg.standin else None
-    ctrl = JaxController(track, cars.vp_ego, mcfg, jmpc.realtime_config(), solve_fn)
+    ctrl = JaxController(track, cars.vp_ego, mcfg, env_lib.EnvConfig().ego_solver, solve_fn)
     pool = duel_records + lap_records
     rng = np.random.default_rng(cfg.seed)
     n = min(cfg.fidelity_states, len(pool))
@@ -293,8 +294,8 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         "lap_time_diff_pct": 100.0 * (t_j - t_i) / t_i,
         "max_path_dev_m": hausdorff(lap_i["xy"], lap_j["xy"]),
         "details": {
-            "jax_mpc": "jmpc.realtime_config() (3 iLQR iterations), float32, warm-started from the shifted "
-            "previous plan (IPOPT's, the one IPOPT started from)"
+            "jax_mpc": f"the training env's solver {env_lib.EnvConfig().ego_solver}, float32, warm-started "
+            "from the shifted previous plan (IPOPT's, the one IPOPT started from), zero multipliers"
             + (" [STAND-IN solver]" if cfg.standin else ""),
             "states": n,
             "states_from": {"duel": from_duel, "solo_lap": n - from_duel},

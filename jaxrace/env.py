@@ -123,7 +123,8 @@ class EnvConfig:
       metric: overtake / collision thresholds (shared with ``eval``).
       trackgen: the procedural track generator.
       ego_mpc, opp_mpc: the two cars' MPC problems (the opponent's has ``lambda_ref = 0``).
-      ego_solver, opp_solver: the JAX MPC iteration budgets per control step (warm-started).
+      ego_solver, opp_solver: the JAX MPC's iteration budget and numerics per control step (warm-started;
+        :func:`jaxrace.jmpc.training_config`: with multipliers carried in :attr:`CarState.lam_warm`).
       ego_vehicle, opp_vehicle: the two cars (seed Table I).
     """
 
@@ -143,8 +144,8 @@ class EnvConfig:
     trackgen: trackgen_lib.TrackGenConfig = trackgen_lib.TrackGenConfig()
     ego_mpc: mpc.MPCConfig = mpc.ego_config()
     opp_mpc: mpc.MPCConfig = mpc.opponent_config()
-    ego_solver: jmpc.SolverConfig = jmpc.realtime_config()
-    opp_solver: jmpc.SolverConfig = jmpc.realtime_config()
+    ego_solver: jmpc.SolverConfig = jmpc.training_config()
+    opp_solver: jmpc.SolverConfig = jmpc.training_config()
     ego_vehicle: vehicle.VehicleParams = vehicle.ego_params()
     opp_vehicle: vehicle.VehicleParams = vehicle.opponent_params()
 

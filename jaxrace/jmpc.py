@@ -29,8 +29,8 @@ iterative LQR (DDP without the dynamics' second derivatives):
   state bounds divided by the bound's magnitude). Opt-in (:attr:`SolverConfig.multipliers`): an augmented
   Lagrangian whose multipliers the caller carries from control step to control step (the env shifts them
   with the plan, :attr:`jaxrace.env.CarState.lam_warm`), and a weight on the friction rows
-  (:attr:`SolverConfig.friction_weight`). Both are off by default: the committed policy was trained
-  without them.
+  (:attr:`SolverConfig.friction_weight`). Both are off in :class:`SolverConfig`'s defaults and on in
+  :func:`training_config`, the training env's solver.
 * **Backward pass** (Riccati recursion of the quadratic model, ``V'`` the next node's value)::
 
       Q_z  = l_z + A^T V'_z          Q_v  = l_v + B^T V'_z
@@ -141,6 +141,14 @@ class SolverConfig:
 def realtime_config(**overrides) -> SolverConfig:
     """Warm-started real-time iteration: 3 iterations per control step."""
     return SolverConfig(**overrides)
+
+
+def training_config(**overrides) -> SolverConfig:
+    """The training env's solver (:class:`jaxrace.env.EnvConfig` default, both cars): the real-time iteration
+    with the augmented Lagrangian (multipliers carried from control step to control step) and the friction
+    rows weighted 30. Chosen on Thunderhill closed loops without an opponent, where the plain penalty spins the
+    car; the measurements are in the README (Training)."""
+    return SolverConfig(**{"multipliers": True, "friction_weight": 30.0, **overrides})
 
 
 def cold_config(**overrides) -> SolverConfig:

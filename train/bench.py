@@ -13,6 +13,7 @@ Example: ``python -m train.bench --num_envs 8 32 128 --steps 40 --out results/be
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -89,9 +90,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     cfg = config_lib.preset(a.preset)
     if a.iterations:
-        from jaxrace import jmpc
-
-        s = jmpc.SolverConfig(iterations=a.iterations)
+        s = dataclasses.replace(cfg.env.ego_solver, iterations=a.iterations)
         cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
     for n in a.num_envs:
         row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats)}

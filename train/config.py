@@ -105,7 +105,7 @@ def preset(name: str) -> TrainConfig:
     if name == "paper":
         return dataclasses.replace(base, out_dir="results/train/paper")
     if name == "quick":
-        solver = jmpc.SolverConfig(iterations=2)
+        solver = dataclasses.replace(base.env.ego_solver, iterations=2)
         return dataclasses.replace(
             base,
             num_timesteps=65_536,
