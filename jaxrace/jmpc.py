@@ -62,9 +62,8 @@ from jaxrace import backend, mpc, vehicle
 XP = backend.JAX  # the backend namespace of jaxrace.mpc / jaxrace.vehicle for JAX arrays
 
 AUG_DIM = vehicle.STATE_DIM + vehicle.INPUT_DIM  # z = [x (8), v_prev (2)]
-NUM_CONSTRAINTS = (
-    mpc.NUM_PATH_CONSTRAINTS + 6
-)  # len(constraint_values(...)): path constraints, 6 state bounds
+# len(constraint_values(...)): the path constraints, then 6 state bounds
+NUM_CONSTRAINTS = mpc.NUM_PATH_CONSTRAINTS + 6
 NUM_FRICTION = 6  # the first rows of mpc.path_constraints: 4 slip angle, 2 Fx
 
 
