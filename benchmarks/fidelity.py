@@ -110,7 +110,7 @@ class JaxController:
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm
             self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
-            self.lam_warm = mpc.shift(jnp.asarray(sol.multipliers) if ok else jnp.zeros_like(self.lam_warm))
+            self.lam_warm = env_lib.next_multipliers(jax.tree_util.tree_map(jnp.asarray, sol))
         return np.asarray(U, np.float64)
 
 

@@ -244,7 +244,7 @@ class CarState:
     lam_warm: jax.Array
 
 
-def _next_multipliers(sol: jmpc.JSolution):
+def next_multipliers(sol: jmpc.JSolution):
     """The next solve's multipliers: the solution's, shifted with the plan; zeros after a failed solve."""
     return mpc.shift(jnp.where(sol.finite, sol.multipliers, 0.0))
 
@@ -694,7 +694,7 @@ class RaceEnv(brax_base.Env):
                 U_warm=mpc.shift(U_e),
                 X_warm=mpc.shift(X_e),
                 s_warm=mpc.shift(p_e.lin[:, 4]),
-                lam_warm=_next_multipliers(sol_e),
+                lam_warm=next_multipliers(sol_e),
             ),
             opp=CarState(
                 x=xo_next,
@@ -703,7 +703,7 @@ class RaceEnv(brax_base.Env):
                 U_warm=mpc.shift(U_o),
                 X_warm=mpc.shift(X_o),
                 s_warm=mpc.shift(p_o.lin[:, 4]),
-                lam_warm=_next_multipliers(sol_o),
+                lam_warm=next_multipliers(sol_o),
             ),
             t=race.t + 1,
             s_origin=race.s_origin,

@@ -689,4 +689,4 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan()
         converged=jnp.asarray(False), finite=jnp.asarray(False), merit_history=jnp.zeros(2),
         multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)),
     )  # fmt: skip
-    assert float(jnp.max(jnp.abs(env_lib._next_multipliers(bad)))) == 0.0
+    assert float(jnp.max(jnp.abs(env_lib.next_multipliers(bad)))) == 0.0
