@@ -56,6 +56,9 @@ class BenchConfig:
       fidelity_states: states sampled from the Thunderhill closed loops for JAX MPC vs IPOPT.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].
+      solo_runs: solo runs of each MPC from evenly spaced starts (:func:`benchmarks.fidelity.solo_runs`);
+        0 skips them.
+      solo_run_s: duration of each of those runs [s].
       policy: the policy file of the JAX-world duels (fidelity section, :mod:`benchmarks.jax_duels`).
       jax_duel_segments: segment ids of those duels (empty: every segment of ``track``).
       jax_duel_steps: steps per JAX-world duel (0: the policy's episode length, 200).
@@ -90,6 +93,8 @@ class BenchConfig:
     fidelity_states: int = 500
     lap_distance_m: float = 0.0
     lap_max_time_s: float = 300.0
+    solo_runs: int = 9
+    solo_run_s: float = 20.0
     policy: str = "policies/proposed.npz"
     jax_duel_segments: tuple[int, ...] = ()
     jax_duel_steps: int = 0
@@ -117,6 +122,8 @@ def preset(mode: str) -> BenchConfig:
             fatrop_every=4,
             fidelity_states=30,
             lap_distance_m=300.0,
+            solo_runs=2,
+            solo_run_s=5.0,
             memory_num_envs=32,
             memory_replay_size=100_000,
             memory_vector_steps=2,
@@ -139,6 +146,8 @@ def preset(mode: str) -> BenchConfig:
             fidelity_states=4,
             lap_distance_m=25.0,
             lap_max_time_s=10.0,
+            solo_runs=1,
+            solo_run_s=0.3,
             jax_duel_segments=(1,),
             jax_duel_steps=3,
             memory_num_envs=4,
@@ -187,6 +196,10 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         raise ValueError("--fatrop_same_fraction must lie in (0, 1] and --cost_rtol be > 0")
     if cfg.lap_distance_m < 0 or not cfg.lap_max_time_s > 0:
         raise ValueError("--lap_distance_m must be >= 0 and --lap_max_time_s > 0")
+    if cfg.solo_runs < 0 or not cfg.solo_run_s > 0:
+        raise ValueError(
+            f"--solo_runs must be >= 0 and --solo_run_s > 0 s, got {cfg.solo_runs} and {cfg.solo_run_s}"
+        )
     if cfg.jax_duel_steps < 0:
         raise ValueError(f"--jax_duel_steps must be >= 0 (0: the episode length), got {cfg.jax_duel_steps}")
     if not os.path.isfile(cfg.policy) and "fidelity" in cfg.sections:

@@ -26,6 +26,12 @@ terminal speed limit along the shifted previous plan by :func:`jaxrace.mpc.probl
 eval's Planner calls —, the shifted plan as the next warm start and the fallback). ``lap_time_diff_pct = 100 (T^JAX - T^IPOPT) /
 T^IPOPT``; ``max_path_dev_m`` is the largest distance from a point of either path to the other path (Hausdorff
 distance of the densified polylines).
+
+**Solo runs** (``details.solo_runs``, :func:`solo_runs`). One lap is a single long closed loop: one early
+slide decides it, and the JAX MPC's lap time moves by tens of seconds with small changes of its settings. So
+each MPC also drives ``solo_runs`` runs of ``solo_run_s`` seconds from evenly spaced starts, each from a clean
+steady-cornering state; reported per controller: distance covered, off-track steps, peak rear slip ratio and
+the runs lost (the rear axle slid past :data:`LOST_SLIP_RATIO`), and the ratio of the distances JAX / IPOPT.
 """
 
 from __future__ import annotations
@@ -45,11 +51,14 @@ from benchmarks.config import BenchConfig
 from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
 from eval import ocp as ocp_lib
+from jaxrace import backend, jmpc, mpc, references, vehicle
 from jaxrace import env as env_lib
-from jaxrace import jmpc, mpc, references
 from jaxrace import track as track_lib
 
 PATH_STEP_M = 0.25  # [m] densification of the paths before the Hausdorff distance
+# A solo run is "lost" when its peak rear slip ratio |alpha_r| / alpha_sl,r exceeds this: the rear axle slid
+# half again past saturation, i.e. the car spun or was sliding out (IPOPT's runs stay near 1).
+LOST_SLIP_RATIO = 1.5
 
 
 class JaxController:
@@ -114,9 +123,9 @@ class JaxController:
         return np.asarray(U, np.float64)
 
 
-def drive(track, vp, controller, distance_m: float, max_time_s: float, progress=None) -> dict:
+def drive(track, vp, controller, distance_m: float, max_time_s: float, progress=None, start_s=0.0) -> dict:
     """:func:`eval.closed_loop.drive_alone` in float64 with ``controller(x, u_prev) -> U (N, 2)`` (its first
-    input applied) and ``progress(s)``."""
+    input applied) and ``progress(s)``, from arc length ``start_s``."""
     with common.x64():
         return closed_loop.drive_alone(
             track,
@@ -125,7 +134,48 @@ def drive(track, vp, controller, distance_m: float, max_time_s: float, progress=
             distance_m,
             max_time_s=max_time_s,
             progress=None if progress is None else (lambda t, s: progress(s)),
+            start_s=start_s,
         )
+
+
+def peak_rear_slip_ratio(xs, vp) -> float:
+    """``max_t |alpha_r| / alpha_sl,r`` over the states ``xs`` (T, 8): above 1 the rear axle slides."""
+    with common.x64():
+        ts = vehicle.tire_state(np.asarray(xs, np.float64), vp, backend.NUMPY)
+        return float(np.max(np.abs(ts.alpha_r) / ts.alpha_sl_r))
+
+
+def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> dict:
+    """Each controller drives ``cfg.solo_runs`` runs of ``cfg.solo_run_s`` seconds alone, from the evenly
+    spaced starts ``s_k = k L / solo_runs`` on the centre line in steady cornering at eval's start speed
+    (:func:`eval.closed_loop.drive_alone`).
+
+    A sturdier yardstick than the one lap: a lap is one long closed loop, so one early mistake decides it,
+    while these runs start over from clean states. ``controllers`` maps a name to ``(make, reset)``:
+    ``make()`` returns the controller of :func:`drive`, ``reset(ctrl)`` clears its warm start before a run.
+    Per controller: ``distance_m`` covered, ``off_track_steps``, ``peak_rear_slip_ratio`` per run, and
+    ``lost``: runs whose peak rear slip ratio exceeds :data:`LOST_SLIP_RATIO` (the car slid or spun).
+    """
+    L = float(track.length)
+    starts = [k * L / cfg.solo_runs for k in range(cfg.solo_runs)]
+    out = {"starts_m": [round(s0, 1) for s0 in starts], "duration_s": cfg.solo_run_s}
+    for name, (make, reset) in controllers.items():
+        ctrl, runs = make(), []
+        for s0 in starts:
+            reset(ctrl)
+            r = drive(track, vp, ctrl, math.inf, cfg.solo_run_s, None, start_s=s0)
+            runs.append((r["distance_m"], r["off_track_steps"], peak_rear_slip_ratio(r["x"], vp)))
+            if progress is not None:
+                progress()
+        dist, off, slip = (list(v) for v in zip(*runs))
+        out[name] = {
+            "distance_m": [round(v, 1) for v in dist],
+            "total_distance_m": round(float(sum(dist)), 1),
+            "off_track_steps": off,
+            "peak_rear_slip_ratio": [round(v, 3) for v in slip],
+            "lost": int(sum(v > LOST_SLIP_RATIO for v in slip)),
+        }
+    return out
 
 
 def densify(xy, step: float = PATH_STEP_M):
@@ -286,6 +336,22 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         max_steps=cfg.jax_duel_steps or None,
     )
 
+    # ---- solo runs from evenly spaced starts (after the laps: they reset both controllers) ----
+    ipopt_lap_fallbacks = planner.num_fallbacks
+    runs = None
+    if cfg.solo_runs:
+        bar = tqdm(total=2 * cfg.solo_runs, desc="solo runs", unit="run", disable=not cfg.progress)
+        runs = solo_runs(
+            track,
+            cars.vp_ego,
+            {"ipopt": (lambda: ipopt, lambda _: planner.reset()), "jax": (lambda: ctrl, JaxController.reset)},
+            cfg,
+            bar.update,
+        )
+        bar.close()
+        total_i = runs["ipopt"]["total_distance_m"]
+        runs["distance_ratio_jax_over_ipopt"] = runs["jax"]["total_distance_m"] / total_i if total_i else None
+
     t_i, t_j = lap_i["time_s"], lap_j["time_s"]
     return {
         "first_input_abs_diff": per_state["first_input_abs_diff"],
@@ -306,8 +372,9 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "off_track_steps": {"ipopt": lap_i["off_track_steps"], "jax": lap_j["off_track_steps"]},
             "lap_steps": {"ipopt": lap_i["steps"], "jax": lap_j["steps"]},
             "lap_wall_s": {"ipopt": round(lap_i["wall_s"], 1), "jax": round(lap_j["wall_s"], 1)},
-            "ipopt_lap_fallbacks": planner.num_fallbacks,
+            "ipopt_lap_fallbacks": ipopt_lap_fallbacks,
             "jax_lap_fallbacks": jax_fallbacks,
+            "solo_runs": runs,
             "jax_duels": duels,
         },
     }

@@ -146,6 +146,21 @@ ROWS = [
     ("solo lap time diff", "fidelity.lap_time_diff_pct", "%", "abs <= 2", lambda v: abs(v) <= 2),
     ("max path deviation", "fidelity.max_path_dev_m", "m", "<= 1.0", lambda v: v <= 1.0),
     (
+        "solo runs from evenly spaced starts: distance JAX / IPOPT",
+        "fidelity.details.solo_runs.distance_ratio_jax_over_ipopt",
+        "x",
+        "",
+        None,
+    ),
+    (
+        "... IPOPT runs lost (rear slip ratio > 1.5)",
+        "fidelity.details.solo_runs.ipopt.lost",
+        "runs",
+        "",
+        None,
+    ),
+    ("... JAX MPC runs lost", "fidelity.details.solo_runs.jax.lost", "runs", "", None),
+    (
         "JAX-world duels (eval's starts): benchmark overtaken",
         "fidelity.details.jax_duels.benchmark.overtaken",
         "duels",

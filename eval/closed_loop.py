@@ -375,21 +375,24 @@ def drive_alone(
     sim: SimConfig = SimConfig(),
     max_time_s: float = 300.0,
     progress=None,
+    start_s: float = 0.0,
 ) -> dict:
-    """One car alone on ``track`` from the start/finish line at :func:`start_speed`, on the plant, until it
-    has covered ``distance_m`` of arc length or ``max_time_s`` has passed.
+    """One car alone on ``track`` from arc length ``start_s`` (default the start/finish line) on the centre
+    line at :func:`start_speed`, in steady cornering, on the plant, until it has covered ``distance_m`` of
+    arc length or ``max_time_s`` has passed.
 
     Args:
       control: ``control(x, u_prev, t) -> u`` (2,), the input of control step ``t``.
       progress: called as ``progress(t, s)`` after each step (``s`` the distance covered [m]).
     Returns:
       ``{"time_s"`` (the crossing of ``distance_m``, interpolated linearly between control intervals; NaN
-      if not covered), ``"xy"`` (T+1, 2), ``"steps"``, ``"off_track_steps"``, ``"wall_s"}``.
+      if not covered), ``"distance_m"`` (arc length covered when it stopped), ``"x"`` (T+1, 8) the states,
+      ``"xy"`` (T+1, 2), ``"steps"``, ``"off_track_steps"``, ``"wall_s"}``.
     """
-    x = steady_state(track, 0.0, 0.0, start_speed(track, 0.0, start), vp)
+    x = steady_state(track, start_s, 0.0, start_speed(track, start_s, start), vp)
     u = np.zeros(2)
-    fr = frenet(track, x, 0.0)
-    s, t, off, xy = 0.0, 0, 0, [x[:2].copy()]
+    fr = frenet(track, x, start_s)
+    s, t, off, xs = 0.0, 0, 0, [x.copy()]
     crossed = float("nan")
     t0 = time.perf_counter()
     while t * sim.dt < max_time_s:
@@ -399,16 +402,20 @@ def drive_alone(
         s_new = s + _unwrap_step(track, fr_new["s"], fr["s"])
         off += int(bool(metrics.off_track(fr_new["d"], fr_new["w_left"], fr_new["w_right"])))
         t += 1
-        xy.append(x[:2].copy())
+        xs.append(x.copy())
         if progress is not None:
             progress(t, s_new)
         if s_new >= distance_m:
             crossed = (t - 1 + (distance_m - s) / max(s_new - s, 1e-9)) * sim.dt
+            s = s_new
             break
         s, fr = s_new, fr_new
+    xs = np.asarray(xs)
     return {
         "time_s": float(crossed),
-        "xy": np.asarray(xy),
+        "distance_m": float(s),
+        "x": xs,
+        "xy": xs[:, :2],
         "steps": t,
         "off_track_steps": off,
         "wall_s": time.perf_counter() - t0,

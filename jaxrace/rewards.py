@@ -31,8 +31,13 @@ class RewardConfig:
 
     Per-step magnitudes at the defaults: progress 0.1 * 2-3.5 m = 0.2-0.35; defence 0.2 + 0.02 * Δs
     (0.4 at a 10 m lead) or -0.5 when not ahead; so a defended 200-step episode returns ~100-150 and a
-    collision (-50) or an overtake (-20 plus the lost defence reward) clearly outweighs a few metres of
+    collision (-150) or an overtake (-20 plus the lost defence reward) clearly outweighs a few metres of
     progress.
+
+    ``lambda_coll`` is 150, not 50: with 50 a collision cost only 30 more than being overtaken, and the policy
+    learned to block into contact (training collision rate rising to 0.40 over 409,600 steps; 13 collision
+    steps in one of eval's nine duels). With 150, the same run ended at 0.30 in training and no collision in
+    eval, but it was overtaken more (README, Training).
 
     Attributes:
       lambda_prog: λ1, weight of arc-length progress [1/m].
@@ -51,7 +56,7 @@ class RewardConfig:
 
     lambda_prog: float = 0.1
     lambda_def: float = 1.0
-    lambda_coll: float = 50.0
+    lambda_coll: float = 150.0
     lambda_bound: float = 1.0
     k1: float = 0.02
     c1: float = 0.2

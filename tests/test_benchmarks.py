@@ -202,6 +202,16 @@ def _check_run(out_dir, mode):
             d[k] for k in ("overtaken", "collision", "off_track", "opp_off_track", "nan")
         )
         assert d["duels"] >= 1 and ends <= d["duels"] and len(d["per_segment"]) == d["duels"]
+    runs = summary["fidelity"]["details"]["solo_runs"]
+    n = len(runs["starts_m"])
+    assert n >= 1 and runs["starts_m"][0] == 0.0
+    for ctrl in ("ipopt", "jax"):
+        r = runs[ctrl]
+        assert len(r["distance_m"]) == len(r["peak_rear_slip_ratio"]) == len(r["off_track_steps"]) == n
+        assert all(v > 0 for v in r["distance_m"]) and 0 <= r["lost"] <= n
+        assert r["total_distance_m"] == pytest.approx(sum(r["distance_m"]), abs=0.1 * n)
+    assert runs["distance_ratio_jax_over_ipopt"] > 0
+    assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
     return summary
 
 

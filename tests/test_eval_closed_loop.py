@@ -90,6 +90,24 @@ def test_start_states_are_steady_and_documented():
                 assert abs(f[4]) < 1e-6 and abs(f[5]) < 1e-6
 
 
+def test_drive_alone_starts_where_asked_and_reports_distance_and_states():
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        vp = vehicle.ego_params()
+        start_s = 1000.0
+        hold = lambda x, u, t: np.zeros(2)  # noqa: E731  (steady cornering, held)
+        r = closed_loop.drive_alone(track, vp, hold, float("inf"), max_time_s=1.0, start_s=start_s)
+        assert r["steps"] == 10 and r["x"].shape == (11, 8) and np.array_equal(r["xy"], r["x"][:, :2])
+        f0 = closed_loop.frenet(track, r["x"][0])
+        assert f0["s"] == pytest.approx(start_s, abs=0.05) and abs(f0["d"]) < 0.01
+        speed = closed_loop.start_speed(track, start_s)
+        assert r["x"][0, 3] == pytest.approx(speed)
+        assert r["distance_m"] == pytest.approx(speed * 1.0, rel=0.02)  # ~constant speed for 1 s
+        assert np.isnan(r["time_s"])  # never covered an infinite distance
+        short = closed_loop.drive_alone(track, vp, hold, 5.0, max_time_s=1.0, start_s=start_s)
+        assert short["distance_m"] >= 5.0 and 0.0 < short["time_s"] <= 5.0 / speed + 0.1
+
+
 # --- CLI -----------------------------------------------------------------------------------------------------
 
 
