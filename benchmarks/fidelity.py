@@ -151,18 +151,18 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
     (:func:`eval.closed_loop.drive_alone`).
 
     A sturdier yardstick than the one lap: a lap is one long closed loop, so one early mistake decides it,
-    while these runs start over from clean states. ``controllers`` maps a name to ``(make, reset)``:
-    ``make()`` returns the controller of :func:`drive`, ``reset(ctrl)`` clears its warm start before a run.
+    while these runs start over from clean states. ``controllers`` maps a name to ``(ctrl, reset)``: the
+    controller of :func:`drive` and a function ``reset()`` that clears its warm start before each run.
     Per controller: ``distance_m`` covered, ``off_track_steps``, ``peak_rear_slip_ratio`` per run, and
     ``lost``: runs whose peak rear slip ratio exceeds :data:`LOST_SLIP_RATIO` (the car slid or spun).
     """
     L = float(track.length)
     starts = [k * L / cfg.solo_runs for k in range(cfg.solo_runs)]
     out = {"starts_m": [round(s0, 1) for s0 in starts], "duration_s": cfg.solo_run_s}
-    for name, (make, reset) in controllers.items():
-        ctrl, runs = make(), []
+    for name, (ctrl, reset) in controllers.items():
+        runs = []
         for s0 in starts:
-            reset(ctrl)
+            reset()
             r = drive(track, vp, ctrl, math.inf, cfg.solo_run_s, None, start_s=s0)
             runs.append((r["distance_m"], r["off_track_steps"], peak_rear_slip_ratio(r["x"], vp)))
             if progress is not None:
@@ -344,7 +344,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         runs = solo_runs(
             track,
             cars.vp_ego,
-            {"ipopt": (lambda: ipopt, lambda _: planner.reset()), "jax": (lambda: ctrl, JaxController.reset)},
+            {"ipopt": (ipopt, planner.reset), "jax": (ctrl, ctrl.reset)},
             cfg,
             bar.update,
         )
