@@ -293,7 +293,7 @@ def test_multipliers_drive_a_violated_constraint_towards_zero_where_the_penalty_
         float(sa.max_violation),
         float(sw.max_violation),
     )
-    assert np.all(np.asarray(jmpc.solve(params, U_w, VP, CFG, weak).multipliers) == 0.0)  # off: zeros
+    assert np.all(np.asarray(solve_weak(U_w).multipliers) == 0.0)  # off: zeros
 
 
 def test_friction_weight_scales_only_the_friction_rows_of_the_penalty():
