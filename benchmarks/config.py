@@ -22,6 +22,7 @@ import typing
 
 SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
 MODES = ("full", "quick", "smoke")
+JAX_SOLVERS = ("training", "ilqr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +55,10 @@ class BenchConfig:
         solves end within cost_rtol of the tuned cost.
       cost_rtol: relative cost difference under which two solvers reached the same optimum.
       fidelity_states: states sampled from the Thunderhill closed loops for JAX MPC vs IPOPT.
+      jax_solver: the JAX MPC measured by the fidelity section's per-state comparison, solo lap and solo runs:
+        ``training`` (the training env's solver, ``EnvConfig().ego_solver``: the SQP real-time iteration) or
+        ``ilqr`` (:func:`jaxrace.jmpc.ilqr_training_config`, the training solver before it). The JAX-world
+        duels always run in the policy's own training world.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].
       solo_runs: solo runs of each MPC from evenly spaced starts (:func:`benchmarks.fidelity.solo_runs`);
@@ -91,6 +96,7 @@ class BenchConfig:
     fatrop_same_fraction: float = 0.95
     cost_rtol: float = 1e-3
     fidelity_states: int = 500
+    jax_solver: str = "training"
     lap_distance_m: float = 0.0
     lap_max_time_s: float = 300.0
     solo_runs: int = 9
@@ -162,6 +168,8 @@ def validate(cfg: BenchConfig) -> BenchConfig:
     """Reject impossible values with a message naming the flag. Returns ``cfg``."""
     if cfg.mode not in MODES:
         raise ValueError(f"--mode {cfg.mode!r}: expected one of {MODES}")
+    if cfg.jax_solver not in JAX_SOLVERS:
+        raise ValueError(f"--jax_solver {cfg.jax_solver!r}: expected one of {JAX_SOLVERS}")
     bad = [s for s in cfg.sections if s not in SECTIONS]
     if bad or not cfg.sections:
         raise ValueError(f"--sections {list(cfg.sections)}: unknown {bad}; expected some of {SECTIONS}")

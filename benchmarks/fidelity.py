@@ -1,11 +1,13 @@
 """Fidelity of the training MPC — issue 5, item 3: how far the policy's training world (the fixed-iteration JAX
-iLQR of :mod:`jaxrace.jmpc`, float32) is from its evaluation world (IPOPT in float64, :mod:`eval.ocp`).
+MPC of :mod:`jaxrace.jmpc` / :mod:`jaxrace.sqp`, float32) is from its evaluation world (IPOPT in float64,
+:mod:`eval.ocp`).
 
 **Per state.** States are sampled (``fidelity_states``, fixed seed) from the timed ego solves of the
 Thunderhill closed loops — the solve-time duel and the IPOPT solo lap below. For each, the JAX MPC solves the
 very problem IPOPT solved (its parameters: state, previous input, track frames, the other car's prediction,
 references) with the **training env's solver** (``EnvConfig().ego_solver``, :func:`jaxrace.jmpc.
-training_config`: 3 iterations, augmented Lagrangian) **warm-started as in training**: from the shifted
+training_config`: the SQP real-time iteration of :mod:`jaxrace.sqp`; ``--jax_solver ilqr`` measures the
+earlier 3-iteration iLQR instead) **warm-started as in training**: from the shifted
 previous plan — here IPOPT's, the one IPOPT itself was warm-started from — with zero multipliers (a single
 state has no multiplier history; the solo lap below carries them as the env does). Reported (means over the states; spreads in ``details``):
 
@@ -81,7 +83,7 @@ class JaxController:
     def reset(self):
         self.U_warm = self.X_warm = self.s_warm = None
         with common.x32():
-            self.lam_warm = jnp.zeros((self.cfg.horizon, jmpc.NUM_CONSTRAINTS), jnp.float32)
+            self.lam_warm = jnp.zeros((self.cfg.horizon, jmpc.num_multipliers(self.solver)), jnp.float32)
         self.fallbacks = 0
 
     def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> jmpc.JSolution:
@@ -90,7 +92,8 @@ class JaxController:
         with common.x32():
             p = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v, np.float32)), params)
             t0 = time.perf_counter()
-            lam = jnp.zeros((self.cfg.horizon, jmpc.NUM_CONSTRAINTS), jnp.float32) if lam is None else lam
+            width = jmpc.num_multipliers(self.solver)
+            lam = jnp.zeros((self.cfg.horizon, width), jnp.float32) if lam is None else lam
             lam = jnp.asarray(np.asarray(lam, np.float32))
             sol = jax.block_until_ready(self._solve(p, jnp.asarray(np.asarray(U_warm, np.float32)), lam))
             if self.compile_s is None:
@@ -279,6 +282,13 @@ def compare_states(ctrl: JaxController, records, cfg: BenchConfig) -> dict:
     }
 
 
+def jax_solver_config(cfg: BenchConfig) -> jmpc.SolverConfig:
+    """The JAX MPC solver that ``--jax_solver`` names: the training env's, or the earlier iLQR."""
+    if cfg.jax_solver == "ilqr":
+        return jmpc.ilqr_training_config()
+    return env_lib.EnvConfig().ego_solver
+
+
 def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     """The ``fidelity`` block of summary.json (issue 5 layout, plus ``details``)."""
     cars, track = th.cars, th.track
@@ -307,7 +317,8 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     # ---- the JAX MPC on sampled states ----
     mcfg = dataclasses.replace(cars.cfg_ego, lambda_ref=0.0)  # the benchmark problem (no J_ref), as both laps
     solve_fn = standin.solve if cfg.standin else None
-    ctrl = JaxController(track, cars.vp_ego, mcfg, env_lib.EnvConfig().ego_solver, solve_fn)
+    jax_solver = jax_solver_config(cfg)
+    ctrl = JaxController(track, cars.vp_ego, mcfg, jax_solver, solve_fn)
     pool = duel_records + lap_records
     rng = np.random.default_rng(cfg.seed)
     n = min(cfg.fidelity_states, len(pool))
@@ -360,7 +371,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         "lap_time_diff_pct": 100.0 * (t_j - t_i) / t_i,
         "max_path_dev_m": hausdorff(lap_i["xy"], lap_j["xy"]),
         "details": {
-            "jax_mpc": f"the training env's solver {env_lib.EnvConfig().ego_solver}, float32, warm-started "
+            "jax_mpc": f"{cfg.jax_solver}: {jax_solver}, float32, warm-started "
             "from the shifted previous plan (IPOPT's, the one IPOPT started from), zero multipliers"
             + (" [STAND-IN solver]" if cfg.standin else ""),
             "states": n,

@@ -62,8 +62,8 @@ def run(
         for g in segs:
             st = reset(jax.random.PRNGKey(0))
             xe, xo = closed_loop.start_states(track64, g.start_s, cfg.ego_vehicle, cfg.opp_vehicle)
-            ego, fr_e = env._car(track, jnp.asarray(xe, jnp.float32), cfg.ego_mpc)
-            opp, fr_o = env._car(track, jnp.asarray(xo, jnp.float32), cfg.opp_mpc)
+            ego, fr_e = env._car(track, jnp.asarray(xe, jnp.float32), cfg.ego_mpc, cfg.ego_solver)
+            opp, fr_o = env._car(track, jnp.asarray(xo, jnp.float32), cfg.opp_mpc, cfg.opp_solver)
             race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
             obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
             st = st.replace(obs=obs, info={**st.info, "race": race})

@@ -58,7 +58,7 @@ def solve(
         converged=finite,
         finite=finite,
         merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
-        multipliers=jnp.zeros((cfg.horizon, jmpc.NUM_CONSTRAINTS), x.dtype),
+        multipliers=jnp.zeros((cfg.horizon, jmpc.num_multipliers(solver)), x.dtype),
     )
 
 

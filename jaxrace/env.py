@@ -38,7 +38,7 @@ from brax.envs import base as brax_base
 from brax.envs.wrappers import training as brax_training
 from flax import struct
 
-from jaxrace import backend, jmpc, metrics, mpc, observation, references, rewards, vehicle
+from jaxrace import backend, jmpc, metrics, mpc, observation, references, rewards, sqp, vehicle
 from jaxrace import track as track_lib
 from jaxrace import trackgen as trackgen_lib
 
@@ -123,8 +123,9 @@ class EnvConfig:
       metric: overtake / collision thresholds (shared with ``eval``).
       trackgen: the procedural track generator.
       ego_mpc, opp_mpc: the two cars' MPC problems (the opponent's has ``lambda_ref = 0``).
-      ego_solver, opp_solver: the JAX MPC's iteration budget and numerics per control step (warm-started;
-        :func:`jaxrace.jmpc.training_config`: with multipliers carried in :attr:`CarState.lam_warm`).
+      ego_solver, opp_solver: the JAX MPC's method, iteration budget and numerics per control step
+        (warm-started; :func:`jaxrace.jmpc.training_config`: the SQP real-time iteration of
+        :mod:`jaxrace.sqp`, its QP duals carried in :attr:`CarState.lam_warm`).
       ego_vehicle, opp_vehicle: the two cars (seed Table I).
     """
 
@@ -230,9 +231,9 @@ class CarState:
       U_warm: shifted previous MPC inputs (N, 2), the next solve's warm start.
       X_warm: shifted previous MPC prediction (N+1, 8), where the next solve's track frames are taken.
       s_warm: arc lengths of ``X_warm`` (N+1,) [m], seeds of its projection.
-      lam_warm: shifted augmented-Lagrangian multipliers of the previous solve (N,
-        :data:`jaxrace.jmpc.NUM_CONSTRAINTS`), zeros unless the solver has
-        :attr:`jaxrace.jmpc.SolverConfig.multipliers`.
+      lam_warm: shifted multipliers of the previous solve (N, :func:`jaxrace.jmpc.num_multipliers`): the
+        SQP's QP duals, or the iLQR's augmented-Lagrangian multipliers (zeros unless the solver has
+        :attr:`jaxrace.jmpc.SolverConfig.multipliers`).
     """
 
     x: jax.Array
@@ -476,13 +477,13 @@ class RaceEnv(brax_base.Env):
         kappa_max = jnp.max(jnp.abs(track_lib.interp(track, ahead)["kappa"]))
         return ic.corner_speed_factor * jnp.sqrt(vp.mu_f * vehicle.GRAVITY / jnp.maximum(kappa_max, 1e-4))
 
-    def _car(self, track, x, mpc_cfg: mpc.MPCConfig):
+    def _car(self, track, x, mpc_cfg: mpc.MPCConfig, solver: jmpc.SolverConfig):
         """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (seed Sec.
         IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
         fr = track_lib.frenet_state(track, x)
         U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
         u_prev = jnp.zeros(vehicle.INPUT_DIM, x.dtype)
-        lam0 = jnp.zeros((mpc_cfg.horizon, jmpc.NUM_CONSTRAINTS), x.dtype)
+        lam0 = jnp.zeros((mpc_cfg.horizon, jmpc.num_multipliers(solver)), x.dtype)
         return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0, lam_warm=lam0), fr
 
     def reset(self, rng: jax.Array) -> brax_base.State:
@@ -502,8 +503,8 @@ class RaceEnv(brax_base.Env):
         x_e = self._place(track, k_pe, s_e, jnp.maximum(v_e, v_floor), cfg.ego_vehicle)
         x_o = self._place(track, k_po, s_o, jnp.maximum(v_o, v_floor), cfg.opp_vehicle)
 
-        ego, fr_e = self._car(track, x_e, cfg.ego_mpc)
-        opp, fr_o = self._car(track, x_o, cfg.opp_mpc)
+        ego, fr_e = self._car(track, x_e, cfg.ego_mpc, cfg.ego_solver)
+        opp, fr_o = self._car(track, x_o, cfg.opp_mpc, cfg.opp_solver)
         race = RaceState(
             track=track,
             ego=ego,
@@ -633,8 +634,12 @@ class RaceEnv(brax_base.Env):
 
         def unbiased(c):
             params, sol, U, X = c
-            J, P = jmpc.merit_terms(X, U / scale, params.replace(ref=params.ref.at[:, 4].set(0.0)), vp,
-                                    mpc_cfg, solver_cfg, lam if solver_cfg.multipliers else None)  # fmt: skip
+            unbiased_params = params.replace(ref=params.ref.at[:, 4].set(0.0))
+            if solver_cfg.method == "sqp":
+                J, P = sqp.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg)
+            else:
+                J, P = jmpc.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg,
+                                        lam if solver_cfg.multipliers else None)  # fmt: skip
             m = J + P
             return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
 

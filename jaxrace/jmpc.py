@@ -45,6 +45,10 @@ iterative LQR (DDP without the dynamics' second derivatives):
   is taken if it lowers the merit ``J + P``, otherwise the iterate is kept and ``mu`` grows. The merit of the
   returned solution is therefore never above the warm start's.
 
+``SolverConfig(method="sqp")`` solves the same problem by the SQP real-time iteration of :mod:`jaxrace.sqp`
+instead (a condensed QP per iteration that holds the linearised constraints, solved by ADMM), behind the same
+:func:`solve`; :func:`training_config`, the training env's solver, uses it.
+
 Everything is pure JAX with fixed shapes: :func:`solve` is one problem (``jax.vmap`` it over envs) and
 :data:`solve_jit` is ``jax.jit(solve, static_argnames=("cfg", "solver"))``.
 """
@@ -65,6 +69,9 @@ AUG_DIM = vehicle.STATE_DIM + vehicle.INPUT_DIM  # z = [x (8), v_prev (2)]
 # len(constraint_values(...)): the path constraints, then 6 state bounds
 NUM_CONSTRAINTS = mpc.NUM_PATH_CONSTRAINTS + 6
 NUM_FRICTION = 6  # the first rows of mpc.path_constraints: 4 slip angle, 2 Fx
+
+
+METHODS = ("ilqr", "sqp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +106,19 @@ class SolverConfig:
         state-bound rows (weight 1) in the penalty; the feasible set is unchanged. The rows come in
         different units (rad, m g, ``edge_scale``), so with weight 1 a 0.05 rad slip violation costs what a
         0.5 cm edge violation does.
+      method: ``"ilqr"`` (this module) or ``"sqp"`` (:mod:`jaxrace.sqp`: one condensed QP per iteration,
+        ``iterations`` of them per call). The fields below apply to ``"sqp"`` only; ``line_search``,
+        ``w_penalty``, ``friction_weight`` and ``tol`` to both.
+      qp_iterations: ADMM iterations per QP (fixed).
+      admm_rho: ADMM penalty parameter on the Jacobi-scaled QP (unit Hessian diagonal) [-]; 0.1 converged
+        fastest on Thunderhill problems.
+      admm_alpha: ADMM over-relaxation in (0, 2).
+      l1_weight: ``l1`` of the exact penalty ``l1 max(0, c) + w_penalty/2 max(0, c)^2`` of each weighted
+        constraint row ``c`` in the QP and the merit [-].
+      sqp_reg: Levenberg term ``sqp_reg I`` added to the condensed Hessian [-].
+      sqp_reg_rel: Marquardt term ``sqp_reg_rel diag(H)`` added to it [-]: damps every input in proportion to
+        its own curvature (an absolute term alone freezes the late inputs, whose curvature is small, and
+        the horizon's tail then cannot leave a violated limit).
     """
 
     iterations: int = 3
@@ -114,6 +134,13 @@ class SolverConfig:
     multipliers: bool = False
     lam_max: float = 1e4
     friction_weight: float = 1.0
+    method: str = "ilqr"
+    qp_iterations: int = 50
+    admm_rho: float = 0.1
+    admm_alpha: float = 1.6
+    l1_weight: float = 100.0
+    sqp_reg: float = 0.01
+    sqp_reg_rel: float = 1.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -131,6 +158,24 @@ class SolverConfig:
             raise ValueError("SolverConfig.w_penalty, eig_floor and tol must be >= 0")
         if self.multipliers and not self.w_penalty > 0:
             raise ValueError(f"SolverConfig.multipliers needs w_penalty > 0, got {self.w_penalty}")
+        if self.method not in METHODS:
+            raise ValueError(f"SolverConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.qp_iterations < 1:
+            raise ValueError(f"SolverConfig.qp_iterations must be >= 1, got {self.qp_iterations}")
+        if not self.admm_rho > 0 or not 0.0 < self.admm_alpha < 2.0:
+            raise ValueError(
+                f"SolverConfig needs admm_rho > 0 and 0 < admm_alpha < 2, got {self.admm_rho}, {self.admm_alpha}"
+            )
+        if (
+            self.l1_weight < 0
+            or self.sqp_reg < 0
+            or self.sqp_reg_rel < 0
+            or not self.sqp_reg + self.sqp_reg_rel > 0
+        ):
+            raise ValueError(
+                "SolverConfig needs l1_weight, sqp_reg, sqp_reg_rel >= 0 and sqp_reg + sqp_reg_rel > 0, got "
+                f"{self.l1_weight}, {self.sqp_reg}, {self.sqp_reg_rel}"
+            )
         if not self.lam_max > 0 or not self.friction_weight > 0:
             raise ValueError(
                 f"SolverConfig.lam_max and friction_weight must be > 0, got {self.lam_max}, {self.friction_weight}"
@@ -143,16 +188,30 @@ def realtime_config(**overrides) -> SolverConfig:
 
 
 def training_config(**overrides) -> SolverConfig:
-    """The training env's solver (:class:`jaxrace.env.EnvConfig` default, both cars): the real-time iteration
-    with the augmented Lagrangian (multipliers carried from control step to control step) and the friction
-    rows weighted 30. Chosen on Thunderhill closed loops without an opponent, where the plain penalty spins the
-    car; the measurements are in the README (Training)."""
+    """The training env's solver (:class:`jaxrace.env.EnvConfig` default, both cars): the SQP real-time
+    iteration of :mod:`jaxrace.sqp` (one condensed QP per control step, 50 ADMM iterations, its duals carried
+    from control step to control step). Chosen on Thunderhill closed loops without an opponent against the
+    3-iteration iLQR with the augmented Lagrangian (:func:`ilqr_training_config`, the previous default); the
+    measurements are in the README (Benchmarks, fidelity)."""
+    return SolverConfig(**{"method": "sqp", "iterations": 1, **overrides})
+
+
+def ilqr_training_config(**overrides) -> SolverConfig:
+    """The 3-iteration iLQR real-time iteration with the augmented Lagrangian (multipliers carried from
+    control step to control step) and the friction rows weighted 30: the training solver of the policies
+    before ``paper_v9``."""
     return SolverConfig(**{"multipliers": True, "friction_weight": 30.0, **overrides})
 
 
 def cold_config(**overrides) -> SolverConfig:
     """A cold start (zero inputs, first step of an episode): 25 iterations."""
     return SolverConfig(**{"iterations": 30, "hessian_margin": 0.0, **overrides})
+
+
+def num_multipliers(solver: SolverConfig) -> int:
+    """Width of the multiplier array :func:`solve` takes and returns per node: :data:`NUM_CONSTRAINTS` for
+    the iLQR, the constraint rows and the two input-box rows (:data:`jaxrace.sqp.NUM_DUALS`) for the SQP."""
+    return NUM_CONSTRAINTS + (vehicle.INPUT_DIM if solver.method == "sqp" else 0)
 
 
 @struct.dataclass
@@ -609,6 +668,10 @@ def solve(
     Returns:
       :class:`JSolution`; its merit ``cost + penalty`` is never above the (projected) warm start's.
     """
+    if solver.method == "sqp":
+        from jaxrace import sqp
+
+        return sqp.solve(params, U_warm, vp, cfg, solver, lam)
     with jax.named_scope("jmpc_solve"):
         N = cfg.horizon
         if U_warm.shape != (N, vehicle.INPUT_DIM):

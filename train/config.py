@@ -105,7 +105,6 @@ def preset(name: str) -> TrainConfig:
     if name == "paper":
         return dataclasses.replace(base, out_dir="results/train/paper")
     if name == "quick":
-        solver = dataclasses.replace(base.env.ego_solver, iterations=2)
         return dataclasses.replace(
             base,
             num_timesteps=65_536,
@@ -116,7 +115,6 @@ def preset(name: str) -> TrainConfig:
             log_every=2_048,
             checkpoint_every=8_192,
             out_dir="results/train/quick",
-            env=dataclasses.replace(base.env, ego_solver=solver, opp_solver=solver),
         )
     if name == "smoke":
         return dataclasses.replace(

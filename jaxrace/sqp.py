@@ -1,0 +1,278 @@
+"""SQP real-time iteration for the Spatial Envelope MPC: condensed QP, solved by ADMM (training's MPC option).
+
+The same problem as :mod:`jaxrace.jmpc` (:func:`jaxrace.mpc.total_cost`, the RK4 single-track model, the
+constraints of :func:`jaxrace.jmpc.constraint_values`, the input bounds), the same entry point and
+:class:`jaxrace.jmpc.JSolution`; chosen by ``SolverConfig(method="sqp")``. Where the iLQR prices the
+constraints by a penalty, each SQP iteration here solves a QP that holds their linearisation:
+
+* **Linearise** along the rollout ``X̄`` of the warm start ``V̄`` (scaled inputs ``v = u / u_max``): the
+  augmented dynamics ``z_{k+1} = A_k z_k + B_k v_k`` (``z = [x, v_prev]``, :func:`jaxrace.jmpc.rk4_jacobian`),
+  the stage costs' gradients and Hessians (``jax.hessian``), the constraints ``c_k + G_k dx_k <= 0`` at nodes
+  1..N (rows weighted as in :func:`jaxrace.jmpc.row_weights`).
+* **Convexify.** Every cost term depends on the position ``(px, py)`` (tube, avoidance, progress, J_ref),
+  on ``vx`` (terminal speed, a ``max(0, .)^2``) or on the inputs (quadratic). The position block of each
+  node's Hessian is projected onto the PSD cone in closed form (eigenvalues clipped at 0), the ``vx`` entry
+  clipped at 0: the rest of the Hessian is already convex. A Levenberg term ``reg I`` keeps the step inside
+  the region where the linearisation holds.
+* **Condense** onto the ``2N`` input increments: ``dz_k = S_k dv`` with ``S_0 = 0``,
+  ``S_{k+1} = A_k S_k + B_k E_k`` (``E_k`` selects ``dv_k``), so the QP is::
+
+      min_dv  1/2 dv^T H dv + g^T dv + sum_rows phi(c_j + a_j^T dv)    s.t.  -1 - v̄ <= dv <= 1 - v̄
+
+  with ``phi(r) = l1 max(0, r) + q/2 max(0, r)^2`` (an exact penalty: for ``l1`` above the multipliers the
+  QP holds every constraint it can hold, and it stays solvable when the linearisation is infeasible).
+* **ADMM** (OSQP's splitting, ``z = A dv`` with ``A = [a_j^T rows normalised to unit length; I]``): the
+  matrix ``H + sigma I + rho A^T A`` is factored once per SQP iteration and ``qp_iterations`` cheap
+  iterations follow (over-relaxation ``admm_alpha``); the ``z``-update is the proximal map of ``phi`` on a
+  constraint row and the projection onto the box on an input row. The dual variables of the constraint rows
+  are returned in :attr:`JSolution.multipliers` (per unit of the weighted constraint) and, shifted with the
+  plan as the env does for the iLQR's multipliers, warm-start the next solve.
+* **Step.** The QP's ``dv`` is applied as ``v̄ + alpha dv`` for every ``alpha`` of
+  :attr:`SolverConfig.line_search` and rolled out through the nonlinear RK4 model (inputs clipped to
+  :func:`jaxrace.jmpc.input_box`, as the iLQR's forward pass); the candidate with the lowest merit
+  ``J + sum phi(c)`` wins if it lowers the merit, otherwise the iterate stays. ``iterations`` SQP iterations
+  per call (1 is the classical real-time iteration).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxrace import jmpc, mpc, vehicle
+
+NX, NU = vehicle.STATE_DIM, vehicle.INPUT_DIM
+NUM_DUALS = jmpc.NUM_CONSTRAINTS + NU  # per node: the constraint rows, then the two input-box rows
+
+
+def exact_penalty(c, solver):
+    """``phi(c) = l1 max(0, c) + q/2 max(0, c)^2`` elementwise, the QP's and the merit's constraint price."""
+    viol = jnp.maximum(c, 0.0)
+    return solver.l1_weight * viol + 0.5 * solver.w_penalty * viol * viol
+
+
+def merit_terms(X, V, params, vp, cfg, solver):
+    """``(J, P)``: the objective of :func:`jaxrace.mpc.total_cost` (node by node, as
+    :func:`jaxrace.jmpc.merit_terms`) and the exact penalty ``sum phi(w_j g_j)`` over nodes 1..N."""
+    J, _ = jmpc.merit_terms(X, V, params, vp, cfg, solver, None)
+    w = jmpc.row_weights(solver, X.dtype)
+    c = w * jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
+    return J, jnp.sum(exact_penalty(c, solver))
+
+
+def _psd2(h):
+    """Projection of a symmetric 2 x 2 matrix onto the PSD cone (eigenvalues clipped at 0), in closed form:
+    with eigenvalues ``l1 >= l2``, ``h - l2 I = (l1 - l2) v1 v1^T``, so for ``l2 < 0 < l1`` the projection
+    ``l1 v1 v1^T`` is ``l1 (h - l2 I) / (l1 - l2)``."""
+    a, b, c = h[0, 0], 0.5 * (h[0, 1] + h[1, 0]), h[1, 1]
+    mean, rad = 0.5 * (a + c), jnp.sqrt(0.25 * (a - c) ** 2 + b * b)
+    l1, l2 = mean + rad, mean - rad
+    hs = jnp.stack([jnp.stack([a, b]), jnp.stack([b, c])])
+    eye = jnp.eye(2, dtype=h.dtype)
+    rank1 = l1 * (hs - l2 * eye) / jnp.maximum(l1 - l2, 1e-30)
+    return jnp.where(l2 >= 0.0, hs, jnp.where(l1 <= 0.0, jnp.zeros_like(hs), rank1))
+
+
+def convexify(h):
+    """The stage Hessian ``h`` (state first) with its position block ``[0:2, 0:2]`` projected onto the PSD cone
+    and its ``vx`` entry clipped at 0 (module docstring)."""
+    h = 0.5 * (h + h.T)
+    h = h.at[0:2, 0:2].set(_psd2(h[0:2, 0:2]))
+    return h.at[3, 3].set(jnp.maximum(h[3, 3], 0.0))
+
+
+def _linearise(X, V, params, scale, vp, cfg, solver):
+    """The condensed QP at (X, V): ``H`` (2N, 2N), ``g`` (2N,), constraint rows ``Ca`` (N, 14, 2N) and values
+    ``c`` (N, 14) (weighted), for nodes 1..N."""
+    N = cfg.horizon
+    d = jmpc.AUG_DIM
+    dtype = X.dtype
+    node = jmpc._node_data(params, cfg)
+    Ax, Bx = jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, vp, cfg))(X[:N], V)
+    Bx = Bx * scale
+    A = jnp.zeros((N, d, d), dtype).at[:, :NX, :NX].set(Ax)
+    B = jnp.concatenate([Bx, jnp.broadcast_to(jnp.eye(NU, dtype=dtype), (N, NU, NU))], axis=1)
+
+    # Sensitivities S_k = d z_k / d dv (N+1, 10, 2N).
+    n = NU * N
+    E = jnp.eye(n, dtype=dtype).reshape(N, NU, n)  # E_k selects dv_k
+
+    def sens(S, inp):
+        A_k, B_k, E_k = inp
+        S_next = A_k @ S + B_k @ E_k
+        return S_next, S_next
+
+    _, S_rest = jax.lax.scan(sens, jnp.zeros((d, n), dtype), (A, B, E))
+    S = jnp.concatenate([jnp.zeros((1, d, n), dtype), S_rest], axis=0)
+
+    W = jmpc._stage_inputs(X, V, params.u_prev / scale)
+
+    def stage(w, nd):
+        return jmpc._stage_cost(w, nd, params.ref, scale, vp, cfg)
+
+    nodes = jmpc._take(node, slice(0, N))
+    gs = jax.vmap(jax.grad(stage))(W, nodes)  # (N, 12)
+    hs = jax.vmap(lambda w, nd: convexify(jax.hessian(stage)(w, nd)))(W, nodes)  # (N, 12, 12)
+
+    def term(x):
+        return jmpc._terminal_cost(
+            x, jmpc._take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
+        )
+
+    gN = jax.grad(term)(X[N])
+    hN = convexify(jax.hessian(term)(X[N]))
+
+    T = jnp.concatenate([S[:N], E], axis=1)  # (N, 12, 2N): d w_k / d dv
+    H = jnp.einsum("kai,kab,kbj->ij", T, hs, T) + S[N, :NX].T @ hN @ S[N, :NX]
+    g = jnp.einsum("kai,ka->i", T, gs) + S[N, :NX].T @ gN
+
+    w = jmpc.row_weights(solver, dtype)
+
+    def cons(x, ln):
+        return w * jmpc.constraint_values(x, ln, vp, cfg)
+
+    c = jax.vmap(cons)(X[1:], params.lin[1:])  # (N, 14)
+    G = jax.vmap(jax.jacfwd(cons))(X[1:], params.lin[1:])  # (N, 14, 8)
+    Ca = jnp.einsum("kjx,kxi->kji", G, S[1:, :NX])  # (N, 14, 2N)
+    return 0.5 * (H + H.T), g, Ca, c
+
+
+def qp_admm(H, g, Ca, c, lo, hi, y_rows, y_box, solver):
+    """ADMM on the condensed QP (module docstring). ``Ca`` (m, n) constraint rows with values ``c`` (m,)
+    (``c + Ca dv <= 0`` priced by :func:`exact_penalty`), box ``lo <= dv <= hi`` (n,), warm-start duals
+    ``y_rows`` (m,) per unit of ``c`` and ``y_box`` (n,). Returns ``(dv, y_rows, y_box)``."""
+    dtype = H.dtype
+    n = H.shape[0]
+    # Jacobi scaling of the variables (dv = D x): unit diagonal of the Hessian; boxes stay boxes.
+    D = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(H), 1e-9))
+    Hs = D[:, None] * H * D[None, :]
+    gs = D * g
+    Cs = Ca * D[None, :]
+    lo, hi = lo / D, hi / D
+    norms = jnp.sqrt(jnp.sum(Cs * Cs, axis=1))
+    nrm = jnp.maximum(norms, 1e-6)
+    As = Cs / nrm[:, None]  # unit rows
+    b = -c / nrm  # scaled: As x <= b
+    # phi in scaled units: l1 * nrm * t + q/2 * nrm^2 * t^2
+    a1 = solver.l1_weight * nrm
+    q2 = solver.w_penalty * nrm * nrm
+    rho = solver.admm_rho
+    sigma = 1e-6
+    K = Hs + (sigma + rho) * jnp.eye(n, dtype=dtype) + rho * As.T @ As
+    L = jnp.linalg.cholesky(K)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
+    Kinv = Linv.T @ Linv
+    al = solver.admm_alpha
+    g = gs
+
+    yr0 = y_rows * nrm
+    x0 = jnp.zeros(n, dtype)
+    zr0 = jnp.zeros_like(b)
+    zb0 = jnp.clip(x0, lo, hi)
+    y_box = y_box * D  # the duals of the box on x = dv / D
+
+    def it(carry, _):
+        x, zr, zb, yr, yb = carry
+        rhs = sigma * x - g + As.T @ (rho * zr - yr) + (rho * zb - yb)
+        xt = Kinv @ rhs
+        zr_t, zb_t = As @ xt, xt
+        x_new = al * xt + (1.0 - al) * x
+        zr_rel = al * zr_t + (1.0 - al) * zr
+        zb_rel = al * zb_t + (1.0 - al) * zb
+        vr = zr_rel + yr / rho
+        soft = jnp.maximum(b, (rho * vr + q2 * b - a1) / (q2 + rho))
+        zr_new = jnp.where(vr <= b, vr, soft)
+        zb_new = jnp.clip(zb_rel + yb / rho, lo, hi)
+        yr_new = yr + rho * (zr_rel - zr_new)
+        yb_new = yb + rho * (zb_rel - zb_new)
+        return (x_new, zr_new, zb_new, yr_new, yb_new), None
+
+    (x, zr, zb, yr, yb), _ = jax.lax.scan(it, (x0, zr0, zb0, yr0, y_box), None, length=solver.qp_iterations)
+    return D * jnp.clip(x, lo, hi), yr / nrm, yb / D
+
+
+def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSolution:
+    """:func:`jaxrace.jmpc.solve`'s contract with the SQP real-time iteration (module docstring). ``lam``:
+    (N, :data:`NUM_DUALS`) duals of the previous solve (shifted), or None for zeros."""
+    N = cfg.horizon
+    if U_warm.shape != (N, NU):
+        raise ValueError(f"U_warm has shape {U_warm.shape}, expected (horizon, 2) = ({N}, 2)")
+    dtype = params.x0.dtype
+    scale = jmpc.input_scale(vp).astype(dtype)
+    x0 = params.x0
+    v_prev = params.u_prev.astype(dtype) / scale
+    V_warm = jnp.where(jnp.isfinite(U_warm), U_warm, 0.0).astype(dtype) / scale
+    zeros_k = jnp.zeros((N, NU), dtype)
+    zeros_K = jnp.zeros((N, NU, jmpc.AUG_DIM), dtype)
+    X_nan = jnp.zeros((N + 1, NX), dtype)
+    X0, V0 = jmpc._forward(0.0, X_nan, V_warm, zeros_k, zeros_K, x0, v_prev, scale, vp, cfg)
+    J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver)
+    shape = (N, NUM_DUALS)
+    if lam is None:
+        lam = jnp.zeros(shape, dtype)
+    elif lam.shape != shape:
+        raise ValueError(f"lam has shape {lam.shape}, expected (horizon, NUM_DUALS) = {shape}")
+    lam = jnp.where(jnp.isfinite(lam), lam, 0.0).astype(dtype)
+    alphas = jnp.asarray(solver.line_search, dtype)
+    inf = jnp.asarray(jnp.inf, dtype)
+    ncon = jmpc.NUM_CONSTRAINTS
+
+    def iteration(carry, _):
+        X, V, J, P, lam, n_acc, _ = carry
+        H, g, Ca, c = _linearise(X, V, params, scale, vp, cfg, solver)
+        H = H + solver.sqp_reg * jnp.eye(H.shape[0], dtype=dtype) + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
+        lo = (-1.0 - V).reshape(-1)
+        hi = (1.0 - V).reshape(-1)
+        dv, yr, yb = qp_admm(
+            H, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi,
+            jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1), lam[:, ncon:].reshape(-1), solver,
+        )  # fmt: skip
+        dV = dv.reshape(N, NU)
+        zk, zK = zeros_k, zeros_K
+
+        def cand(a):
+            return jmpc._forward(0.0, X, V + a * dV, zk, zK, x0, v_prev, scale, vp, cfg)
+
+        Xc, Vc = jax.vmap(cand)(alphas)
+        Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+        Mc = Jc + Pc
+        good = (
+            jnp.isfinite(Mc) & jnp.all(jnp.isfinite(Xc), axis=(1, 2)) & jnp.all(jnp.isfinite(Vc), axis=(1, 2))
+        )
+        Mc = jnp.where(good, Mc, inf)
+        best = jnp.argmin(Mc)
+        accept = Mc[best] < J + P
+        lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
+        pred = g @ dv + 0.5 * dv @ (H @ dv)
+        carry = (
+            jnp.where(accept, Xc[best], X),
+            jnp.where(accept, Vc[best], V),
+            jnp.where(accept, Jc[best], J),
+            jnp.where(accept, Pc[best], P),
+            jnp.where(jnp.isfinite(lam_new), lam_new, 0.0),
+            n_acc + accept.astype(jnp.int32),
+            jnp.where(jnp.isfinite(pred), -pred, inf),
+        )
+        return carry, carry[2] + carry[3]
+
+    init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf)
+    (X, V, J, P, lam_out, n_acc, expected), merits = jax.lax.scan(
+        iteration, init, None, length=solver.iterations
+    )
+    U = V * scale
+    g_sol = jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
+    viol = jnp.max(jnp.maximum(g_sol, 0.0))
+    finite = jnp.isfinite(J) & jnp.isfinite(P) & jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
+    converged = finite & (jnp.abs(expected) <= solver.tol * (1.0 + jnp.abs(J + P)))
+    return jmpc.JSolution(
+        U=U,
+        X=X,
+        cost=J,
+        penalty=P,
+        max_violation=viol,
+        iters=n_acc,
+        converged=converged,
+        finite=finite,
+        merit_history=jnp.concatenate([(J0 + P0)[None], merits]),
+        multipliers=lam_out,
+    )

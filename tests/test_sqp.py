@@ -1,0 +1,250 @@
+"""SQP real-time iteration (jaxrace.sqp): its convexification, its condensed model, its QP solver and the
+closed loop it drives.
+
+References: numpy's eigendecomposition, finite differences of the RK4 rollout, jax.grad of the objective, a
+slack formulation of the QP solved by scipy's SLSQP, the friction-limited speed sqrt(mu g R).
+"""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import optimize
+
+from jaxrace import env as env_lib
+from jaxrace import jmpc, mpc, sqp, vehicle
+from jaxrace import track as track_lib
+
+VP = vehicle.ego_params()
+CFG = mpc.ego_config()
+SOLVER = jmpc.training_config()
+N = CFG.horizon
+HALF_WIDTH = 6.0
+R_CIRCLE = 80.0
+plant = jax.jit(vehicle.rk4_step, static_argnums=(3, 4))
+
+
+def circle_track():
+    th = np.linspace(0.0, 2.0 * np.pi, 400, endpoint=False)
+    w = np.full(th.shape, HALF_WIDTH)
+    return track_lib.from_centerline(R_CIRCLE * np.cos(th), R_CIRCLE * np.sin(th), w, w, closed=True)
+
+
+@jax.jit
+def make_params(track, x0, u_prev, X_guess, s_guess):
+    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, VP, CFG)
+    other = jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32)
+    ref = jnp.zeros((CFG.num_refs, mpc.REF_DIM), jnp.float32)
+    return mpc.MPCParams(x0=x0, u_prev=u_prev, lin=lin, other=other, ref=ref, v_term=v_term)
+
+
+def circle_state(v):
+    return jnp.array(
+        [R_CIRCLE, 0.0, math.pi / 2, v, 0.0, v / R_CIRCLE, math.atan(VP.wheelbase / R_CIRCLE), 0.0]
+    )
+
+
+@pytest.fixture(scope="module")
+def circle_loop():
+    """120 control steps on the circle from 20 m/s, warm-started as the env does (plan, frames and duals
+    shifted), the first solve from the neutral guess of :func:`jaxrace.env.initial_guess`."""
+    track = circle_track()
+    x = circle_state(20.0)
+    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    lam = jnp.zeros((N, jmpc.num_multipliers(SOLVER)), jnp.float32)
+    u_prev = jnp.zeros(2, jnp.float32)
+    xs, sols, params = [], [], []
+    for _ in range(120):
+        p = make_params(track, x, u_prev, X, s_guess)
+        sol = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        u_prev = sol.U[0]
+        x = plant(x, u_prev, VP, CFG.dt, CFG.substeps)
+        U, X, s_guess, lam = (
+            mpc.shift(sol.U),
+            mpc.shift(sol.X),
+            mpc.shift(p.lin[:, 4]),
+            env_lib.next_multipliers(sol),
+        )
+        xs.append(x)
+        sols.append(sol)
+        params.append(p)
+    return track, jnp.stack(xs), sols, params
+
+
+# --- pieces -----------------------------------------------------------------------------------------------
+
+
+def test_psd2_is_the_projection_onto_the_psd_cone():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a = rng.normal(size=(2, 2)) * rng.choice([0.01, 1.0, 100.0])
+        h = a + a.T
+        w, v = np.linalg.eigh(h)
+        want = (v * np.maximum(w, 0.0)) @ v.T
+        got = np.asarray(sqp._psd2(jnp.asarray(h, jnp.float32)))
+        np.testing.assert_allclose(got, want, atol=1e-4 * max(1.0, np.abs(h).max()))
+
+
+def test_convexify_touches_only_the_position_block_and_vx():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(12, 12))
+    h = jnp.asarray(a + a.T, jnp.float32)
+    out = np.asarray(sqp.convexify(h))
+    mask = np.ones((12, 12), bool)
+    mask[0:2, 0:2] = False
+    mask[3, 3] = False
+    np.testing.assert_allclose(out[mask], np.asarray(h)[mask], rtol=1e-6)
+    assert np.linalg.eigvalsh(out[0:2, 0:2]).min() >= -1e-5 and out[3, 3] >= 0.0
+
+
+def test_condensed_model_is_the_linearisation_of_the_rollout(circle_loop):
+    track, _, sols, params = circle_loop
+    p, sol = params[60], sols[59]
+    scale = jmpc.input_scale(VP)
+    V = mpc.shift(sol.U) / scale
+    X = jmpc.rollout(p.x0, V * scale, VP, CFG)
+    H, g, Ca, c = jax.jit(lambda X, V: sqp._linearise(X, V, p, scale, VP, CFG, SOLVER))(X, V)
+    assert np.linalg.eigvalsh(np.asarray(H, np.float64)).min() > -1e-3 * float(jnp.max(jnp.diag(H)))
+    # g is the exact gradient of the objective in the scaled inputs.
+    grad = jax.grad(
+        lambda V: jmpc.merit_terms(jmpc.rollout(p.x0, V * scale, VP, CFG), V, p, VP, CFG, SOLVER)[0]
+    )(V)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(grad).reshape(-1), rtol=2e-3, atol=1e-2)
+    # The constraint rows predict the rollout's constraint change to first order.
+    dv = jnp.asarray(np.random.default_rng(2).normal(size=(N, 2)) * 1e-2, jnp.float32)
+    w = jmpc.row_weights(SOLVER)
+
+    def cons(V):
+        Xn = jmpc.rollout(p.x0, V * scale, VP, CFG)
+        return w * jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, VP, CFG))(Xn[1:], p.lin[1:])
+
+    actual = cons(V + dv) - cons(V)
+    predicted = jnp.einsum("kji,i->kj", Ca, dv.reshape(-1))
+    assert float(jnp.max(jnp.abs(actual - predicted))) < 0.05 * float(jnp.max(jnp.abs(actual)))
+
+
+def _reference_qp(H, g, A, c, lo, hi, solver):
+    """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved by SLSQP in the
+    variables ``y = x / D`` (``D = diag(H)^-1/2``; SLSQP's line search fails on the unscaled problem)."""
+    n, m = H.shape[0], A.shape[0]
+    D = 1.0 / np.sqrt(np.diag(H))
+    Hs, gs, As = D[:, None] * H * D[None, :], D * g, A * D[None, :]
+
+    def f(z):
+        y, t = z[:n], z[n:]
+        return 0.5 * y @ Hs @ y + gs @ y + solver.l1_weight * t.sum() + 0.5 * solver.w_penalty * t @ t
+
+    def jac(z):
+        y, t = z[:n], z[n:]
+        return np.concatenate([Hs @ y + gs, solver.l1_weight + solver.w_penalty * t])
+
+    cons = {
+        "type": "ineq",
+        "fun": lambda z: z[n:] - (c + As @ z[:n]),
+        "jac": lambda z: np.hstack([-As, np.eye(m)]),
+    }
+    bounds = [(a / d, b / d) for a, b, d in zip(lo, hi, D)] + [(0.0, None)] * m
+    r = optimize.minimize(f, np.zeros(n + m), jac=jac, bounds=bounds, constraints=[cons], method="SLSQP",
+                          options={"maxiter": 1000, "ftol": 1e-10})  # fmt: skip
+    assert r.success, r.message
+    return D * r.x[:n], r.fun
+
+
+@pytest.mark.parametrize("infeasible", [False, True])
+def test_admm_solves_the_qp_a_reference_solver_solves(infeasible):
+    rng = np.random.default_rng(3 + infeasible)
+    n, m = 8, 12
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + 0.1 * np.eye(n)
+    H *= np.logspace(0, 2, n)[:, None] * np.logspace(0, 2, n)[None, :] / 10.0  # badly scaled, like the MPC's
+    g = rng.normal(size=n) * 10.0
+    A = rng.normal(size=(m, n))
+    c = -np.abs(rng.normal(size=m))
+    if infeasible:  # two rows that cannot both hold: a_1 x <= -1 and -a_1 x <= -1
+        A[1] = -A[0]
+        c[0] = c[1] = 1.0
+    lo, hi = -np.ones(n), np.ones(n)
+    solver = dataclasses.replace(SOLVER, qp_iterations=400, admm_rho=1.0)  # converged, not real-time
+    x, _, _ = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
+                          jnp.zeros(m, jnp.float32), jnp.zeros(n, jnp.float32), solver)  # fmt: skip
+    x = np.asarray(x, np.float64)
+    x_ref, f_ref = _reference_qp(H, g, A, c, lo, hi, solver)
+
+    def obj(x):
+        r = np.maximum(c + A @ x, 0.0)
+        return 0.5 * x @ H @ x + g @ x + solver.l1_weight * r.sum() + 0.5 * solver.w_penalty * r @ r
+
+    assert np.all(x >= lo - 1e-6) and np.all(x <= hi + 1e-6)
+    assert obj(x) == pytest.approx(f_ref, rel=1e-3, abs=1e-3)
+    np.testing.assert_allclose(x, x_ref, atol=2e-2)
+    if not infeasible:
+        assert np.max(c + A @ x) < 1e-3  # every row held
+
+
+# --- the solver -------------------------------------------------------------------------------------------
+
+
+def test_solve_keeps_its_invariants(circle_loop):
+    _, xs, sols, _ = circle_loop
+    for s in sols:
+        h = np.asarray(s.merit_history)
+        assert np.all(np.diff(h) <= 0.0), h
+        U, X = np.asarray(s.U), np.asarray(s.X)
+        assert np.all(np.abs(U[:, 0]) <= VP.steer_rate_max * (1 + 1e-6))
+        assert np.all(np.abs(U[:, 1]) <= VP.jerk_max * (1 + 1e-6))
+        assert np.all(np.abs(X[:, 6]) <= VP.steer_max + 1e-6)
+        assert bool(s.finite) and s.multipliers.shape == (N, sqp.NUM_DUALS)
+        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
+
+
+def test_circle_runs_at_the_friction_limited_speed_on_the_track(circle_loop):
+    track, xs, sols, _ = circle_loop
+    fr = track_lib.frenet_state(track, xs)
+    v_limit = math.sqrt(min(VP.mu_f, VP.mu_r) * vehicle.GRAVITY * R_CIRCLE)  # 28.4 m/s
+    v_steady = np.hypot(np.asarray(xs[-30:, 3]), np.asarray(xs[-30:, 4])).mean()
+    assert abs(v_steady / v_limit - 1.0) < 0.10, (v_steady, v_limit)
+    assert np.all(np.abs(np.asarray(fr["d"])) + 0.5 * VP.width <= HALF_WIDTH)
+    util_f, util_r = vehicle.friction_utilization(xs, VP)
+    assert float(jnp.max(util_f)) <= 1.0 + 1e-3 and float(jnp.max(util_r)) <= 1.0 + 1e-3
+    assert float(jnp.max(util_f)) > 0.9
+
+
+def test_non_finite_state_is_contained():
+    track = circle_track()
+    x = circle_state(20.0)
+    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    p = make_params(track, x, jnp.zeros(2), X, s_guess)
+    sol = jmpc.solve_jit(p.replace(x0=x.at[4].set(jnp.nan)), U.at[3, 0].set(jnp.nan), VP, CFG, SOLVER)
+    assert not bool(sol.finite)
+    assert np.all(np.isfinite(sol.U)) and np.all(
+        np.abs(np.asarray(sol.U)) <= [VP.steer_rate_max, VP.jerk_max]
+    )
+    assert np.all(np.isfinite(sol.multipliers))
+
+
+def test_wrong_multiplier_shape_and_bad_config_are_refused():
+    track = circle_track()
+    x = circle_state(20.0)
+    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    p = make_params(track, x, jnp.zeros(2), X, s_guess)
+    with pytest.raises(ValueError, match="NUM_DUALS"):
+        sqp.solve(p, U, VP, CFG, SOLVER, jnp.zeros((N, jmpc.NUM_CONSTRAINTS)))
+    with pytest.raises(ValueError, match="method"):
+        jmpc.SolverConfig(method="newton")
+    with pytest.raises(ValueError, match="admm_alpha"):
+        jmpc.SolverConfig(admm_alpha=2.5)
+    with pytest.raises(ValueError, match="qp_iterations"):
+        jmpc.SolverConfig(qp_iterations=0)
+
+
+def test_env_carries_duals_of_the_sqp_width():
+    from benchmarks import standin
+
+    cfg = dataclasses.replace(standin.env_config(), ego_solver=SOLVER, opp_solver=SOLVER)
+    env = env_lib.RaceEnv(cfg, solve_fn=standin.solve, track_fn=standin.track)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    for car in (s.info["race"].ego, s.info["race"].opp):
+        assert car.lam_warm.shape == (cfg.ego_mpc.horizon, sqp.NUM_DUALS)
