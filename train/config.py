@@ -97,8 +97,8 @@ def preset(name: str) -> TrainConfig:
     * ``paper`` — the seed's settings (lr 3e-4, batch 256, replay 1e6, 2M steps = 10,000 x 200-step
       episodes) on the default environment.
     * ``quick`` — the same environment and algorithm, cut to finish in <= 10 minutes on 2 CPU cores
-      (compilation included): 65,536 steps (~330 episodes), 32 envs, (64, 64) networks, a 2-iteration
-      MPC; measured 224 s for 24,576 steps with 87 s of compilation, ~200-250 env steps/s after it.
+      (compilation included): 65,536 steps (~330 episodes), 32 envs, (64, 64) networks, the default
+      env (its training MPC included).
     * ``smoke`` — seconds of training for tests and CI (a few thousand steps, tiny everything).
     """
     base = TrainConfig()
