@@ -12,8 +12,10 @@ constraints by a penalty, each SQP iteration here solves a QP that holds their l
 * **Convexify.** Every cost term depends on the position ``(px, py)`` (tube, avoidance, progress, J_ref),
   on ``vx`` (terminal speed, a ``max(0, .)^2``) or on the inputs (quadratic). The position block of each
   node's Hessian is projected onto the PSD cone in closed form (eigenvalues clipped at 0), the ``vx`` entry
-  clipped at 0: the rest of the Hessian is already convex. A Levenberg term ``reg I`` keeps the step inside
-  the region where the linearisation holds.
+  clipped at 0: the rest of the Hessian is already convex. A Levenberg-Marquardt term
+  ``sqp_reg I + sqp_reg_rel diag(H)`` on the condensed Hessian keeps the step inside the region where the
+  linearisation holds (the relative part scales with each input's own curvature: with the absolute term
+  alone the late inputs, whose curvature is small, barely moved and the plan's tail stayed infeasible).
 * **Condense** onto the ``2N`` input increments: ``dz_k = S_k dv`` with ``S_0 = 0``,
   ``S_{k+1} = A_k S_k + B_k E_k`` (``E_k`` selects ``dv_k``), so the QP is::
 

@@ -97,7 +97,7 @@ def preset(name: str) -> TrainConfig:
     * ``paper`` — the seed's settings (lr 3e-4, batch 256, replay 1e6, 2M steps = 10,000 x 200-step
       episodes) on the default environment.
     * ``quick`` — the same environment and algorithm, cut to finish in <= 10 minutes on 2 CPU cores
-      (compilation included): 65,536 steps (~330 episodes), 32 envs, (64, 64) networks, the default
+      (compilation included): 16,384 steps (~80 episodes), 64 envs, (64, 64) networks, the default
       env (its training MPC included).
     * ``smoke`` — seconds of training for tests and CI (a few thousand steps, tiny everything).
     """
@@ -107,8 +107,8 @@ def preset(name: str) -> TrainConfig:
     if name == "quick":
         return dataclasses.replace(
             base,
-            num_timesteps=65_536,
-            num_envs=32,
+            num_timesteps=16_384,
+            num_envs=64,
             min_replay_size=0,
             grad_updates_per_step=4,
             hidden_layer_sizes=(64, 64),

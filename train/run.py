@@ -246,6 +246,7 @@ def describe(cfg: config_lib.TrainConfig) -> str:
         f"SAC: {c.num_timesteps:,} env steps ({c.num_timesteps // c.env.episode_steps:,} episodes x "
         f"{c.env.episode_steps} steps), {c.num_envs} envs, batch {c.batch_size}, lr {c.learning_rate:g}, "
         f"replay {c.replay_size:,}, {c.grad_updates_per_step} grad updates / vector step, gamma "
-        f"{c.discounting}, networks {c.hidden_layer_sizes}, MPC iterations ego {c.env.ego_solver.iterations} / "
-        f"opp {c.env.opp_solver.iterations}, checkpoint every {c.checkpoint_every:,} steps -> {c.out_dir}"
+        f"{c.discounting}, networks {c.hidden_layer_sizes}, MPC ego {c.env.ego_solver.method} x "
+        f"{c.env.ego_solver.iterations} / opp {c.env.opp_solver.method} x {c.env.opp_solver.iterations} "
+        f"iterations, checkpoint every {c.checkpoint_every:,} steps -> {c.out_dir}"
     )
