@@ -40,6 +40,10 @@ class EvalArgs:
       out: output folder (replaced atomically).
       workers: independent runs in parallel processes.
       seed: recorded in summary.json; every run is deterministic up to the solvers' time limits.
+      solve_limit_ms: the real-time bound of every MPC solve of both cars, in ms of process CPU time (the
+        seed's 100 ms control interval). Keep the default for figures to compare with the seed's or the
+        README's; on a machine k times slower than the one they came from, k x 100 poses the same closed
+        loop (side-by-side comparisons only).
       no_plots: skip the PNG figures.
       no_laps: skip the solo calibration laps.
     """
@@ -52,6 +56,7 @@ class EvalArgs:
     out: str = "results/eval"
     workers: int = 1
     seed: int = 0
+    solve_limit_ms: float = 100.0
     no_plots: bool = False
     no_laps: bool = False
 
@@ -184,6 +189,8 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
         raise BadInput(f"--duration {args.duration}: expected a positive number of seconds")
     if args.workers < 1:
         raise BadInput(f"--workers {args.workers}: expected >= 1")
+    if not args.solve_limit_ms > 0:
+        raise BadInput(f"--solve-limit-ms {args.solve_limit_ms}: expected a positive number of milliseconds")
     try:
         track = trackio.load(args.track)
         segs = trackio.load_segments(args.track)
@@ -208,7 +215,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
     results = []
     bar = tqdm(total=total, unit="step", desc="eval", dynamic_ncols=True, file=sys.stderr)
     if args.workers == 1:
-        closed_loop.init_worker(args.track)
+        closed_loop.init_worker(args.track, args.solve_limit_ms)
         for task in tasks:
             bar.set_postfix_str(_label(task))
             budget = steps if task["kind"] == "duel" else lap_steps_guess
@@ -224,7 +231,10 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
     else:
         ctx = multiprocessing.get_context("spawn")
         with futures.ProcessPoolExecutor(
-            args.workers, mp_context=ctx, initializer=closed_loop.init_worker, initargs=(args.track,)
+            args.workers,
+            mp_context=ctx,
+            initializer=closed_loop.init_worker,
+            initargs=(args.track, args.solve_limit_ms),
         ) as pool:
             pending = {pool.submit(closed_loop.run_task, t): t for t in tasks}
             for fut in futures.as_completed(pending):
@@ -255,6 +265,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
         "metric_config": dataclasses.asdict(mcfg),
         "start_config": dataclasses.asdict(closed_loop.StartConfig()),
         "seed": args.seed,
+        "solve_limit_ms": args.solve_limit_ms,
     }
     cal = {"notes": []}
     laps = {r["task"]["car"]: r["result"] for r in results if r["task"]["kind"] == "lap"}
@@ -292,7 +303,9 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
         if not args.no_plots:
             from jaxrace import trackplot
 
-            cars = closed_loop.WORKER_STATE.get("cars") or closed_loop.build_cars(track)
+            cars = closed_loop.WORKER_STATE.get("cars") or closed_loop.build_cars(
+                track, closed_loop.solver_options(args.solve_limit_ms)
+            )
             trackplot.plot_track(
                 track,
                 [g for g in segs if g.id in seg_ids],
@@ -317,7 +330,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
                 cpu[f"ego {c}"] = np.concatenate([r["cpu_ms_ego"][1:] for r in rs])
             hist["opponent"] = np.concatenate([r["record"]["solve_ms_opp"][1:] for r in duels])
             cpu["opponent"] = np.concatenate([r["record"]["cpu_ms_opp"][1:] for r in duels])
-            report.plot_solve_hist(tmp / "solve_time_hist.png", hist, cpu)
+            report.plot_solve_hist(tmp / "solve_time_hist.png", hist, cpu, limit_ms=args.solve_limit_ms)
         summary["wall_time_s"] = time.perf_counter() - t_start
         report.write_json(summary, tmp / "summary.json")
     print((out / "table.md").read_text())

@@ -483,7 +483,13 @@ def make_controller(name, cars: Cars, policy_path=controllers_lib.DEFAULT_POLICY
 WORKER_STATE: dict = {}
 
 
-def init_worker(track_name: str):
+def solver_options(solve_limit_ms: float = 100.0) -> ocp_lib.SolverOptions:
+    """The exact MPCs' settings of ``python -m eval``: the defaults with each solve bounded to
+    ``solve_limit_ms`` of CPU time (``--solve-limit-ms``)."""
+    return ocp_lib.SolverOptions(max_wall_time_s=solve_limit_ms / 1e3)
+
+
+def init_worker(track_name: str, solve_limit_ms: float = 100.0):
     """Process initialiser: float64 JAX, the track, both cars' solvers (compiled once per process)."""
     import jax
 
@@ -491,7 +497,7 @@ def init_worker(track_name: str):
     from jaxrace import trackio
 
     track = trackio.load(track_name)
-    WORKER_STATE["cars"] = build_cars(track)
+    WORKER_STATE["cars"] = build_cars(track, solver_options(solve_limit_ms))
     WORKER_STATE["segments"] = {g.id: g for g in trackio.load_segments(track_name)}
 
 

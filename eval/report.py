@@ -102,8 +102,14 @@ def table_md(summary: dict) -> str:
         f"{summary['metric_config']['ds_pass']:g} m for T_hold = {summary['metric_config']['t_hold']:g} s; "
         f"{summary['duration_s']:g} s if never). Dist: opponent's distance in the window. Tire: mean front-tyre "
         "friction utilisation of the ego. Solve: mean ego MPC solve time per step (wall clock; the step-0 "
-        "initialisation solve, made before the clock starts, is excluded). Each solve is bounded to 100 ms of "
-        "CPU time; on a loaded machine wall time exceeds CPU time, both are listed below.",
+        "initialisation solve, made before the clock starts, is excluded). Each solve is bounded to "
+        f"{summary.get('solve_limit_ms', 100.0):g} ms of CPU time"
+        + (
+            ""
+            if summary.get("solve_limit_ms", 100.0) == 100.0
+            else " (not the seed's 100 ms: --solve-limit-ms)"
+        )
+        + "; on a loaded machine wall time exceeds CPU time, both are listed below.",
         "",
         "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | min gap (m) | "
         "ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max (CPU mean) |",
@@ -287,7 +293,7 @@ def plot_solve_hist(path: Path, solve_ms: dict, cpu_ms: dict | None = None, limi
                     lw=1.5,
                     label=f"{name} (mean {v.mean():.1f} ms)",
                 )
-        ax.axvline(limit_ms, color="k", ls="--", lw=1.0, label=f"{limit_ms:g} ms control interval")
+        ax.axvline(limit_ms, color="k", ls="--", lw=1.0, label=f"{limit_ms:g} ms bound per solve")
         ax.set_xlabel(f"{clock} solve time per step [ms] (last bin: everything beyond)")
         ax.set_ylabel("probability density [1/ms]")
         ax.legend(fontsize=8)

@@ -131,6 +131,7 @@ def _cli(*args, tmp_path):
         (("--track", "nurburgring_nordschleife"), "unknown track"),
         (("--controllers", "benchmark,mystery"), "unknown"),
         (("--controllers", "proposed", "--policy", "no/such/policy.npz"), "policy"),
+        (("--solve-limit-ms", "0"), "--solve-limit-ms 0.0: expected a positive"),
     ],
 )
 def test_bad_cli_input_exits_nonzero_and_writes_nothing(args, message, tmp_path):
@@ -165,8 +166,15 @@ def test_help_lists_every_option():
         "--out",
         "--workers",
         "--seed",
+        "--solve-limit-ms",
     ):
         assert flag in proc.stdout
+
+
+def test_solve_limit_option_sets_the_solver_bound():
+    assert closed_loop.solver_options().max_wall_time_s == pytest.approx(0.1)  # the seed's interval
+    opts = closed_loop.solver_options(250.0)
+    assert opts.max_wall_time_s == pytest.approx(0.25) and opts.limit_clock == "cpu"
 
 
 def test_hold_inside_puts_the_points_on_the_inside_of_the_next_corner():

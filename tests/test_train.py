@@ -17,6 +17,7 @@ import test_env  # the stand-ins (tests/ is on sys.path under pytest)
 from jaxrace import policy as policy_lib
 from train import __main__ as train_main
 from train import config as config_lib
+from train import plot as plot_lib
 from train import run as run_lib
 
 # --------------------------------------------------------------------------------------------------------
@@ -188,6 +189,10 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     # The full state was restored: SGD continued from the interrupted run's count.
     assert rows[-1]["training/gradient_steps"] > rows[1]["training/gradient_steps"]
     assert len(os.listdir(os.path.join(out, "checkpoints"))) <= run_lib.KEEP_CHECKPOINTS
+    # Each session's first chunk is flagged as compiling and left out of the steady rate.
+    assert [r["compiling"] for r in rows] == [True, False, True]
+    assert summary["compile_s"] == pytest.approx(rows[0]["chunk_s"], abs=0.05)
+    assert summary["steady_env_steps_per_s"] == pytest.approx(256 / rows[1]["chunk_s"], abs=0.05)
 
     # The exported policy loads, matches the env it was trained in, and acts.
     pol = policy_lib.load(cfg.export_path, env_cfg=cfg.env)
@@ -197,6 +202,13 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     assert a.shape == (5, cfg.env.action_size) and np.all(np.isfinite(a))
     with pytest.raises(policy_lib.PolicyFileError, match="obs.layout"):
         policy_lib.load(cfg.export_path, obs_cfg=dataclasses.replace(cfg.env.obs, layout="seed"))
+
+    # A resume that finds the run complete trains nothing but still reports the run's figures.
+    again = run_lib.run(cfg, resume=True, command="pytest smoke", **kw)
+    assert again["steps"] == 768 and again["session_compile_s"] is None
+    assert again["compile_s"] == summary["compile_s"]
+    assert again["steady_env_steps_per_s"] == summary["steady_env_steps_per_s"]
+    assert [r["step"] for r in plot_lib.read_jsonl(os.path.join(out, run_lib.METRICS))] == [256, 512, 768]
 
 
 @pytest.mark.slow

@@ -120,7 +120,9 @@ def run(
       solve_fn, track_fn: passed to :class:`jaxrace.env.RaceEnv` (tests use cheap stand-ins).
       progress: show the tqdm bar.
     Returns:
-      ``{"policy", "steps", "wall_s", "env_steps_per_s", "compile_s", "final_metrics", "resumed_from"}``.
+      ``{"policy", "steps", "wall_s", "compile_s", "steady_env_steps_per_s", "final_metrics",
+      "resumed_from", ...}``: ``compile_s`` and ``steady_env_steps_per_s`` describe the whole run
+      (:func:`run_throughput`), the ``session_*`` figures this call alone (None where it ran no chunk).
     """
     from tqdm import tqdm
 
@@ -177,8 +179,9 @@ def run(
         carry, stats = trainer.chunk(carry)
         row = sac_lib.summarize(stats)  # blocks until the chunk is done
         dt = time.time() - tc
-        if compile_s is None:
-            compile_s = dt  # the first chunk includes compiling it
+        compiling = compile_s is None  # the first chunk of a session includes compiling it
+        if compiling:
+            compile_s = dt
         step += chunk_steps
         wall = wall_before + time.time() - t0
         row = {
@@ -186,6 +189,7 @@ def run(
             "wall_s": round(wall, 2),
             "chunk_s": round(dt, 2),
             "sps": round(chunk_steps / dt, 1),
+            "compiling": compiling,
             **row,
         }
         with open(metrics_path, "a") as f:
@@ -207,18 +211,14 @@ def run(
 
     wall = time.time() - t0
     rows = plot_lib.read_jsonl(metrics_path)
-    # Throughput without the first chunk of this session (it includes compiling).
-    session = [r for r in rows if r["step"] > start][1:]
-    steady_sps = (
-        round(len(session) * chunk_steps / sum(r["chunk_s"] for r in session), 1) if session else None
-    )
+    run_rates = run_throughput(rows, chunk_steps)
     summary = {
         "steps": int(step),
         "wall_s": round(wall_before + wall, 1),
         "session_wall_s": round(wall, 1),
-        "compile_s": round(compile_s, 1) if compile_s is not None else None,
-        "env_steps_per_s": round((step - start) / wall, 1) if wall > 0 and step > start else None,
-        "steady_env_steps_per_s": steady_sps,
+        "session_compile_s": round(compile_s, 1) if compile_s is not None else None,
+        "session_env_steps_per_s": round((step - start) / wall, 1) if wall > 0 and step > start else None,
+        **run_rates,
         "resumed_from": start if marker is not None else None,
         "final_metrics": plot_lib.final_metrics(rows),
         "last_chunk": {k: v for k, v in last.items() if isinstance(v, (int, float))},
@@ -237,6 +237,24 @@ def run(
     summary["policy"] = cfg.export_path or policy_path
     _atomic_json(os.path.join(out_dir, "summary.json"), summary)
     return summary
+
+
+def run_throughput(rows: list[dict], chunk_steps: int) -> dict:
+    """The whole run's compile time and steady throughput from its metrics rows (every session's, so a
+    ``--resume`` that finds the run already complete still reports them).
+
+    ``compile_s`` is the run's first chunk (it includes compiling); ``steady_env_steps_per_s`` the env steps
+    per second of the chunks that compiled nothing (each session's first chunk is flagged ``compiling``; rows
+    written before that flag existed count only the run's first chunk as compiling). None without rows.
+    """
+    if not rows:
+        return {"compile_s": None, "steady_env_steps_per_s": None}
+    steady = [r for i, r in enumerate(rows) if not r.get("compiling", i == 0)]
+    seconds = sum(float(r["chunk_s"]) for r in steady)
+    return {
+        "compile_s": round(float(rows[0]["chunk_s"]), 1),
+        "steady_env_steps_per_s": round(len(steady) * chunk_steps / seconds, 1) if seconds > 0 else None,
+    }
 
 
 def describe(cfg: config_lib.TrainConfig) -> str:
