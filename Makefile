@@ -5,6 +5,13 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= paper
 ARGS ?=
+# Test worker processes (pytest-xdist; one test file per worker at a time). 1 runs in this process.
+TEST_WORKERS ?= 2
+ifeq ($(TEST_WORKERS),1)
+XDIST :=
+else
+XDIST := -n $(TEST_WORKERS) --dist loadfile
+endif
 
 .PHONY: help venv test test-slow lint format train eval bench tracks clean
 
@@ -26,10 +33,10 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q $(XDIST) $(ARGS)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow $(ARGS)
+	$(PY) -m pytest -q -m slow $(XDIST) $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

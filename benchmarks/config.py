@@ -44,6 +44,9 @@ class BenchConfig:
         per step changes along a duel; the reported rate is over all timed steps).
       codegen: compile the IPOPT MPCs' functions to C as eval does (cached in build/casadi; about 40 s per car
         when the cache is cold); off: CasADi's SX virtual machine.
+      solve_limit_ms: the real-time bound of every tuned IPOPT solve (both cars; eval's ``--solve-limit-ms``)
+        [ms of CPU time]. Keep the seed's 100 for figures to compare with the README's; on a machine k times
+        slower, k x 100 poses the same closed loops.
       track: the shipped track of the solve-time and fidelity closed loops.
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
       controller: the ego controller of that duel (benchmark, hold_inside).
@@ -86,6 +89,7 @@ class BenchConfig:
     casadi_steps: int = 101
     casadi_windows: int = 4
     codegen: bool = True
+    solve_limit_ms: float = 100.0
     track: str = "thunderhill_west"
     segment: int = 1
     controller: str = "benchmark"
@@ -198,6 +202,8 @@ def validate(cfg: BenchConfig) -> BenchConfig:
             f"--casadi_steps {cfg.casadi_steps} must exceed --casadi_windows {cfg.casadi_windows} (step 0 is "
             "the untimed initialisation)"
         )
+    if not cfg.solve_limit_ms > 0:
+        raise ValueError(f"--solve_limit_ms must be > 0 ms, got {cfg.solve_limit_ms}")
     if cfg.solve_steps < 2:
         raise ValueError(f"--solve_steps must be >= 2 (step 0 is the initialisation), got {cfg.solve_steps}")
     if not 0.0 < cfg.fatrop_same_fraction <= 1.0 or not cfg.cost_rtol > 0:

@@ -88,7 +88,9 @@ def casadi_loop(cfg: BenchConfig) -> dict:
     track = generated_track(cfg)
     with common.x64():
         t0 = time.perf_counter()
-        cars = closed_loop.build_cars(track, ocp_lib.SolverOptions(codegen=cfg.codegen))
+        cars = closed_loop.build_cars(
+            track, ocp_lib.SolverOptions(codegen=cfg.codegen, max_wall_time_s=cfg.solve_limit_ms / 1e3)
+        )
         build_s = time.perf_counter() - t0
         ctrl = closed_loop.make_controller(CASADI_CONTROLLER, cars)
         marks = []

@@ -41,6 +41,10 @@ def test_modes_and_overrides():
     assert quick.solve_steps < full.solve_steps and quick.fidelity_states < full.fidelity_states
     cfg = config.parse_args(["--quick", "--out", "x", "--sections", "memory", "--no-codegen"])
     assert cfg.mode == "quick" and cfg.out == "x" and cfg.sections == ("memory",) and cfg.codegen is False
+    assert (
+        full.solve_limit_ms == 100.0
+        and config.parse_args(["--solve_limit_ms", "300"]).solve_limit_ms == 300.0
+    )
 
 
 @pytest.mark.parametrize(
@@ -51,6 +55,7 @@ def test_modes_and_overrides():
         (["--naive_every", "0"], "--naive_every"),
         (["--controller", "proposed"], "--controller"),
         (["--mode", "full", "--quick"], "--mode"),
+        (["--solve_limit_ms", "0"], "--solve_limit_ms"),
     ],
 )
 def test_bad_input_names_the_flag(argv, flag, capsys):

@@ -514,6 +514,7 @@ def test_shared_wiring_matches_references_module(env):
     assert float(jnp.min(params.other[:, 3])) == 1.0
 
 
+@pytest.mark.slow  # ~60 s of compiling a second env step on 2 cores
 def test_fused_and_separate_solves_agree(env):
     """The length-2 scan over the cars gives the same plans as two separate solves."""
     cfg = env.cfg

@@ -196,15 +196,17 @@ def test_compiles_once_for_different_params(straight_run):
     assert jmpc.solve_jit._cache_size() == size
 
 
-def test_vmap_equals_unbatched(circle_run):
+def test_vmap_equals_unbatched_for_the_training_mpc(circle_run):
+    """The training env's solver (``training_config``, SQP) batched by ``jax.vmap`` equals it lane by lane."""
     _, _, sols, params = circle_run
+    solver = jmpc.training_config()
     picks = [5, 20, 40]
     P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[params[i] for i in picks])
     Uw = jnp.stack([mpc.shift(sols[i - 1].U) for i in picks])
     batched = jax.jit(jax.vmap(jmpc.solve, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4))
-    out = batched(P, Uw, VP, CFG, SOLVER)
+    out = batched(P, Uw, VP, CFG, solver)
     for b, i in enumerate(picks):
-        single = jmpc.solve_jit(params[i], Uw[b], VP, CFG, SOLVER)
+        single = jmpc.solve_jit(params[i], Uw[b], VP, CFG, solver)
         np.testing.assert_allclose(out.U[b], single.U, rtol=1e-3, atol=1e-4 * 30.0)
         assert float(out.cost[b] + out.penalty[b]) == pytest.approx(
             float(single.cost + single.penalty), abs=1e-3
@@ -257,6 +259,7 @@ def test_reference_points_pull_the_car_sideways():
     assert np.all(np.abs(y_with - d_ref) < 0.5 * np.abs(y_without - d_ref)), (y_with, y_without)
 
 
+@pytest.mark.slow  # ~80 s on 2 cores; the augmented Lagrangian is the iLQR's, not the training MPC's
 def test_multipliers_drive_a_violated_constraint_towards_zero_where_the_penalty_alone_does_not():
     """Augmented Lagrangian (SolverConfig.multipliers): the same problem solved repeatedly, multipliers
     carried from call to call. A weak penalty alone settles at a violating plan; the multipliers grow on the

@@ -109,14 +109,15 @@ def test_condensed_model_is_the_linearisation_of_the_rollout(circle_loop):
     H, g, Ca, c = jax.jit(lambda X, V: sqp._linearise(X, V, p, scale, VP, CFG, SOLVER))(X, V)
     assert np.linalg.eigvalsh(np.asarray(H, np.float64)).min() > -1e-3 * float(jnp.max(jnp.diag(H)))
     # g is the exact gradient of the objective in the scaled inputs.
-    grad = jax.grad(
-        lambda V: jmpc.merit_terms(jmpc.rollout(p.x0, V * scale, VP, CFG), V, p, VP, CFG, SOLVER)[0]
+    grad = jax.jit(
+        jax.grad(lambda V: jmpc.merit_terms(jmpc.rollout(p.x0, V * scale, VP, CFG), V, p, VP, CFG, SOLVER)[0])
     )(V)
     np.testing.assert_allclose(np.asarray(g), np.asarray(grad).reshape(-1), rtol=2e-3, atol=1e-2)
     # The constraint rows predict the rollout's constraint change to first order.
     dv = jnp.asarray(np.random.default_rng(2).normal(size=(N, 2)) * 1e-2, jnp.float32)
     w = jmpc.row_weights(SOLVER)
 
+    @jax.jit
     def cons(V):
         Xn = jmpc.rollout(p.x0, V * scale, VP, CFG)
         return w * jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, VP, CFG))(Xn[1:], p.lin[1:])
