@@ -41,7 +41,7 @@ class Thunderhill:
         with common.x64():
             self.track = trackio.load(cfg.track)
             self.segment = {g.id: g for g in trackio.load_segments(cfg.track)}[cfg.segment]
-            self.opts = ocp_lib.SolverOptions(codegen=cfg.codegen, max_wall_time_s=cfg.solve_limit_ms / 1e3)
+            self.opts = closed_loop.solver_options(cfg.solve_limit_ms, codegen=cfg.codegen)
             t0 = time.perf_counter()
             self.cars = closed_loop.build_cars(self.track, self.opts)
             self.build_s = time.perf_counter() - t0

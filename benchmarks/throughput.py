@@ -32,7 +32,6 @@ from tqdm import tqdm
 from benchmarks import common, standin
 from benchmarks.config import BenchConfig
 from eval import closed_loop
-from eval import ocp as ocp_lib
 from jaxrace import trackgen
 from train import bench as train_bench
 from train import config as train_config
@@ -89,7 +88,7 @@ def casadi_loop(cfg: BenchConfig) -> dict:
     with common.x64():
         t0 = time.perf_counter()
         cars = closed_loop.build_cars(
-            track, ocp_lib.SolverOptions(codegen=cfg.codegen, max_wall_time_s=cfg.solve_limit_ms / 1e3)
+            track, closed_loop.solver_options(cfg.solve_limit_ms, codegen=cfg.codegen)
         )
         build_s = time.perf_counter() - t0
         ctrl = closed_loop.make_controller(CASADI_CONTROLLER, cars)

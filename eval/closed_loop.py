@@ -483,10 +483,10 @@ def make_controller(name, cars: Cars, policy_path=controllers_lib.DEFAULT_POLICY
 WORKER_STATE: dict = {}
 
 
-def solver_options(solve_limit_ms: float = 100.0) -> ocp_lib.SolverOptions:
-    """The exact MPCs' settings of ``python -m eval``: the defaults with each solve bounded to
-    ``solve_limit_ms`` of CPU time (``--solve-limit-ms``)."""
-    return ocp_lib.SolverOptions(max_wall_time_s=solve_limit_ms / 1e3)
+def solver_options(solve_limit_ms: float = 100.0, codegen: bool = True) -> ocp_lib.SolverOptions:
+    """The exact MPCs' settings of ``python -m eval`` (and of the benchmarks' closed loops): the defaults with
+    each solve bounded to ``solve_limit_ms`` of CPU time (``--solve-limit-ms``)."""
+    return ocp_lib.SolverOptions(max_wall_time_s=solve_limit_ms / 1e3, codegen=codegen)
 
 
 def init_worker(track_name: str, solve_limit_ms: float = 100.0):

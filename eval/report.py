@@ -73,6 +73,8 @@ def table_md(summary: dict) -> str:
     table with the safety and real-time counts."""
     runs = summary["runs"]
     ctrls = summary["controllers"]
+    limit = summary.get("solve_limit_ms", 100.0)
+    limit_note = "" if limit == 100.0 else " (not the seed's 100 ms: --solve-limit-ms)"
     lines = [
         f"# Closed-loop duel on {summary['track']} ({summary['duration_s']:g} s per run)",
         "",
@@ -102,14 +104,9 @@ def table_md(summary: dict) -> str:
         f"{summary['metric_config']['ds_pass']:g} m for T_hold = {summary['metric_config']['t_hold']:g} s; "
         f"{summary['duration_s']:g} s if never). Dist: opponent's distance in the window. Tire: mean front-tyre "
         "friction utilisation of the ego. Solve: mean ego MPC solve time per step (wall clock; the step-0 "
-        "initialisation solve, made before the clock starts, is excluded). Each solve is bounded to "
-        f"{summary.get('solve_limit_ms', 100.0):g} ms of CPU time"
-        + (
-            ""
-            if summary.get("solve_limit_ms", 100.0) == 100.0
-            else " (not the seed's 100 ms: --solve-limit-ms)"
-        )
-        + "; on a loaded machine wall time exceeds CPU time, both are listed below.",
+        f"initialisation solve, made before the clock starts, is excluded). Each solve is bounded to {limit:g} ms "
+        f"of CPU time{limit_note}; on a loaded machine "
+        "wall time exceeds CPU time, both are listed below.",
         "",
         "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | min gap (m) | "
         "ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max (CPU mean) |",
