@@ -17,7 +17,9 @@ constraints by a penalty, each SQP iteration here solves a QP that holds their l
   linearisation holds (the relative part scales with each input's own curvature: with the absolute term
   alone the late inputs, whose curvature is small, barely moved and the plan's tail stayed infeasible).
 * **Condense** onto the ``2N`` input increments: ``dz_k = S_k dv`` with ``S_0 = 0``,
-  ``S_{k+1} = A_k S_k + B_k E_k`` (``E_k`` selects ``dv_k``), so the QP is::
+  ``S_{k+1} = A_k S_k + B_k E_k`` (``E_k`` selects ``dv_k``); the condensed Hessian is assembled from the
+  stage Hessians' structure (:func:`condensed_hessian`: curvature in the positions and the inputs only), so
+  the QP is::
 
       min_dv  1/2 dv^T H dv + g^T dv + sum_rows phi(c_j + a_j^T dv)    s.t.  -1 - v̄ <= dv <= 1 - v̄
 
@@ -83,6 +85,40 @@ def convexify(h):
     return h.at[3, 3].set(jnp.maximum(h[3, 3], 0.0))
 
 
+STAGE_CURVED_STATES = 2  # the stage costs' state curvature sits in (px, py): module docstring, Convexify
+
+
+def condensed_hessian(S, hs):
+    """``sum_k T_k^T h_k T_k`` over the stages k = 0..N-1, ``T_k = d w_k / d dv = [S_k; E_k]``, from the
+    sensitivities ``S`` (N+1, 10, 2N) and the stage Hessians ``hs`` (N, 12, 12) in ``w_k = [x_k, v_{k-1},
+    v_k]``, using their structure (the dense triple product costs several times more and dominated the
+    linearisation):
+
+    * every stage cost is a state cost plus :func:`jaxrace.mpc.input_cost`, so ``h_k`` has no state-input
+      cross terms, and its state block is nonzero in ``(px, py)`` only (the tube, avoidance and J_ref terms;
+      ``vx`` enters at the terminal node only): the state part is ``S_k[:2]^T h_k[:2, :2] S_k[:2]``;
+    * ``v_{k-1}`` is ``dv_{k-1}`` itself (``S_k[8:10] = E_{k-1}``, and ``S_0 = 0``: ``u_prev`` is given),
+      so the input part is block-tridiagonal: diagonal block ``j`` is ``h_j[vv] + h_{j+1}[v_prev v_prev]``,
+      the block right of it ``h_{j+1}[v_prev v]``.
+
+    ``tests/test_sqp.py`` checks it against the dense product on real problems."""
+    N = hs.shape[0]
+    p = STAGE_CURVED_STATES
+    Sp = S[:N, :p]  # (N, 2, 2N)
+    H = jnp.einsum("kai,kab,kbj->ij", Sp, hs[:, :p, :p], Sp)
+    a = hs[:, NX : NX + NU, NX : NX + NU]  # v_{k-1} v_{k-1}
+    b = hs[:, NX : NX + NU, NX + NU :]  # v_{k-1} v_k
+    cc = hs[:, NX + NU :, NX + NU :]  # v_k v_k
+    diag = cc + jnp.concatenate([a[1:], jnp.zeros_like(a[:1])], axis=0)  # (N, 2, 2)
+    upper = jnp.concatenate(
+        [b[1:], jnp.zeros_like(b[:1])], axis=0
+    )  # row j: block (j, j+1) = h_{j+1}[v_prev v]
+    D = jnp.einsum("jab,jk->jakb", diag, jnp.eye(N, dtype=hs.dtype)).reshape(N * NU, N * NU)
+    Up = jnp.einsum("jab,jk->jakb", upper, jnp.eye(N, k=1, dtype=hs.dtype)).reshape(N * NU, N * NU)
+    Hin = D + Up + Up.T
+    return H + Hin
+
+
 def _linearise(X, V, params, scale, vp, cfg, solver):
     """The condensed QP at (X, V): ``H`` (2N, 2N), ``g`` (2N,), constraint rows ``Ca`` (N, 14, 2N) and values
     ``c`` (N, 14) (weighted), for nodes 1..N."""
@@ -125,7 +161,7 @@ def _linearise(X, V, params, scale, vp, cfg, solver):
     hN = convexify(jax.hessian(term)(X[N]))
 
     T = jnp.concatenate([S[:N], E], axis=1)  # (N, 12, 2N): d w_k / d dv
-    H = jnp.einsum("kai,kab,kbj->ij", T, hs, T) + S[N, :NX].T @ hN @ S[N, :NX]
+    H = condensed_hessian(S, hs) + S[N, :NX].T @ hN @ S[N, :NX]
     g = jnp.einsum("kai,ka->i", T, gs) + S[N, :NX].T @ gN
 
     w = jmpc.row_weights(solver, dtype)

@@ -127,6 +127,43 @@ def test_condensed_model_is_the_linearisation_of_the_rollout(circle_loop):
     assert float(jnp.max(jnp.abs(actual - predicted))) < 0.05 * float(jnp.max(jnp.abs(actual)))
 
 
+def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
+    """``condensed_hessian`` uses the stage Hessians' structure (positions and inputs only, no cross terms);
+    it must equal the dense ``sum_k T_k^T h_k T_k`` on real problems, and the structure must hold."""
+    track, _, sols, params = circle_loop
+    scale = jmpc.input_scale(VP)
+    for i in (20, 60):
+        p, sol = params[i], sols[i - 1]
+        V = mpc.shift(sol.U) / scale
+        X = jmpc.rollout(p.x0, V * scale, VP, CFG)
+        node = jmpc._take(jmpc._node_data(p, CFG), slice(0, N))
+        W = jmpc._stage_inputs(X, V, p.u_prev / scale)
+
+        def stage_hessian(w, nd, ref):
+            stage = lambda w_, nd_: jmpc._stage_cost(w_, nd_, ref, scale, VP, CFG)  # noqa: E731
+            return sqp.convexify(jax.hessian(stage)(w, nd))
+
+        hs = np.asarray(jax.jit(jax.vmap(stage_hessian, (0, 0, None)))(W, node, p.ref))
+        # The structure: curvature only in (px, py) and the inputs, no cross terms between them.
+        mask = np.zeros((12, 12), bool)
+        mask[0:2, 0:2] = True
+        mask[8:12, 8:12] = True
+        assert np.abs(hs[:, ~mask]).max() == 0.0
+        assert np.abs(hs[:, 0:2, 0:2]).max() > 0.0
+        # The product against the dense one, with the sensitivities of the rollout.
+        Ax, Bx = jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, VP, CFG))(X[:N], V)
+        S = np.zeros((N + 1, jmpc.AUG_DIM, 2 * N))
+        for k in range(N):
+            S[k + 1, :8] = np.asarray(Ax[k], np.float64) @ S[k, :8]
+            S[k + 1, :8, 2 * k : 2 * k + 2] += np.asarray(Bx[k] * scale, np.float64)
+            S[k + 1, 8:, 2 * k : 2 * k + 2] = np.eye(2)
+        E = np.eye(2 * N).reshape(N, 2, 2 * N)
+        T = np.concatenate([S[:N], E], axis=1)
+        dense = np.einsum("kai,kab,kbj->ij", T, hs.astype(np.float64), T)
+        got = np.asarray(sqp.condensed_hessian(jnp.asarray(S, jnp.float32), jnp.asarray(hs)), np.float64)
+        np.testing.assert_allclose(got, dense, rtol=1e-4, atol=1e-5 * np.abs(dense).max())
+
+
 def _reference_qp(H, g, A, c, lo, hi, solver):
     """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved by SLSQP in the
     variables ``y = x / D`` (``D = diag(H)^-1/2``; SLSQP's line search fails on the unscaled problem)."""
