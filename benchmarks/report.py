@@ -177,6 +177,15 @@ ROWS = [
 ]
 
 
+def unfinished_laps(summary: dict) -> list[str]:
+    """The controllers (``"ipopt"``, ``"jax"``) of the fidelity section whose solo lap did not finish (no lap
+    time within ``lap_max_time_s``: the car spun or stopped)."""
+    times = _get(summary, "fidelity.details.lap_time_s")
+    if not isinstance(times, dict):
+        return []
+    return [name for name in ("ipopt", "jax") if name in times and not _is_finite_number(times[name])]
+
+
 def table(summary: dict) -> str:
     """table.md: the figures, their targets (issue 5) and the machine."""
     m = summary.get("machine", {})
@@ -195,11 +204,14 @@ def table(summary: dict) -> str:
         "| figure | value | unit | target (issue 5) | met |",
         "| --- | ---: | --- | --- | --- |",
     ]
+    unfinished = unfinished_laps(summary)
     for label, key, unit, target, check in ROWS:
         v = _get(summary, key)
         met = ""
         if check is not None and _is_finite_number(v):
             met = "yes" if check(v) else "no"
+        if key == "fidelity.lap_time_diff_pct" and unfinished:
+            met = f"no: the {' and the '.join(unfinished)} lap did not finish"
         lines.append(f"| {label} | {_fmt(v)} | {unit} | {target} | {met} |")
     fatrop = _get(summary, "solve_time.fatrop.status")
     if fatrop:

@@ -115,6 +115,16 @@ def test_required_keys_check_finds_missing_and_non_finite_values():
     assert "solve_time.fatrop.mean_ms" in report.missing_or_bad(s)
 
 
+def test_table_says_when_a_lap_did_not_finish():
+    s = _complete_summary()
+    s["fidelity"]["lap_time_diff_pct"] = None
+    s["fidelity"]["details"] = {"lap_time_s": {"ipopt": 94.6, "jax": None}}
+    assert report.unfinished_laps(s) == ["jax"]
+    assert "| % | abs <= 2 | no: the jax lap did not finish |" in report.table(s)
+    s["fidelity"]["details"]["lap_time_s"]["jax"] = 107.3
+    assert report.unfinished_laps(s) == []
+
+
 def test_sanitize_and_atomic_write(tmp_path):
     clean = report.sanitize({"a": np.float32(1.5), "b": float("inf"), "c": (np.int64(3), np.bool_(True))})
     assert clean == {"a": 1.5, "b": None, "c": [3, True]}
