@@ -91,8 +91,8 @@ STAGE_CURVED_STATES = 2  # the stage costs' state curvature sits in (px, py): mo
 def condensed_hessian(S, hs):
     """``sum_k T_k^T h_k T_k`` over the stages k = 0..N-1, ``T_k = d w_k / d dv = [S_k; E_k]``, from the
     sensitivities ``S`` (N+1, 10, 2N) and the stage Hessians ``hs`` (N, 12, 12) in ``w_k = [x_k, v_{k-1},
-    v_k]``, using their structure (the dense triple product costs several times more and dominated the
-    linearisation):
+    v_k]``, using their structure (the dense 12-row triple product took about 0.6 ms of the 1.45 ms
+    linearisation per problem, vmapped over 64 problems on a 2-core CPU):
 
     * every stage cost is a state cost plus :func:`jaxrace.mpc.input_cost`, so ``h_k`` has no state-input
       cross terms, and its state block is nonzero in ``(px, py)`` only (the tube, avoidance and J_ref terms;
@@ -110,9 +110,8 @@ def condensed_hessian(S, hs):
     b = hs[:, NX : NX + NU, NX + NU :]  # v_{k-1} v_k
     cc = hs[:, NX + NU :, NX + NU :]  # v_k v_k
     diag = cc + jnp.concatenate([a[1:], jnp.zeros_like(a[:1])], axis=0)  # (N, 2, 2)
-    upper = jnp.concatenate(
-        [b[1:], jnp.zeros_like(b[:1])], axis=0
-    )  # row j: block (j, j+1) = h_{j+1}[v_prev v]
+    # Row j of ``upper``: block (j, j+1) = h_{j+1}[v_prev v].
+    upper = jnp.concatenate([b[1:], jnp.zeros_like(b[:1])], axis=0)
     D = jnp.einsum("jab,jk->jakb", diag, jnp.eye(N, dtype=hs.dtype)).reshape(N * NU, N * NU)
     Up = jnp.einsum("jab,jk->jakb", upper, jnp.eye(N, k=1, dtype=hs.dtype)).reshape(N * NU, N * NU)
     Hin = D + Up + Up.T
