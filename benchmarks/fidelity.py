@@ -34,6 +34,10 @@ slide decides it, and the JAX MPC's lap time moves by tens of seconds with small
 each MPC also drives ``solo_runs`` runs of ``solo_run_s`` seconds from evenly spaced starts, each from a clean
 steady-cornering state; reported per controller: distance covered, off-track steps, peak rear slip ratio and
 the runs lost (the rear axle slid past :data:`LOST_SLIP_RATIO`), and the ratio of the distances JAX / IPOPT.
+For the JAX MPC also ``stalled_steps_pct``, the share of control steps whose solve accepted no iteration (every
+step length of the line search raised the merit, so the shifted warm start was kept and its first input
+applied; ``details.jax_lap_stalled_steps`` counts them on the lap). That is the real-time iteration's silent
+fallback: the plan did not improve on that step.
 """
 
 from __future__ import annotations
@@ -85,6 +89,8 @@ class JaxController:
         with common.x32():
             self.lam_warm = jnp.zeros((self.cfg.horizon, jmpc.num_multipliers(self.solver)), jnp.float32)
         self.fallbacks = 0
+        self.stalls = 0  # control steps whose solve accepted no iteration (the shifted warm start kept)
+        self.steps = 0
 
     def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> jmpc.JSolution:
         """One solve in float32 (``params``, ``U_warm`` and the multipliers ``lam`` are cast; None: zeros);
@@ -119,6 +125,8 @@ class JaxController:
         with common.x32():
             ok = bool(sol.finite)
             self.fallbacks += int(not ok)
+            self.stalls += int(ok and int(sol.iters) == 0)
+            self.steps += 1
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm
             self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
@@ -157,17 +165,22 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
     while these runs start over from clean states. ``controllers`` maps a name to ``(ctrl, reset)``: the
     controller of :func:`drive` and a function ``reset()`` that clears its warm start before each run.
     Per controller: ``distance_m`` covered, ``off_track_steps``, ``peak_rear_slip_ratio`` per run, and
-    ``lost``: runs whose peak rear slip ratio exceeds :data:`LOST_SLIP_RATIO` (the car slid or spun).
+    ``lost``: runs whose peak rear slip ratio exceeds :data:`LOST_SLIP_RATIO` (the car slid or spun). For a
+    :class:`JaxController` also ``stalled_steps_pct``: control steps whose solve accepted no iteration [%].
     """
     L = float(track.length)
     starts = [k * L / cfg.solo_runs for k in range(cfg.solo_runs)]
     out = {"starts_m": [round(s0, 1) for s0 in starts], "duration_s": cfg.solo_run_s}
     for name, (ctrl, reset) in controllers.items():
         runs = []
+        stalled = steps = 0
         for s0 in starts:
             reset()
             r = drive(track, vp, ctrl, math.inf, cfg.solo_run_s, None, start_s=s0)
             runs.append((r["distance_m"], r["off_track_steps"], peak_rear_slip_ratio(r["x"], vp)))
+            if isinstance(ctrl, JaxController):
+                stalled += ctrl.stalls
+                steps += ctrl.steps
             if progress is not None:
                 progress()
         dist, off, slip = (list(v) for v in zip(*runs))
@@ -178,6 +191,8 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
             "peak_rear_slip_ratio": [round(v, 3) for v in slip],
             "lost": int(sum(v > LOST_SLIP_RATIO for v in slip)),
         }
+        if isinstance(ctrl, JaxController):
+            out[name]["stalled_steps_pct"] = 100.0 * stalled / max(steps, 1)
     return out
 
 
@@ -334,7 +349,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     bar, prog = bar_for("solo lap: JAX MPC")
     lap_j = drive(track, cars.vp_ego, ctrl, distance, cfg.lap_max_time_s, prog)
     bar.close()
-    jax_fallbacks = ctrl.fallbacks
+    jax_fallbacks, jax_stalls = ctrl.fallbacks, ctrl.stalls
 
     # ---- eval's duels in the training world ----
     from benchmarks import jax_duels
@@ -385,6 +400,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "lap_wall_s": {"ipopt": round(lap_i["wall_s"], 1), "jax": round(lap_j["wall_s"], 1)},
             "ipopt_lap_fallbacks": ipopt_lap_fallbacks,
             "jax_lap_fallbacks": jax_fallbacks,
+            "jax_lap_stalled_steps": jax_stalls,
             "solo_runs": runs,
             "jax_duels": duels,
         },

@@ -161,6 +161,13 @@ ROWS = [
     ),
     ("... JAX MPC runs lost", "fidelity.details.solo_runs.jax.lost", "runs", "", None),
     (
+        "... JAX MPC steps with no accepted iteration (warm start kept)",
+        "fidelity.details.solo_runs.jax.stalled_steps_pct",
+        "%",
+        "",
+        None,
+    ),
+    (
         "JAX-world duels (eval's starts): benchmark overtaken",
         "fidelity.details.jax_duels.benchmark.overtaken",
         "duels",

@@ -225,6 +225,7 @@ def _check_run(out_dir, mode):
         assert len(r["distance_m"]) == len(r["peak_rear_slip_ratio"]) == len(r["off_track_steps"]) == n
         assert all(v > 0 for v in r["distance_m"]) and 0 <= r["lost"] <= n
         assert r["total_distance_m"] == pytest.approx(sum(r["distance_m"]), abs=0.1 * n)
+    assert 0.0 <= runs["jax"]["stalled_steps_pct"] <= 100.0 and "stalled_steps_pct" not in runs["ipopt"]
     assert runs["distance_ratio_jax_over_ipopt"] > 0
     assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
     return summary
@@ -237,6 +238,8 @@ def test_smoke_run_writes_every_key_with_a_finite_value(tmp_path):
     assert rc == 0
     summary = _check_run(out, "smoke")
     assert summary["throughput"]["details"]["standin"] is True
+    # The stand-in controller iterates nothing (iters = 0): every one of its steps counts as stalled.
+    assert summary["fidelity"]["details"]["solo_runs"]["jax"]["stalled_steps_pct"] == 100.0
 
 
 @pytest.mark.slow
