@@ -285,6 +285,8 @@ METRIC_NAMES = (
     "delta_s_per_step",
     "mpc_fail_ego_per_step",
     "mpc_fail_opp_per_step",
+    "mpc_stall_ego_per_step",
+    "mpc_stall_opp_per_step",
 )
 """Keys of ``state.metrics`` (per step). Summed over an episode (brax's ``EpisodeWrapper`` / ``EvalWrapper``)
 they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_off_track``, ``track_end``,
@@ -292,7 +294,9 @@ they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_
 (``metrics.overtake_time``), or the episode's duration when it never did (censored at the episode's end:
 20 s for a full episode). Names ending in ``_per_step`` are averaged over the episode by brax's evaluator:
 ``delta_s_per_step`` is the mean lead Δs [m], ``mpc_fail_*`` the fraction of steps whose solve was not
-finite (the shifted previous plan was applied instead)."""
+finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the fraction of steps whose solve was
+finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
+its first input applied, the real-time iteration's silent fallback)."""
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -747,6 +751,8 @@ class RaceEnv(brax_base.Env):
             "delta_s_per_step": f32(lead),
             "mpc_fail_ego_per_step": (~sol_e.finite).astype(jnp.float32),
             "mpc_fail_opp_per_step": (~sol_o.finite).astype(jnp.float32),
+            "mpc_stall_ego_per_step": (sol_e.finite & (sol_e.iters == 0)).astype(jnp.float32),
+            "mpc_stall_opp_per_step": (sol_o.finite & (sol_o.iters == 0)).astype(jnp.float32),
         }
         return state.replace(
             obs=jnp.where(finite, obs, jnp.where(jnp.isfinite(state.obs), state.obs, 0.0)),

@@ -108,6 +108,22 @@ def tree_equal(a, b):
 # --------------------------------------------------------------------------------------------------------
 
 
+def test_stalled_solves_are_counted_apart_from_failed_ones():
+    """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept). The stand-in solver
+    iterates nothing (``iters = 0``), so each of its steps is a stall; the same solver reporting one accepted
+    iteration gives none. Neither is a failure (``mpc_fail_*``: a non-finite solve)."""
+
+    def one_iteration(*args, **kwargs):
+        return standin_solve(*args, **kwargs).replace(iters=jnp.ones((), jnp.int32))
+
+    for solve_fn, stalled in ((standin_solve, 1.0), (one_iteration, 0.0)):
+        env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
+        s = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size))
+        for car in ("ego", "opp"):
+            assert float(s.metrics[f"mpc_stall_{car}_per_step"]) == stalled
+            assert float(s.metrics[f"mpc_fail_{car}_per_step"]) == 0.0
+
+
 def test_shapes_and_determinism(env, jitted):
     reset, step = jitted
     cfg = env.cfg

@@ -41,7 +41,8 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
             s = carry
             a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
             s = wrapped.step(s, a)
-            return s, (s.done, s.metrics["nan"], s.metrics["mpc_fail_ego_per_step"])
+            m = s.metrics
+            return s, (s.done, m["nan"], m["mpc_fail_ego_per_step"], m["mpc_stall_ego_per_step"])
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
@@ -59,7 +60,7 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         t0 = time.perf_counter()
         state, out = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
         best = min(best, time.perf_counter() - t0)
-    done, nan, fail = (jnp.sum(x) for x in out)
+    done, nan, fail, stall = (jnp.sum(x) for x in out)
     return {
         "num_envs": num_envs,
         "steps": steps,
@@ -71,6 +72,7 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         "episodes_ended": int(done),
         "nan_steps": int(nan),
         "ego_mpc_fail_steps": int(fail),
+        "ego_mpc_stalled_steps": int(stall),
         "ego_iterations": cfg.env.ego_solver.iterations,
         "opp_iterations": cfg.env.opp_solver.iterations,
         "device": str(jax.devices()[0]),
