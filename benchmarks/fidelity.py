@@ -125,7 +125,7 @@ class JaxController:
         with common.x32():
             ok = bool(sol.finite)
             self.fallbacks += int(not ok)
-            self.stalls += int(ok and int(sol.iters) == 0)
+            self.stalls += int(bool(sol.stalled))
             self.steps += 1
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm

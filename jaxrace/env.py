@@ -751,8 +751,8 @@ class RaceEnv(brax_base.Env):
             "delta_s_per_step": f32(lead),
             "mpc_fail_ego_per_step": (~sol_e.finite).astype(jnp.float32),
             "mpc_fail_opp_per_step": (~sol_o.finite).astype(jnp.float32),
-            "mpc_stall_ego_per_step": (sol_e.finite & (sol_e.iters == 0)).astype(jnp.float32),
-            "mpc_stall_opp_per_step": (sol_o.finite & (sol_o.iters == 0)).astype(jnp.float32),
+            "mpc_stall_ego_per_step": sol_e.stalled.astype(jnp.float32),
+            "mpc_stall_opp_per_step": sol_o.stalled.astype(jnp.float32),
         }
         return state.replace(
             obs=jnp.where(finite, obs, jnp.where(jnp.isfinite(state.obs), state.obs, 0.0)),

@@ -249,6 +249,13 @@ class JSolution:
         """``finite & converged``."""
         return jnp.logical_and(self.finite, self.converged)
 
+    @property
+    def stalled(self):
+        """``finite & (iters == 0)``: no iteration was accepted (every step length raised the merit), so the
+        warm start was kept and its first input is applied; the real-time iteration's silent fallback, counted
+        by the env (``mpc_stall_*``) and the benchmark (``stalled_steps_pct``)."""
+        return jnp.logical_and(self.finite, jnp.asarray(self.iters) == 0)
+
 
 # --------------------------------------------------------------------------------------------------------
 # The problem, per node (all terms through jaxrace.mpc)
