@@ -119,6 +119,11 @@ class SolverConfig:
       sqp_reg_rel: Marquardt term ``sqp_reg_rel diag(H)`` added to it [-]: damps every input in proportion to
         its own curvature (an absolute term alone freezes the late inputs, whose curvature is small, and
         the horizon's tail then cannot leave a violated limit).
+      trust_scales: factors ``t`` by which the Levenberg-Marquardt term is multiplied in the QPs one SQP
+        iteration solves side by side (``vmap``): one QP per factor, each step tried at every ``line_search``
+        length, and the candidate of lowest merit wins. A larger factor is a smaller trust region, bent
+        towards the diagonally scaled gradient; a line search only shortens the Newton step, whose
+        direction the linearisation gets wrong when the warm start is far from feasible. ``(1.0,)`` is one QP.
     """
 
     iterations: int = 3
@@ -141,6 +146,7 @@ class SolverConfig:
     l1_weight: float = 100.0
     sqp_reg: float = 0.01
     sqp_reg_rel: float = 1.0
+    trust_scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -176,6 +182,8 @@ class SolverConfig:
                 "SolverConfig needs l1_weight, sqp_reg, sqp_reg_rel >= 0 and sqp_reg + sqp_reg_rel > 0, got "
                 f"{self.l1_weight}, {self.sqp_reg}, {self.sqp_reg_rel}"
             )
+        if not self.trust_scales or any(not t > 0 for t in self.trust_scales):
+            raise ValueError(f"SolverConfig.trust_scales must be factors > 0, got {self.trust_scales}")
         if not self.lam_max > 0 or not self.friction_weight > 0:
             raise ValueError(
                 f"SolverConfig.lam_max and friction_weight must be > 0, got {self.lam_max}, {self.friction_weight}"

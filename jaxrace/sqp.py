@@ -34,7 +34,9 @@ constraints by a penalty, each SQP iteration here solves a QP that holds their l
 * **Step.** The QP's ``dv`` is applied as ``v̄ + alpha dv`` for every ``alpha`` of
   :attr:`SolverConfig.line_search` and rolled out through the nonlinear RK4 model (inputs clipped to
   :func:`jaxrace.jmpc.input_box`, as the iLQR's forward pass); the candidate with the lowest merit
-  ``J + sum phi(c)`` wins if it lowers the merit, otherwise the iterate stays. ``iterations`` SQP iterations
+  ``J + sum phi(c)`` wins if it lowers the merit, otherwise the iterate stays. With several
+  :attr:`jaxrace.jmpc.SolverConfig.trust_scales` the QP is solved once per scale of the Levenberg-Marquardt
+  term (``vmap``) and the candidates of all of them compete. ``iterations`` SQP iterations
   per call (1 is the classical real-time iteration).
 """
 
@@ -251,26 +253,34 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
         raise ValueError(f"lam has shape {lam.shape}, expected (horizon, NUM_DUALS) = {shape}")
     lam = jnp.where(jnp.isfinite(lam), lam, 0.0).astype(dtype)
     alphas = jnp.asarray(solver.line_search, dtype)
+    trust = jnp.asarray(solver.trust_scales, dtype)
     inf = jnp.asarray(jnp.inf, dtype)
     ncon = jmpc.NUM_CONSTRAINTS
 
     def iteration(carry, _):
         X, V, J, P, lam, n_acc, _ = carry
         H, g, Ca, c = _linearise(X, V, params, scale, vp, cfg, solver)
-        H = H + solver.sqp_reg * jnp.eye(H.shape[0], dtype=dtype) + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
+        reg = solver.sqp_reg * jnp.eye(H.shape[0], dtype=dtype) + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
         lo = (-1.0 - V).reshape(-1)
         hi = (1.0 - V).reshape(-1)
-        dv, yr, yb = qp_admm(
-            H, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi,
-            jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1), lam[:, ncon:].reshape(-1), solver,
-        )  # fmt: skip
-        dV = dv.reshape(N, NU)
+        y_rows = jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1)
+        y_box = lam[:, ncon:].reshape(-1)
+
+        def qp(t):
+            return qp_admm(
+                H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi, y_rows, y_box, solver
+            )
+
+        dvs, yrs, ybs = jax.vmap(qp)(trust)  # one QP per trust scale
         zk, zK = zeros_k, zeros_K
 
-        def cand(a):
-            return jmpc._forward(0.0, X, V + a * dV, zk, zK, x0, v_prev, scale, vp, cfg)
+        def cand(dv, a):
+            return jmpc._forward(0.0, X, V + a * dv.reshape(N, NU), zk, zK, x0, v_prev, scale, vp, cfg)
 
-        Xc, Vc = jax.vmap(cand)(alphas)
+        # Candidates (trust scale, step length), flattened trust-major.
+        Xc, Vc = jax.vmap(lambda dv: jax.vmap(lambda a: cand(dv, a))(alphas))(dvs)
+        Xc = Xc.reshape((-1,) + Xc.shape[2:])
+        Vc = Vc.reshape((-1,) + Vc.shape[2:])
         Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
         Mc = Jc + Pc
         good = (
@@ -279,8 +289,11 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
         Mc = jnp.where(good, Mc, inf)
         best = jnp.argmin(Mc)
         accept = Mc[best] < J + P
+        q = best // alphas.shape[0]  # the winning candidate's QP
+        dv, yr, yb = dvs[q], yrs[q], ybs[q]
         lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
-        pred = g @ dv + 0.5 * dv @ (H @ dv)
+        Hq = H + trust[q] * reg
+        pred = g @ dv + 0.5 * dv @ (Hq @ dv)
         carry = (
             jnp.where(accept, Xc[best], X),
             jnp.where(accept, Vc[best], V),

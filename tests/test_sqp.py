@@ -238,6 +238,31 @@ def test_solve_keeps_its_invariants(circle_loop):
         assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
 
 
+def test_more_trust_scales_never_end_at_a_higher_merit(circle_loop):
+    """The QPs of trust scales (1, 30) hold the candidates of the single QP of scale 1, so from the same warm
+    start the winner's merit can only be lower or equal, and on some of the circle loop's problems the QP of
+    scale 30 wins outright."""
+    track, _, sols, params = circle_loop
+    wide = dataclasses.replace(SOLVER, trust_scales=(1.0, 30.0))
+    x = circle_state(20.0)
+    U0, _, _ = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    starts = [(params[0], U0, jnp.zeros((N, sqp.NUM_DUALS)))]
+    starts += [
+        (params[i], mpc.shift(sols[i - 1].U), env_lib.next_multipliers(sols[i - 1])) for i in (1, 40, 80)
+    ]
+    gains = []
+    for p, U, lam in starts:
+        one = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        two = jmpc.solve_jit(p, U, VP, CFG, wide, lam)
+        m1, m2 = float(one.cost + one.penalty), float(two.cost + two.penalty)
+        assert m2 <= m1 + 1e-4 * (1.0 + abs(m1)), (m1, m2)
+        assert np.all(np.diff(np.asarray(two.merit_history)) <= 0.0)
+        gains.append(m1 - m2)
+    assert max(gains) > 0.0, gains
+    with pytest.raises(ValueError, match="trust_scales"):
+        jmpc.SolverConfig(trust_scales=(1.0, 0.0))
+
+
 def test_circle_runs_at_the_friction_limited_speed_on_the_track(circle_loop):
     track, xs, sols, _ = circle_loop
     fr = track_lib.frenet_state(track, xs)
