@@ -59,6 +59,7 @@ def solve(
         finite=finite,
         merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
         multipliers=jnp.zeros((cfg.horizon, jmpc.num_multipliers(solver)), x.dtype),
+        qp_residual=zero,
     )
 
 

@@ -287,6 +287,8 @@ METRIC_NAMES = (
     "mpc_fail_opp_per_step",
     "mpc_stall_ego_per_step",
     "mpc_stall_opp_per_step",
+    "mpc_qp_residual_ego_per_step",
+    "mpc_qp_residual_opp_per_step",
 )
 """Keys of ``state.metrics`` (per step). Summed over an episode (brax's ``EpisodeWrapper`` / ``EvalWrapper``)
 they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_off_track``, ``track_end``,
@@ -296,7 +298,9 @@ they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_
 ``delta_s_per_step`` is the mean lead Δs [m], ``mpc_fail_*`` the fraction of steps whose solve was not
 finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the fraction of steps whose solve was
 finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
-its first input applied, the real-time iteration's silent fallback)."""
+its first input applied, the real-time iteration's silent fallback), ``mpc_qp_residual_*`` the mean
+:attr:`jaxrace.jmpc.JSolution.qp_residual` of the finite solves (0 for a failed one): how far the SQP's
+fixed ADMM budget stopped from its QPs' solutions, in weighted constraint units."""
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -753,6 +757,12 @@ class RaceEnv(brax_base.Env):
             "mpc_fail_opp_per_step": (~sol_o.finite).astype(jnp.float32),
             "mpc_stall_ego_per_step": sol_e.stalled.astype(jnp.float32),
             "mpc_stall_opp_per_step": sol_o.stalled.astype(jnp.float32),
+            "mpc_qp_residual_ego_per_step": jnp.where(sol_e.finite, sol_e.qp_residual, 0.0).astype(
+                jnp.float32
+            ),
+            "mpc_qp_residual_opp_per_step": jnp.where(sol_o.finite, sol_o.qp_residual, 0.0).astype(
+                jnp.float32
+            ),
         }
         return state.replace(
             obs=jnp.where(finite, obs, jnp.where(jnp.isfinite(state.obs), state.obs, 0.0)),

@@ -239,6 +239,9 @@ class JSolution:
       merit_history: ``J + P`` of the warm start and after each iteration (iterations + 1,), non-increasing.
       multipliers: the updated augmented-Lagrangian multipliers (N, :data:`NUM_CONSTRAINTS`) for nodes 1..N
         (:attr:`SolverConfig.multipliers`; zeros without it), finite and in ``[0, lam_max]``.
+      qp_residual: ``method="sqp"``: the largest ADMM residual of the QPs whose steps were taken or tried, in
+        weighted constraint units (:func:`jaxrace.sqp.qp_admm`): how far the fixed budget of ADMM iterations
+        stopped from the QP's solution. 0 for the iLQR, which solves no QP.
     """
 
     U: jax.Array
@@ -251,6 +254,7 @@ class JSolution:
     finite: jax.Array
     merit_history: jax.Array
     multipliers: jax.Array
+    qp_residual: jax.Array
 
     @property
     def ok(self):
@@ -762,6 +766,7 @@ def solve(
             finite=finite,
             merit_history=jnp.concatenate([(J0 + P0)[None], merits]),
             multipliers=lam_new,
+            qp_residual=jnp.zeros((), dtype),
         )
 
 

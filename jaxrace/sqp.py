@@ -179,7 +179,13 @@ def _linearise(X, V, params, scale, vp, cfg, solver):
 def qp_admm(H, g, Ca, c, lo, hi, y_rows, y_box, solver):
     """ADMM on the condensed QP (module docstring). ``Ca`` (m, n) constraint rows with values ``c`` (m,)
     (``c + Ca dv <= 0`` priced by :func:`exact_penalty`), box ``lo <= dv <= hi`` (n,), warm-start duals
-    ``y_rows`` (m,) per unit of ``c`` and ``y_box`` (n,). Returns ``(dv, y_rows, y_box)``."""
+    ``y_rows`` (m,) per unit of ``c`` and ``y_box`` (n,). Returns ``(dv, y_rows, y_box, residual)``:
+    ``residual`` is the ADMM's primal residual on the constraint rows (OSQP's convergence measure): the
+    largest gap between a row's linearised value at the returned ``dv`` and the split variable at which its
+    price was taken, in the row's weighted units (edge rows: multiples of ``edge_scale``). It vanishes as the
+    iterations converge; a large one says the fixed budget stopped short, and the step may cross rows the
+    QP's solution holds. (On a QP whose rows cannot all hold it falls slowly, while the multipliers of the
+    violated rows build up.)"""
     dtype = H.dtype
     n = H.shape[0]
     # Jacobi scaling of the variables (dv = D x): unit diagonal of the Hessian; boxes stay boxes.
@@ -227,7 +233,9 @@ def qp_admm(H, g, Ca, c, lo, hi, y_rows, y_box, solver):
         return (x_new, zr_new, zb_new, yr_new, yb_new), None
 
     (x, zr, zb, yr, yb), _ = jax.lax.scan(it, (x0, zr0, zb0, yr0, y_box), None, length=solver.qp_iterations)
-    return D * jnp.clip(x, lo, hi), yr / nrm, yb / D
+    x = jnp.clip(x, lo, hi)
+    residual = jnp.max(nrm * jnp.abs(As @ x - zr))
+    return D * x, yr / nrm, yb / D, residual
 
 
 def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSolution:
@@ -258,7 +266,7 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
     ncon = jmpc.NUM_CONSTRAINTS
 
     def iteration(carry, _):
-        X, V, J, P, lam, n_acc, _ = carry
+        X, V, J, P, lam, n_acc, _, res = carry
         H, g, Ca, c = _linearise(X, V, params, scale, vp, cfg, solver)
         reg = solver.sqp_reg * jnp.eye(H.shape[0], dtype=dtype) + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
         lo = (-1.0 - V).reshape(-1)
@@ -271,7 +279,7 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
                 H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi, y_rows, y_box, solver
             )
 
-        dvs, yrs, ybs = jax.vmap(qp)(trust)  # one QP per trust scale
+        dvs, yrs, ybs, ress = jax.vmap(qp)(trust)  # one QP per trust scale
         zk, zK = zeros_k, zeros_K
 
         def cand(dv, a):
@@ -302,11 +310,12 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
             jnp.where(jnp.isfinite(lam_new), lam_new, 0.0),
             n_acc + accept.astype(jnp.int32),
             jnp.where(jnp.isfinite(pred), -pred, inf),
+            jnp.maximum(res, jnp.where(jnp.isfinite(ress[q]), ress[q], inf)),
         )
         return carry, carry[2] + carry[3]
 
-    init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf)
-    (X, V, J, P, lam_out, n_acc, expected), merits = jax.lax.scan(
+    init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
+    (X, V, J, P, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
         iteration, init, None, length=solver.iterations
     )
     U = V * scale
@@ -325,4 +334,5 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
         finite=finite,
         merit_history=jnp.concatenate([(J0 + P0)[None], merits]),
         multipliers=lam_out,
+        qp_residual=qp_res,
     )

@@ -124,6 +124,24 @@ def test_stalled_solves_are_counted_apart_from_failed_ones():
             assert float(s.metrics[f"mpc_fail_{car}_per_step"]) == 0.0
 
 
+def test_qp_residual_of_finite_solves_is_reported_per_car():
+    """``mpc_qp_residual_*`` is the solver's :attr:`jaxrace.jmpc.JSolution.qp_residual` on a finite solve and
+    0 on a failed one (whose residual means nothing)."""
+
+    def residual(value, finite):
+        def solve(*args, **kwargs):
+            sol = standin_solve(*args, **kwargs)
+            return sol.replace(qp_residual=jnp.asarray(value, jnp.float32), finite=jnp.asarray(finite))
+
+        return solve
+
+    for solve_fn, expected in ((residual(0.25, True), 0.25), (residual(jnp.inf, False), 0.0)):
+        env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
+        s = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size))
+        for car in ("ego", "opp"):
+            assert float(s.metrics[f"mpc_qp_residual_{car}_per_step"]) == expected
+
+
 def test_shapes_and_determinism(env, jitted):
     reset, step = jitted
     cfg = env.cfg
@@ -704,6 +722,6 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan()
     bad = jmpc.JSolution(
         U=jnp.zeros((N, 2)), X=jnp.zeros((N + 1, 8)), cost=z, penalty=z, max_violation=z, iters=z,
         converged=jnp.asarray(False), finite=jnp.asarray(False), merit_history=jnp.zeros(2),
-        multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)),
+        multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)), qp_residual=z,
     )  # fmt: skip
     assert float(jnp.max(jnp.abs(env_lib.next_multipliers(bad)))) == 0.0

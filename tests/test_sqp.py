@@ -206,7 +206,7 @@ def test_admm_solves_the_qp_a_reference_solver_solves(infeasible):
         c[0] = c[1] = 1.0
     lo, hi = -np.ones(n), np.ones(n)
     solver = dataclasses.replace(SOLVER, qp_iterations=400, admm_rho=1.0)  # converged, not real-time
-    x, _, _ = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
+    x, _, _, res = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
                           jnp.zeros(m, jnp.float32), jnp.zeros(n, jnp.float32), solver)  # fmt: skip
     x = np.asarray(x, np.float64)
     x_ref, f_ref = _reference_qp(H, g, A, c, lo, hi, solver)
@@ -220,6 +220,11 @@ def test_admm_solves_the_qp_a_reference_solver_solves(infeasible):
     np.testing.assert_allclose(x, x_ref, atol=2e-2)
     if not infeasible:
         assert np.max(c + A @ x) < 1e-3  # every row held
+        assert float(res) < 1e-3  # converged: no primal residual left
+        short = dataclasses.replace(solver, qp_iterations=3)
+        _, _, _, res3 = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
+                                    jnp.zeros(m, jnp.float32), jnp.zeros(n, jnp.float32), short)  # fmt: skip
+        assert float(res3) > 100 * float(res)  # three iterations are far from it, and the residual says so
 
 
 # --- the solver -------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrace import env as env_lib
 from train import config as config_lib
@@ -42,7 +43,8 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
             a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
             s = wrapped.step(s, a)
             m = s.metrics
-            return s, (s.done, m["nan"], m["mpc_fail_ego_per_step"], m["mpc_stall_ego_per_step"])
+            out = (m["mpc_fail_ego_per_step"], m["mpc_stall_ego_per_step"], m["mpc_qp_residual_ego_per_step"])
+            return s, (s.done, m["nan"], *out)
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
@@ -60,7 +62,8 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         t0 = time.perf_counter()
         state, out = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
         best = min(best, time.perf_counter() - t0)
-    done, nan, fail, stall = (jnp.sum(x) for x in out)
+    done, nan, fail, stall = (jnp.sum(x) for x in out[:4])
+    qp_res = np.asarray(out[4], np.float64).ravel()
     return {
         "num_envs": num_envs,
         "steps": steps,
@@ -73,6 +76,9 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         "nan_steps": int(nan),
         "ego_mpc_fail_steps": int(fail),
         "ego_mpc_stalled_steps": int(stall),
+        "ego_qp_residual_median": round(float(np.median(qp_res)), 4),
+        "ego_qp_residual_p95": round(float(np.percentile(qp_res, 95)), 4),
+        "ego_qp_residual_max": round(float(np.max(qp_res)), 4),
         "ego_iterations": cfg.env.ego_solver.iterations,
         "opp_iterations": cfg.env.opp_solver.iterations,
         "device": str(jax.devices()[0]),
