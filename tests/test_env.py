@@ -108,6 +108,12 @@ def tree_equal(a, b):
 # --------------------------------------------------------------------------------------------------------
 
 
+def first_step_metrics(solve_fn):
+    """The step metrics of one step from a reset, with ``solve_fn`` as both cars' MPC."""
+    env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
+    return jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size)).metrics
+
+
 def test_stalled_solves_are_counted_apart_from_failed_ones():
     """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept). The stand-in solver
     iterates nothing (``iters = 0``), so each of its steps is a stall; the same solver reporting one accepted
@@ -117,11 +123,10 @@ def test_stalled_solves_are_counted_apart_from_failed_ones():
         return standin_solve(*args, **kwargs).replace(iters=jnp.ones((), jnp.int32))
 
     for solve_fn, stalled in ((standin_solve, 1.0), (one_iteration, 0.0)):
-        env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
-        s = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size))
+        metrics = first_step_metrics(solve_fn)
         for car in ("ego", "opp"):
-            assert float(s.metrics[f"mpc_stall_{car}_per_step"]) == stalled
-            assert float(s.metrics[f"mpc_fail_{car}_per_step"]) == 0.0
+            assert float(metrics[f"mpc_stall_{car}_per_step"]) == stalled
+            assert float(metrics[f"mpc_fail_{car}_per_step"]) == 0.0
 
 
 def test_qp_residual_of_finite_solves_is_reported_per_car():
@@ -136,10 +141,9 @@ def test_qp_residual_of_finite_solves_is_reported_per_car():
         return solve
 
     for solve_fn, expected in ((residual(0.25, True), 0.25), (residual(jnp.inf, False), 0.0)):
-        env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
-        s = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size))
+        metrics = first_step_metrics(solve_fn)
         for car in ("ego", "opp"):
-            assert float(s.metrics[f"mpc_qp_residual_{car}_per_step"]) == expected
+            assert float(metrics[f"mpc_qp_residual_{car}_per_step"]) == expected
 
 
 def test_shapes_and_determinism(env, jitted):
