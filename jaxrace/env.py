@@ -300,7 +300,8 @@ finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the frac
 finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
 its first input applied, the real-time iteration's silent fallback), ``mpc_qp_residual_*`` the mean
 :attr:`jaxrace.jmpc.JSolution.qp_residual` of the finite solves (0 for a failed one): how far the SQP's
-fixed ADMM budget stopped from its QPs' solutions, in weighted constraint units."""
+fixed QP budget stopped from its QPs' solutions (the ADMM's primal residual in weighted constraint units, or
+the interior point method's duality gap in units of the QP's objective)."""
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -124,6 +124,10 @@ class SolverConfig:
         length, and the candidate of lowest merit wins. A larger factor is a smaller trust region, bent
         towards the diagonally scaled gradient; a line search only shortens the Newton step, whose
         direction the linearisation gets wrong when the warm start is far from feasible. ``(1.0,)`` is one QP.
+      qp_solver: ``"admm"`` (:func:`jaxrace.sqp.qp_admm`: ``qp_iterations`` cheap iterations, warm-started
+        from the previous solve's duals) or ``"ipm"`` (:func:`jaxrace.sqp.qp_ipm`: ``ipm_iterations``
+        interior point iterations with one Cholesky factor each, no warm start, to the QP's optimum).
+      ipm_iterations: interior point iterations per QP (fixed).
     """
 
     iterations: int = 3
@@ -147,6 +151,8 @@ class SolverConfig:
     sqp_reg: float = 0.01
     sqp_reg_rel: float = 1.0
     trust_scales: tuple[float, ...] = (1.0,)
+    qp_solver: str = "admm"
+    ipm_iterations: int = 20
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -166,6 +172,10 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.multipliers needs w_penalty > 0, got {self.w_penalty}")
         if self.method not in METHODS:
             raise ValueError(f"SolverConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.qp_solver not in ("admm", "ipm"):
+            raise ValueError(f"SolverConfig.qp_solver must be 'admm' or 'ipm', got {self.qp_solver!r}")
+        if self.ipm_iterations < 1:
+            raise ValueError(f"SolverConfig.ipm_iterations must be >= 1, got {self.ipm_iterations}")
         if self.qp_iterations < 1:
             raise ValueError(f"SolverConfig.qp_iterations must be >= 1, got {self.qp_iterations}")
         if not self.admm_rho > 0 or not 0.0 < self.admm_alpha < 2.0:
@@ -239,9 +249,11 @@ class JSolution:
       merit_history: ``J + P`` of the warm start and after each iteration (iterations + 1,), non-increasing.
       multipliers: the updated augmented-Lagrangian multipliers (N, :data:`NUM_CONSTRAINTS`) for nodes 1..N
         (:attr:`SolverConfig.multipliers`; zeros without it), finite and in ``[0, lam_max]``.
-      qp_residual: ``method="sqp"``: the largest ADMM residual of the QPs whose steps were taken or tried, in
-        weighted constraint units (:func:`jaxrace.sqp.qp_admm`): how far the fixed budget of ADMM iterations
-        stopped from the QP's solution. 0 for the iLQR, which solves no QP.
+      qp_residual: ``method="sqp"``: how far the fixed budget of QP iterations stopped from the QP's
+        solution: the largest over the SQP iterations, of each iteration's QP whose step was tried. With ``qp_solver="admm"`` the ADMM's
+        primal residual in weighted constraint units (:func:`jaxrace.sqp.qp_admm`); with ``"ipm"`` the
+        interior point method's duality gap in units of the QP's objective (:func:`jaxrace.sqp.qp_ipm`). 0 for
+        the iLQR, which solves no QP.
     """
 
     U: jax.Array

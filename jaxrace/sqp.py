@@ -31,6 +31,10 @@ constraints by a penalty, each SQP iteration here solves a QP that holds their l
   constraint row and the projection onto the box on an input row. The dual variables of the constraint rows
   are returned in :attr:`JSolution.multipliers` (per unit of the weighted constraint) and, shifted with the
   plan as the env does for the iLQR's multipliers, warm-start the next solve.
+* **or an interior point method** (``SolverConfig(qp_solver="ipm")``, :func:`qp_ipm`): Mehrotra's
+  predictor-corrector on the QP with one elastic variable per row, ``ipm_iterations`` Newton steps with one
+  ``2N x 2N`` Cholesky factor each. Dearer per QP than the ADMM's budget, but at its optimum on the problems
+  where 50 ADMM iterations stop far from it (README, Benchmarks); it takes no warm start.
 * **Step.** The QP's ``dv`` is applied as ``v̄ + alpha dv`` for every ``alpha`` of
   :attr:`SolverConfig.line_search` and rolled out through the nonlinear RK4 model (inputs clipped to
   :func:`jaxrace.jmpc.input_box`, as the iLQR's forward pass); the candidate with the lowest merit
@@ -238,6 +242,109 @@ def qp_admm(H, g, Ca, c, lo, hi, y_rows, y_box, solver):
     return D * x, yr / nrm, yb / D, residual
 
 
+def qp_ipm(H, g, Ca, c, lo, hi, solver):
+    """Mehrotra's predictor-corrector primal-dual interior point method on the same QP as :func:`qp_admm`,
+    for ``solver.qp_solver == "ipm"``: ``solver.ipm_iterations`` iterations, two solves with one Cholesky
+    factor each. The exact penalty is written with elastic variables ``t`` (one per row)::
+
+        min  1/2 x^T H x + g^T x + sum_j (l1 t_j + q/2 t_j^2)   s.t.  c + Ca x <= t,  t >= 0,  lo <= x <= hi
+
+    in the Jacobi-scaled variables of :func:`qp_admm` (rows unnormalised: in the units of the weighted
+    constraint). The ``t``, the rows' slacks and their duals enter the Newton system diagonally, so each
+    iteration solves one ``n x n`` system ``(H + Ca^T M Ca + Z_box / S_box) dx = r``, ``M`` diagonal. An
+    interior point method does not warm-start, so it takes no duals; it reaches the QP's optimum in a fixed,
+    small number of iterations where the ADMM's fixed budget can stop far from it on the hard problems (README,
+    Benchmarks). Returns ``(dv, y_rows, y_box, gap)`` as :func:`qp_admm`, with the duality gap (the sum of
+    the complementarity products) in place of the ADMM's residual: in units of the QP's objective, it bounds
+    how far the objective is above its optimum once the linear residuals have vanished (each iteration shrinks
+    them by its step's ``1 - alpha``; the primal residual says nothing here, it is ~1e-5 after 8 iterations
+    on the Thunderhill problems whose objective is still far off). A step that would make the iterate
+    non-finite is not taken."""
+    dtype = H.dtype
+    n, m = H.shape[0], Ca.shape[0]
+    D = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(H), 1e-9))
+    Hs = D[:, None] * H * D[None, :]
+    gs = D * g
+    A = Ca * D[None, :]
+    b = -c
+    lo, hi = lo / D, hi / D
+    l1 = jnp.asarray(solver.l1_weight, dtype)
+    q = jnp.asarray(solver.w_penalty, dtype)
+    eta = jnp.asarray(0.99, dtype)  # fraction to the boundary
+    eye = jnp.eye(n, dtype=dtype)
+
+    # Start: inputs a quarter of the box inside it, every row's slack and elastic variable at least 1, the
+    # elastic duals splitting the row's price (l1 + q t), so the t-rows of the KKT system hold.
+    width = hi - lo
+    x = jnp.clip(jnp.zeros(n, dtype), lo + 0.25 * width, hi - 0.25 * width)
+    r0 = A @ x - b
+    t = jnp.maximum(r0, 0.0) + 1.0
+    s = t - r0
+    z = 0.5 * (l1 + q * t)
+    y = z
+    zl = jnp.ones(n, dtype)
+    zh = jnp.ones(n, dtype)
+    n_comp = 2 * (m + n)
+
+    def max_step(v, dv):
+        ratio = jnp.where(dv < 0.0, -v / jnp.where(dv < 0.0, dv, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio))
+
+    def it(carry, _):
+        x, t, s, z, y, zl, zh = carry
+        sl, sh = x - lo, hi - x
+        rx = Hs @ x + gs + A.T @ z - zl + zh
+        rt = l1 + q * t - z - y
+        rp = A @ x - t + s - b
+        W = z / s
+        Qd = q + y / t
+        M = W * Qd / (Qd + W)
+        K = Hs + A.T @ (M[:, None] * A) + jnp.diag(zl / sl + zh / sh) + 1e-9 * eye
+        L = jnp.linalg.cholesky(K)
+
+        def direction(rsz, rty, rl, rh):
+            e = W * rp + rsz / s - rt + rty / t
+            f = W * rp + rsz / s - W * e / (Qd + W)
+            rhs = -rx - A.T @ f + rl / sl - rh / sh
+            dx = jax.scipy.linalg.cho_solve((L, True), rhs)
+            Adx = A @ dx
+            dt = (W * Adx + e) / (Qd + W)
+            dz = W * (Adx - dt + rp) + rsz / s
+            ds = (rsz - s * dz) / z
+            dy = (rty - y * dt) / t
+            dzl = (rl - zl * dx) / sl
+            dzh = (rh + zh * dx) / sh
+            return dx, dt, ds, dz, dy, dzl, dzh
+
+        def step_length(d):
+            dx, dt, ds, dz, dy, dzl, dzh = d
+            prim = jnp.minimum(jnp.minimum(max_step(s, ds), max_step(t, dt)),
+                               jnp.minimum(max_step(sl, dx), max_step(sh, -dx)))  # fmt: skip
+            dual = jnp.minimum(jnp.minimum(max_step(z, dz), max_step(y, dy)),
+                               jnp.minimum(max_step(zl, dzl), max_step(zh, dzh)))  # fmt: skip
+            return jnp.minimum(prim, dual)
+
+        mu = (s @ z + t @ y + sl @ zl + sh @ zh) / n_comp
+        aff = direction(-s * z, -t * y, -sl * zl, -sh * zh)
+        a_aff = step_length(aff)
+        dx, dt, ds, dz, dy, dzl, dzh = aff
+        mu_aff = ((s + a_aff * ds) @ (z + a_aff * dz) + (t + a_aff * dt) @ (y + a_aff * dy)
+                  + (sl + a_aff * dx) @ (zl + a_aff * dzl) + (sh - a_aff * dx) @ (zh + a_aff * dzh)) / n_comp  # fmt: skip
+        sm = (mu_aff / mu) ** 3 * mu
+        d = direction(
+            sm - s * z - ds * dz, sm - t * y - dt * dy, sm - sl * zl - dx * dzl, sm - sh * zh + dx * dzh
+        )
+        a = eta * step_length(d)
+        new = tuple(v + a * dv for v, dv in zip(carry, d))
+        ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
+        return tuple(jnp.where(ok, v_new, v) for v_new, v in zip(new, carry)), None
+
+    (x, t, s, z, y, zl, zh), _ = jax.lax.scan(it, (x, t, s, z, y, zl, zh), None, length=solver.ipm_iterations)
+    gap = s @ z + t @ y + (x - lo) @ zl + (hi - x) @ zh
+    x = jnp.clip(x, lo, hi)
+    return D * x, z, (zh - zl) / D, gap
+
+
 def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSolution:
     """:func:`jaxrace.jmpc.solve`'s contract with the SQP real-time iteration (module docstring). ``lam``:
     (N, :data:`NUM_DUALS`) duals of the previous solve (shifted), or None for zeros."""
@@ -275,9 +382,10 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
         y_box = lam[:, ncon:].reshape(-1)
 
         def qp(t):
-            return qp_admm(
-                H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi, y_rows, y_box, solver
-            )
+            args = (H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi)
+            if solver.qp_solver == "ipm":
+                return qp_ipm(*args, solver)
+            return qp_admm(*args, y_rows, y_box, solver)
 
         dvs, yrs, ybs, ress = jax.vmap(qp)(trust)  # one QP per trust scale
         zk, zK = zeros_k, zeros_K

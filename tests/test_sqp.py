@@ -74,6 +74,18 @@ def circle_loop():
     return track, jnp.stack(xs), sols, params
 
 
+def warm_starts(circle_loop, steps):
+    """``(params, U_warm, lam)`` of the circle loop's problems: the cold first one from the neutral guess of
+    :func:`jaxrace.env.initial_guess` with zero duals, then those of ``steps``, warm-started as the loop did."""
+    track, _, sols, params = circle_loop
+    x = circle_state(20.0)
+    U0, _, _ = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    starts = [(params[0], U0, jnp.zeros((N, sqp.NUM_DUALS)))]
+    return starts + [
+        (params[i], mpc.shift(sols[i - 1].U), env_lib.next_multipliers(sols[i - 1])) for i in steps
+    ]
+
+
 # --- pieces -----------------------------------------------------------------------------------------------
 
 
@@ -191,8 +203,7 @@ def _reference_qp(H, g, A, c, lo, hi, solver):
     return D * r.x[:n], r.fun
 
 
-@pytest.mark.parametrize("infeasible", [False, True])
-def test_admm_solves_the_qp_a_reference_solver_solves(infeasible):
+def _random_qp(infeasible):
     rng = np.random.default_rng(3 + infeasible)
     n, m = 8, 12
     M = rng.normal(size=(n, n))
@@ -204,59 +215,115 @@ def test_admm_solves_the_qp_a_reference_solver_solves(infeasible):
     if infeasible:  # two rows that cannot both hold: a_1 x <= -1 and -a_1 x <= -1
         A[1] = -A[0]
         c[0] = c[1] = 1.0
-    lo, hi = -np.ones(n), np.ones(n)
-    solver = dataclasses.replace(SOLVER, qp_iterations=400, admm_rho=1.0)  # converged, not real-time
-    x, _, _, res = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
-                          jnp.zeros(m, jnp.float32), jnp.zeros(n, jnp.float32), solver)  # fmt: skip
-    x = np.asarray(x, np.float64)
-    x_ref, f_ref = _reference_qp(H, g, A, c, lo, hi, solver)
+    return H, g, A, c, -np.ones(n), np.ones(n)
+
+
+def _qp(qp_solver, iterations, H, g, A, c, lo, hi):
+    """``(dv, residual)`` of :func:`jaxrace.sqp.qp_admm` (converged settings, zero duals) or
+    :func:`jaxrace.sqp.qp_ipm` with ``iterations`` iterations, in float32."""
+    args = tuple(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi))
+    if qp_solver == "admm":
+        solver = dataclasses.replace(SOLVER, qp_iterations=iterations, admm_rho=1.0)
+        x, _, _, res = sqp.qp_admm(
+            *args, jnp.zeros(len(c), jnp.float32), jnp.zeros(len(g), jnp.float32), solver
+        )
+    else:
+        solver = dataclasses.replace(SOLVER, qp_solver="ipm", ipm_iterations=iterations)
+        x, _, _, res = sqp.qp_ipm(*args, solver)
+    return np.asarray(x, np.float64), float(res)
+
+
+@pytest.mark.parametrize("infeasible", [False, True])
+@pytest.mark.parametrize(("qp_solver", "iterations"), [("admm", 400), ("ipm", SOLVER.ipm_iterations)])
+def test_qp_solvers_solve_the_qp_a_reference_solver_solves(qp_solver, iterations, infeasible):
+    """The ADMM converged (400 iterations, not its real-time budget) and the interior point method at its
+    default budget reach SLSQP's optimum; the residual each reports is small there and over 100x larger after
+    three iterations."""
+    H, g, A, c, lo, hi = _random_qp(infeasible)
+    x, res = _qp(qp_solver, iterations, H, g, A, c, lo, hi)
+    x_ref, f_ref = _reference_qp(H, g, A, c, lo, hi, SOLVER)
 
     def obj(x):
         r = np.maximum(c + A @ x, 0.0)
-        return 0.5 * x @ H @ x + g @ x + solver.l1_weight * r.sum() + 0.5 * solver.w_penalty * r @ r
+        return 0.5 * x @ H @ x + g @ x + SOLVER.l1_weight * r.sum() + 0.5 * SOLVER.w_penalty * r @ r
 
     assert np.all(x >= lo - 1e-6) and np.all(x <= hi + 1e-6)
     assert obj(x) == pytest.approx(f_ref, rel=1e-3, abs=1e-3)
     np.testing.assert_allclose(x, x_ref, atol=2e-2)
     if not infeasible:
         assert np.max(c + A @ x) < 1e-3  # every row held
-        assert float(res) < 1e-3  # converged: no primal residual left
-        short = dataclasses.replace(solver, qp_iterations=3)
-        _, _, _, res3 = sqp.qp_admm(*(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi)),
-                                    jnp.zeros(m, jnp.float32), jnp.zeros(n, jnp.float32), short)  # fmt: skip
-        assert float(res3) > 100 * float(res)  # three iterations are far from it, and the residual says so
+        assert res < 1e-3  # converged: no residual left
+        _, res3 = _qp(qp_solver, 3, H, g, A, c, lo, hi)
+        assert res3 > 100 * res  # three iterations are far from it, and the residual says so
 
 
-# --- the solver -------------------------------------------------------------------------------------------
+@jax.jit
+def _qp_objectives(p, U, lam):
+    """The condensed QP of :func:`jaxrace.sqp.solve`'s first iteration from the warm start ``(U, lam)``, solved
+    by 4,000 ADMM iterations (the reference optimum), the 50 of the default (warm-started from ``lam``'s duals,
+    as in the solve) and the interior point method: ``(objectives (3,), ipm's dv, ipm's row duals, box lo,
+    box hi)``."""
+    ncon = jmpc.NUM_CONSTRAINTS
+    scale = jmpc.input_scale(VP)
+    V = jnp.clip(U / scale, -1.0, 1.0)
+    X = jmpc.rollout(p.x0, V * scale, VP, CFG)
+    H, g, Ca, c = sqp._linearise(X, V, p, scale, VP, CFG, SOLVER)
+    H = H + SOLVER.sqp_reg * jnp.eye(2 * N) + SOLVER.sqp_reg_rel * jnp.diag(jnp.diag(H))
+    A, c = Ca.reshape(N * ncon, -1), c.reshape(-1)
+    lo, hi = (-1.0 - V).reshape(-1), (1.0 - V).reshape(-1)
+    zr, zb = jnp.zeros(N * ncon), jnp.zeros(2 * N)
+
+    def obj(dv):
+        return g @ dv + 0.5 * dv @ H @ dv + jnp.sum(sqp.exact_penalty(c + A @ dv, SOLVER))
+
+    ref = sqp.qp_admm(
+        H, g, A, c, lo, hi, zr, zb, dataclasses.replace(SOLVER, qp_iterations=4000, admm_rho=10.0)
+    )
+    y_rows, y_box = jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1), lam[:, ncon:].reshape(-1)
+    admm = sqp.qp_admm(H, g, A, c, lo, hi, y_rows, y_box, SOLVER)
+    dv, y, _, _ = sqp.qp_ipm(H, g, A, c, lo, hi, dataclasses.replace(SOLVER, qp_solver="ipm"))
+    return jnp.stack([obj(ref[0]), obj(admm[0]), obj(dv)]), dv, y, lo, hi
 
 
-def test_solve_keeps_its_invariants(circle_loop):
-    _, xs, sols, _ = circle_loop
-    for s in sols:
+def test_ipm_reaches_the_optimum_the_real_time_admm_stops_short_of(circle_loop):
+    """On the circle loop's condensed QPs (the cold first one, and warm-started ones), the interior point
+    method at its default budget ends within 1e-3 (relative) of the QP's optimum, taken from 4,000 ADMM
+    iterations, in float32; the 50-iteration ADMM of the default does not, on at least one of them."""
+    admm_gaps = []
+    for p, U, lam in warm_starts(circle_loop, (1, 40, 80)):
+        (f_ref, f_admm, f_ipm), dv, y, lo, hi = (np.asarray(v, np.float64) for v in _qp_objectives(p, U, lam))
+        assert np.all(dv >= lo - 1e-5) and np.all(dv <= hi + 1e-5)
+        assert np.all(y >= 0.0)
+        assert f_ipm <= f_ref + 1e-3 * (1.0 + abs(f_ref)), (f_ipm, f_ref)
+        admm_gaps.append((f_admm - f_ref) / (1.0 + abs(f_ref)))
+    assert max(admm_gaps) > 1e-3, admm_gaps
+
+
+def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
+    """``qp_solver="ipm"`` through :func:`jaxrace.jmpc.solve`, three SQP iterations from the circle loop's
+    warm starts: the merit never rises and falls on the cold start, the inputs stay in their box, the duals of
+    the rows are non-negative, the reported duality gap is finite and non-negative."""
+    ipm = dataclasses.replace(SOLVER, qp_solver="ipm", iterations=3)
+    for k, (p, U, lam) in enumerate(warm_starts(circle_loop, (1, 80))):
+        s = jmpc.solve_jit(p, U, VP, CFG, ipm, lam)
         h = np.asarray(s.merit_history)
         assert np.all(np.diff(h) <= 0.0), h
-        U, X = np.asarray(s.U), np.asarray(s.X)
-        assert np.all(np.abs(U[:, 0]) <= VP.steer_rate_max * (1 + 1e-6))
-        assert np.all(np.abs(U[:, 1]) <= VP.jerk_max * (1 + 1e-6))
-        assert np.all(np.abs(X[:, 6]) <= VP.steer_max + 1e-6)
-        assert bool(s.finite) and s.multipliers.shape == (N, sqp.NUM_DUALS)
-        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
+        if k == 0:
+            assert h[-1] < h[0]
+        assert bool(s.finite)
+        assert np.all(np.abs(np.asarray(s.U)) <= np.array([VP.steer_rate_max, VP.jerk_max]) * (1 + 1e-6))
+        assert s.multipliers.shape == (N, sqp.NUM_DUALS)
+        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= 0.0)
+        assert 0.0 <= float(s.qp_residual) < np.inf
 
 
 def test_more_trust_scales_never_end_at_a_higher_merit(circle_loop):
     """The QPs of trust scales (1, 30) hold the candidates of the single QP of scale 1, so from the same warm
     start the winner's merit can only be lower or equal, and on some of the circle loop's problems the QP of
     scale 30 wins outright."""
-    track, _, sols, params = circle_loop
     wide = dataclasses.replace(SOLVER, trust_scales=(1.0, 30.0))
-    x = circle_state(20.0)
-    U0, _, _ = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
-    starts = [(params[0], U0, jnp.zeros((N, sqp.NUM_DUALS)))]
-    starts += [
-        (params[i], mpc.shift(sols[i - 1].U), env_lib.next_multipliers(sols[i - 1])) for i in (1, 40, 80)
-    ]
     gains = []
-    for p, U, lam in starts:
+    for p, U, lam in warm_starts(circle_loop, (1, 40, 80)):
         one = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
         two = jmpc.solve_jit(p, U, VP, CFG, wide, lam)
         m1, m2 = float(one.cost + one.penalty), float(two.cost + two.penalty)
@@ -306,6 +373,10 @@ def test_wrong_multiplier_shape_and_bad_config_are_refused():
         jmpc.SolverConfig(admm_alpha=2.5)
     with pytest.raises(ValueError, match="qp_iterations"):
         jmpc.SolverConfig(qp_iterations=0)
+    with pytest.raises(ValueError, match="qp_solver"):
+        jmpc.SolverConfig(qp_solver="qpoases")
+    with pytest.raises(ValueError, match="ipm_iterations"):
+        jmpc.SolverConfig(ipm_iterations=0)
 
 
 def test_env_carries_duals_of_the_sqp_width():

@@ -81,6 +81,7 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         "ego_qp_residual_max": round(float(np.max(qp_res)), 4),
         "ego_iterations": cfg.env.ego_solver.iterations,
         "opp_iterations": cfg.env.opp_solver.iterations,
+        "qp_solver": cfg.env.ego_solver.qp_solver,
         "device": str(jax.devices()[0]),
     }
 
@@ -94,11 +95,20 @@ def main(argv=None) -> int:
     p.add_argument(
         "--iterations", type=int, default=0, help="override both MPCs' iteration budget (0: preset's)"
     )
+    p.add_argument(
+        "--qp_solver",
+        choices=("", "admm", "ipm"),
+        default="",
+        help="override both SQPs' QP solver ('': preset's)",
+    )
     p.add_argument("--out", default="", help="append results as JSON lines to this file")
     a = p.parse_args(argv)
     cfg = config_lib.preset(a.preset)
-    if a.iterations:
-        s = dataclasses.replace(cfg.env.ego_solver, iterations=a.iterations)
+    overrides = {"iterations": a.iterations} if a.iterations else {}
+    if a.qp_solver:
+        overrides["qp_solver"] = a.qp_solver
+    if overrides:
+        s = dataclasses.replace(cfg.env.ego_solver, **overrides)
         cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
     for n in a.num_envs:
         row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats)}
