@@ -352,7 +352,8 @@ def test_non_finite_state_is_contained():
     x = circle_state(20.0)
     U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     p = make_params(track, x, jnp.zeros(2), X, s_guess)
-    sol = jmpc.solve_jit(p.replace(x0=x.at[4].set(jnp.nan)), U.at[3, 0].set(jnp.nan), VP, CFG, SOLVER)
+    lam = jnp.zeros((N, sqp.NUM_DUALS), jnp.float32)  # as the circle loop passes them: its compiled solve
+    sol = jmpc.solve_jit(p.replace(x0=x.at[4].set(jnp.nan)), U.at[3, 0].set(jnp.nan), VP, CFG, SOLVER, lam)
     assert not bool(sol.finite)
     assert np.all(np.isfinite(sol.U)) and np.all(
         np.abs(np.asarray(sol.U)) <= [VP.steer_rate_max, VP.jerk_max]
