@@ -22,7 +22,7 @@ import typing
 
 SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
 MODES = ("full", "quick", "smoke")
-JAX_SOLVERS = ("training", "ilqr")
+JAX_SOLVERS = ("training", "ipm", "ilqr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +59,9 @@ class BenchConfig:
       cost_rtol: relative cost difference under which two solvers reached the same optimum.
       fidelity_states: states sampled from the Thunderhill closed loops for JAX MPC vs IPOPT.
       jax_solver: the JAX MPC measured by the fidelity section's per-state comparison, solo lap and solo runs:
-        ``training`` (the training env's solver, ``EnvConfig().ego_solver``: the SQP real-time iteration) or
-        ``ilqr`` (:func:`jaxrace.jmpc.ilqr_training_config`, the training solver before it). The JAX-world
+        ``training`` (the training env's solver, ``EnvConfig().ego_solver``: the SQP real-time iteration),
+        ``ipm`` (the same with ``qp_solver="ipm"``: its QPs solved by the interior point method) or ``ilqr``
+        (:func:`jaxrace.jmpc.ilqr_training_config`, the training solver before it). The JAX-world
         duels always run in the policy's own training world.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].

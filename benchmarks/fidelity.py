@@ -37,7 +37,9 @@ the runs lost (the rear axle slid past :data:`LOST_SLIP_RATIO`), and the ratio o
 For the JAX MPC also ``stalled_steps_pct``, the share of control steps whose solve accepted no iteration (every
 step length of the line search raised the merit, so the shifted warm start was kept and its first input
 applied; ``details.jax_lap_stalled_steps`` counts them on the lap). That is the real-time iteration's silent
-fallback: the plan did not improve on that step.
+fallback: the plan did not improve on that step. And ``qp_residual``, the median, 95th percentile and maximum
+of :attr:`jaxrace.jmpc.JSolution.qp_residual` over its finite solves: how far the fixed QP budget stopped
+from the QPs' solutions (``details.jax_lap_qp_residual`` on the lap).
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ class JaxController:
         self.fallbacks = 0
         self.stalls = 0  # control steps whose solve accepted no iteration (the shifted warm start kept)
         self.steps = 0
+        self.qp_residuals = []  # JSolution.qp_residual of the finite solves
 
     def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> jmpc.JSolution:
         """One solve in float32 (``params``, ``U_warm`` and the multipliers ``lam`` are cast; None: zeros);
@@ -127,6 +130,8 @@ class JaxController:
             self.fallbacks += int(not ok)
             self.stalls += int(bool(sol.stalled))
             self.steps += 1
+            if ok:
+                self.qp_residuals.append(float(sol.qp_residual))
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm
             self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
@@ -166,7 +171,8 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
     controller of :func:`drive` and a function ``reset()`` that clears its warm start before each run.
     Per controller: ``distance_m`` covered, ``off_track_steps``, ``peak_rear_slip_ratio`` per run, and
     ``lost``: runs whose peak rear slip ratio exceeds :data:`LOST_SLIP_RATIO` (the car slid or spun). For a
-    :class:`JaxController` also ``stalled_steps_pct``: control steps whose solve accepted no iteration [%].
+    :class:`JaxController` also ``stalled_steps_pct``: control steps whose solve accepted no iteration [%],
+    and ``qp_residual``: :func:`residual_stats` of its finite solves' QP residuals (the SQP's; 0 for the iLQR).
     """
     L = float(track.length)
     starts = [k * L / cfg.solo_runs for k in range(cfg.solo_runs)]
@@ -174,6 +180,7 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
     for name, (ctrl, reset) in controllers.items():
         runs = []
         stalled = steps = 0
+        residuals = []
         for s0 in starts:
             reset()
             r = drive(track, vp, ctrl, math.inf, cfg.solo_run_s, None, start_s=s0)
@@ -181,6 +188,7 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
             if isinstance(ctrl, JaxController):
                 stalled += ctrl.stalls
                 steps += ctrl.steps
+                residuals += ctrl.qp_residuals
             if progress is not None:
                 progress()
         dist, off, slip = (list(v) for v in zip(*runs))
@@ -193,7 +201,17 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
         }
         if isinstance(ctrl, JaxController):
             out[name]["stalled_steps_pct"] = 100.0 * stalled / max(steps, 1)
+            out[name]["qp_residual"] = residual_stats(residuals)
     return out
+
+
+def residual_stats(values) -> dict:
+    """``{"median", "p95", "max"}`` of :attr:`jaxrace.jmpc.JSolution.qp_residual` over solves (None when
+    there were none)."""
+    if not values:
+        return {"median": None, "p95": None, "max": None}
+    v = np.asarray(values, np.float64)
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
 
 
 def densify(xy, step: float = PATH_STEP_M):
@@ -298,9 +316,12 @@ def compare_states(ctrl: JaxController, records, cfg: BenchConfig) -> dict:
 
 
 def jax_solver_config(cfg: BenchConfig) -> jmpc.SolverConfig:
-    """The JAX MPC solver that ``--jax_solver`` names: the training env's, or the earlier iLQR."""
+    """The JAX MPC solver that ``--jax_solver`` names: the training env's, the same with the interior point
+    QP, or the earlier iLQR."""
     if cfg.jax_solver == "ilqr":
         return jmpc.ilqr_training_config()
+    if cfg.jax_solver == "ipm":
+        return dataclasses.replace(env_lib.EnvConfig().ego_solver, qp_solver="ipm")
     return env_lib.EnvConfig().ego_solver
 
 
@@ -349,7 +370,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     bar, prog = bar_for("solo lap: JAX MPC")
     lap_j = drive(track, cars.vp_ego, ctrl, distance, cfg.lap_max_time_s, prog)
     bar.close()
-    jax_fallbacks, jax_stalls = ctrl.fallbacks, ctrl.stalls
+    jax_fallbacks, jax_stalls, jax_residuals = ctrl.fallbacks, ctrl.stalls, residual_stats(ctrl.qp_residuals)
 
     # ---- eval's duels in the training world ----
     from benchmarks import jax_duels
@@ -401,6 +422,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "ipopt_lap_fallbacks": ipopt_lap_fallbacks,
             "jax_lap_fallbacks": jax_fallbacks,
             "jax_lap_stalled_steps": jax_stalls,
+            "jax_lap_qp_residual": jax_residuals,
             "solo_runs": runs,
             "jax_duels": duels,
         },

@@ -167,6 +167,14 @@ ROWS = [
         "",
         None,
     ),
+    ("... JAX MPC QP residual, median", "fidelity.details.solo_runs.jax.qp_residual.median", "", "", None),
+    (
+        "... JAX MPC QP residual, 95th percentile",
+        "fidelity.details.solo_runs.jax.qp_residual.p95",
+        "",
+        "",
+        None,
+    ),
     (
         "JAX-world duels (eval's starts): benchmark overtaken",
         "fidelity.details.jax_duels.benchmark.overtaken",

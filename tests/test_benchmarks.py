@@ -226,6 +226,10 @@ def _check_run(out_dir, mode):
         assert all(v > 0 for v in r["distance_m"]) and 0 <= r["lost"] <= n
         assert r["total_distance_m"] == pytest.approx(sum(r["distance_m"]), abs=0.1 * n)
     assert 0.0 <= runs["jax"]["stalled_steps_pct"] <= 100.0 and "stalled_steps_pct" not in runs["ipopt"]
+    res = runs["jax"]["qp_residual"]
+    assert set(res) == {"median", "p95", "max"} and 0.0 <= res["median"] <= res["p95"] <= res["max"]
+    assert "qp_residual" not in runs["ipopt"]
+    assert set(summary["fidelity"]["details"]["jax_lap_qp_residual"]) == {"median", "p95", "max"}
     assert runs["distance_ratio_jax_over_ipopt"] > 0
     assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
     return summary
@@ -240,6 +244,8 @@ def test_smoke_run_writes_every_key_with_a_finite_value(tmp_path):
     assert summary["throughput"]["details"]["standin"] is True
     # The stand-in controller iterates nothing (iters = 0): every one of its steps counts as stalled.
     assert summary["fidelity"]["details"]["solo_runs"]["jax"]["stalled_steps_pct"] == 100.0
+    # It solves no QP: its residual is 0 on every solve.
+    assert summary["fidelity"]["details"]["solo_runs"]["jax"]["qp_residual"]["max"] == 0.0
 
 
 @pytest.mark.slow
