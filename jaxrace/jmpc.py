@@ -250,10 +250,10 @@ class JSolution:
       multipliers: the updated augmented-Lagrangian multipliers (N, :data:`NUM_CONSTRAINTS`) for nodes 1..N
         (:attr:`SolverConfig.multipliers`; zeros without it), finite and in ``[0, lam_max]``.
       qp_residual: ``method="sqp"``: how far the fixed budget of QP iterations stopped from the QP's
-        solution: the largest over the SQP iterations, of each iteration's QP whose step was tried. With ``qp_solver="admm"`` the ADMM's
-        primal residual in weighted constraint units (:func:`jaxrace.sqp.qp_admm`); with ``"ipm"`` the
-        interior point method's duality gap in units of the QP's objective (:func:`jaxrace.sqp.qp_ipm`). 0 for
-        the iLQR, which solves no QP.
+        solution, the largest over the SQP iterations (of each iteration's QP whose step was tried). With
+        ``qp_solver="admm"`` the ADMM's primal residual in weighted constraint units
+        (:func:`jaxrace.sqp.qp_admm`); with ``"ipm"`` the interior point method's duality gap in units of the
+        QP's objective (:func:`jaxrace.sqp.qp_ipm`). 0 for the iLQR, which solves no QP.
     """
 
     U: jax.Array
