@@ -299,6 +299,22 @@ def test_ipm_reaches_the_optimum_the_real_time_admm_stops_short_of(circle_loop):
     assert max(admm_gaps) > 1e-3, admm_gaps
 
 
+# --- the solver -------------------------------------------------------------------------------------------
+
+
+def test_solve_keeps_its_invariants(circle_loop):
+    _, xs, sols, _ = circle_loop
+    for s in sols:
+        h = np.asarray(s.merit_history)
+        assert np.all(np.diff(h) <= 0.0), h
+        U, X = np.asarray(s.U), np.asarray(s.X)
+        assert np.all(np.abs(U[:, 0]) <= VP.steer_rate_max * (1 + 1e-6))
+        assert np.all(np.abs(U[:, 1]) <= VP.jerk_max * (1 + 1e-6))
+        assert np.all(np.abs(X[:, 6]) <= VP.steer_max + 1e-6)
+        assert bool(s.finite) and s.multipliers.shape == (N, sqp.NUM_DUALS)
+        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
+
+
 def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
     """``qp_solver="ipm"`` through :func:`jaxrace.jmpc.solve`, three SQP iterations from the circle loop's
     warm starts: the merit never rises and falls on the cold start, the inputs stay in their box, the duals of
