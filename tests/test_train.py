@@ -10,6 +10,7 @@ import dataclasses
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 import test_env  # the stand-ins (tests/ is on sys.path under pytest)
@@ -19,6 +20,7 @@ from train import __main__ as train_main
 from train import config as config_lib
 from train import plot as plot_lib
 from train import run as run_lib
+from train import sac as sac_lib
 
 # --------------------------------------------------------------------------------------------------------
 # Config and CLI
@@ -175,6 +177,16 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     ):
         assert np.isfinite(last[f"episode/{key}"]), key
     assert last["training/gradient_steps"] > 0 and np.isfinite(last["training/critic_loss"])
+
+    # The checkpoint reads back with the signature of a fresh state, weak types included: the resumed session
+    # traces the same chunk program, so it is read from the compilation cache instead of compiled again.
+    _, env = sac_lib.make_env(cfg, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
+    template = jax.eval_shape(sac_lib.Trainer(env, run_lib.settings(cfg)).init, jax.random.PRNGKey(cfg.seed))
+
+    def signature(tree):
+        return [(x.shape, x.dtype, x.weak_type) for x in jax.tree_util.tree_leaves(tree)]
+
+    assert signature(sac_lib.load_state(marker["path"], template)) == signature(template)
 
     # A resume with a changed config is refused, naming the field.
     with pytest.raises(ValueError, match="learning_rate"):
