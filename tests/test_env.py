@@ -108,40 +108,55 @@ def tree_equal(a, b):
 # --------------------------------------------------------------------------------------------------------
 
 
-def first_step_metrics(solve_fn):
-    """The step metrics of one step from a reset, with ``solve_fn`` as both cars' MPC."""
-    env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
-    return jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(env.action_size)).metrics
+def _iterating(*args, **kwargs):
+    """The stand-in solver reporting one accepted iteration and a QP residual of 0.25."""
+    sol = standin_solve(*args, **kwargs)
+    return sol.replace(iters=jnp.ones((), jnp.int32), qp_residual=jnp.asarray(0.25, jnp.float32))
 
 
-def test_stalled_solves_are_counted_apart_from_failed_ones():
+def _failing(*args, **kwargs):
+    """The stand-in solver reporting a non-finite solve with an infinite QP residual."""
+    sol = standin_solve(*args, **kwargs)
+    return sol.replace(qp_residual=jnp.asarray(jnp.inf, jnp.float32), finite=jnp.asarray(False))
+
+
+_FIRST_STEP = {}
+
+
+def first_step_metrics(solve_fn, jitted=None):
+    """The step metrics of one step from a reset, with ``solve_fn`` as both cars' MPC (``jitted``: the module
+    env's compiled ``(reset, step)``, whose solver is the stand-in). Each solver's env compiles once per
+    module."""
+    if solve_fn not in _FIRST_STEP:
+        if jitted is None:
+            env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
+            jitted = jax.jit(env.reset), jax.jit(env.step)
+        reset, step = jitted
+        state = reset(jax.random.PRNGKey(0))
+        _FIRST_STEP[solve_fn] = step(state, jnp.zeros(small_config().action_size))
+    return _FIRST_STEP[solve_fn].metrics
+
+
+def test_stalled_solves_are_counted_apart_from_failed_ones(jitted):
     """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept). The stand-in solver
     iterates nothing (``iters = 0``), so each of its steps is a stall; the same solver reporting one accepted
-    iteration gives none. Neither is a failure (``mpc_fail_*``: a non-finite solve)."""
-
-    def one_iteration(*args, **kwargs):
-        return standin_solve(*args, **kwargs).replace(iters=jnp.ones((), jnp.int32))
-
-    for solve_fn, stalled in ((standin_solve, 1.0), (one_iteration, 0.0)):
-        metrics = first_step_metrics(solve_fn)
+    iteration gives none, and a non-finite solve is a failure (``mpc_fail_*``), never a stall."""
+    for solve_fn, stalled, failed in (
+        (standin_solve, 1.0, 0.0),
+        (_iterating, 0.0, 0.0),
+        (_failing, 0.0, 1.0),
+    ):
+        metrics = first_step_metrics(solve_fn, jitted if solve_fn is standin_solve else None)
         for car in ("ego", "opp"):
             assert float(metrics[f"mpc_stall_{car}_per_step"]) == stalled
-            assert float(metrics[f"mpc_fail_{car}_per_step"]) == 0.0
+            assert float(metrics[f"mpc_fail_{car}_per_step"]) == failed
 
 
-def test_qp_residual_of_finite_solves_is_reported_per_car():
+def test_qp_residual_of_finite_solves_is_reported_per_car(jitted):
     """``mpc_qp_residual_*`` is the solver's :attr:`jaxrace.jmpc.JSolution.qp_residual` on a finite solve and
     0 on a failed one (whose residual means nothing)."""
-
-    def residual(value, finite):
-        def solve(*args, **kwargs):
-            sol = standin_solve(*args, **kwargs)
-            return sol.replace(qp_residual=jnp.asarray(value, jnp.float32), finite=jnp.asarray(finite))
-
-        return solve
-
-    for solve_fn, expected in ((residual(0.25, True), 0.25), (residual(jnp.inf, False), 0.0)):
-        metrics = first_step_metrics(solve_fn)
+    for solve_fn, expected in ((standin_solve, 0.0), (_iterating, 0.25), (_failing, 0.0)):
+        metrics = first_step_metrics(solve_fn, jitted if solve_fn is standin_solve else None)
         for car in ("ego", "opp"):
             assert float(metrics[f"mpc_qp_residual_{car}_per_step"]) == expected
 

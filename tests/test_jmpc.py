@@ -1,9 +1,9 @@
 """Fixed-iteration JAX MPC (jaxrace.jmpc): the problem it solves, its invariants and closed-loop behaviour.
 
 Every test compares against a reference with a tolerance: mpc.total_cost, jax.jacfwd of vehicle.rk4_step,
-the bounds of the problem, the friction-limited speed sqrt(mu g R), the unbatched solve.
+the bounds of the problem, the friction-limited speed sqrt(mu g R).
 All solves share one compiled real-time configuration (3 iterations); a cold start is that solver called
-repeatedly, so the module compiles the solver twice (unbatched and batched).
+repeatedly. The training configuration (SQP), batched and unbatched, is tests/test_sqp.py's.
 """
 
 import math
@@ -194,23 +194,6 @@ def test_compiles_once_for_different_params(straight_run):
         p2 = p.replace(x0=p.x0 + 0.1, ref=p.ref.at[:, 4].set(1.0))
         jmpc.solve_jit(p2, s.U, vehicle.ego_params(mu_f=1.2), CFG, SOLVER)
     assert jmpc.solve_jit._cache_size() == size
-
-
-def test_vmap_equals_unbatched_for_the_training_mpc(circle_run):
-    """The training env's solver (``training_config``, SQP) batched by ``jax.vmap`` equals it lane by lane."""
-    _, _, sols, params = circle_run
-    solver = jmpc.training_config()
-    picks = [5, 20, 40]
-    P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[params[i] for i in picks])
-    Uw = jnp.stack([mpc.shift(sols[i - 1].U) for i in picks])
-    batched = jax.jit(jax.vmap(jmpc.solve, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4))
-    out = batched(P, Uw, VP, CFG, solver)
-    for b, i in enumerate(picks):
-        single = jmpc.solve_jit(params[i], Uw[b], VP, CFG, solver)
-        np.testing.assert_allclose(out.U[b], single.U, rtol=1e-3, atol=1e-4 * 30.0)
-        assert float(out.cost[b] + out.penalty[b]) == pytest.approx(
-            float(single.cost + single.penalty), abs=1e-3
-        )
 
 
 # --- closed loop -------------------------------------------------------------------------------------------

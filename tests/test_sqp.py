@@ -315,6 +315,7 @@ def test_solve_keeps_its_invariants(circle_loop):
         assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
 
 
+@pytest.mark.slow  # ~45 s compiling a second solver; the IPM is opt-in, its QP is tested above
 def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
     """``qp_solver="ipm"`` through :func:`jaxrace.jmpc.solve`, three SQP iterations from the circle loop's
     warm starts: the merit never rises and falls on the cold start, the inputs stay in their box, the duals of
@@ -333,6 +334,23 @@ def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
         assert 0.0 <= float(s.qp_residual) < np.inf
 
 
+def test_vmap_equals_unbatched(circle_loop):
+    """The training env's solver batched by ``jax.vmap`` (as the env runs it, duals included) equals the
+    unbatched solve of the circle loop lane by lane."""
+    starts = warm_starts(circle_loop, (5, 20, 40))[1:]
+    P, Uw, L = (jax.tree_util.tree_map(lambda *a: jnp.stack(a), *part) for part in zip(*starts))
+    batched = jax.jit(jax.vmap(jmpc.solve, in_axes=(0, 0, None, None, None, 0)), static_argnums=(3, 4))
+    out = batched(P, Uw, VP, CFG, SOLVER, L)
+    for b, (p, U, lam) in enumerate(starts):
+        single = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        np.testing.assert_allclose(out.U[b], single.U, rtol=1e-3, atol=1e-4 * 30.0)
+        np.testing.assert_allclose(out.multipliers[b], single.multipliers, rtol=1e-3, atol=1e-3)
+        assert float(out.cost[b] + out.penalty[b]) == pytest.approx(
+            float(single.cost + single.penalty), abs=1e-3
+        )
+
+
+@pytest.mark.slow  # ~45 s compiling a second solver; trust scales are opt-in (default (1.0,))
 def test_more_trust_scales_never_end_at_a_higher_merit(circle_loop):
     """The QPs of trust scales (1, 30) hold the candidates of the single QP of scale 1, so from the same warm
     start the winner's merit can only be lower or equal, and on some of the circle loop's problems the QP of
