@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import os
 import re
 import types
 import typing
@@ -49,10 +50,10 @@ class TrainConfig:
       resets_per_step: reset states generated per step when the bank is short (0: max(1, bank_size / 16)).
       out_dir: directory of metrics.jsonl, learning_curve.png, checkpoints/ and policy.npz.
       export_path: where the final policy is also written ("" = only out_dir/policy.npz).
-      compilation_cache: directory of JAX's persistent compilation cache ("" = off), e.g. .cache/jax: a
-        re-run with the same shapes loads the evaluator and reset programs instead of compiling them (brax's
-        pmapped training epoch is recompiled). XLA:CPU logs a spurious "+prefer-no-gather ... SIGILL"
-        warning for every cache entry it loads.
+      compilation_cache: directory of JAX's persistent compilation cache ("" = off; relative paths are
+        from the working directory): a ``--resume``, or a re-run with the same config, loads the compiled
+        reset and training chunk instead of compiling them again (minutes with the MPC in the loop). XLA:CPU
+        logs a spurious "+prefer-no-gather ... SIGILL" warning for every cache entry it loads.
       env: the environment.
     """
 
@@ -76,7 +77,7 @@ class TrainConfig:
     resets_per_step: int = 0
     out_dir: str = "results/train"
     export_path: str = ""
-    compilation_cache: str = ""
+    compilation_cache: str = os.path.join("build", "jax_cache")
     env: env_lib.EnvConfig = env_lib.EnvConfig()
 
 
