@@ -163,7 +163,7 @@ def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
         assert np.abs(hs[:, ~mask]).max() == 0.0
         assert np.abs(hs[:, 0:2, 0:2]).max() > 0.0
         # The product against the dense one, with the sensitivities of the rollout.
-        Ax, Bx = jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, VP, CFG))(X[:N], V)
+        Ax, Bx = jax.jit(jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, VP, CFG)))(X[:N], V)
         S = np.zeros((N + 1, jmpc.AUG_DIM, 2 * N))
         for k in range(N):
             S[k + 1, :8] = np.asarray(Ax[k], np.float64) @ S[k, :8]
