@@ -285,8 +285,9 @@ def build_parser(defaults: TrainConfig) -> argparse.ArgumentParser:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the latest checkpoint in --out_dir (policy, normaliser and step count; the critic, "
-        "temperature and replay buffer start afresh: brax's SAC checkpoint holds only the policy)",
+        help="continue from the latest checkpoint in --out_dir: it holds the whole training state (networks, "
+        "optimiser moments, temperature, normaliser, env states, key, step count, and the replay buffer unless "
+        f"--no-checkpoint_replay); only {', '.join(RESUME_FREE)} may differ from the interrupted run's",
     )
     groups: dict[str, argparse._ArgumentGroup] = {}
     for name, tp, help_text, owner in _walk(TrainConfig):
