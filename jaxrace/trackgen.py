@@ -738,8 +738,8 @@ def generate(key, cfg: TrackGenConfig) -> track_lib.Track:
 def generate_batch(keys, cfg: TrackGenConfig, with_info: bool = False):
     """``jax.vmap`` of :func:`generate` (or, ``with_info``, of :func:`generate_with_info`) over keys (B,):
     a Track with (B, n_samples) leaves (and info with a leading B axis). Jitted, ``cfg`` and ``with_info``
-    static: it compiles once per (B, cfg, with_info); called eagerly unjitted, the same batch of 64 took 31 s
-    against 11 s here, most of it dispatching the generator's operations one by one."""
+    static, so it compiles once per (B, cfg, with_info). A first batch of 64 from a cold start takes 11 s;
+    without the jit it took 31 s, most of it dispatching the generator's operations one by one."""
     fn = generate_with_info if with_info else generate
     return jax.vmap(lambda k: fn(k, cfg))(keys)
 

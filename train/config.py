@@ -52,8 +52,9 @@ class TrainConfig:
       export_path: where the final policy is also written ("" = only out_dir/policy.npz).
       compilation_cache: directory of JAX's persistent compilation cache ("" = off; relative paths are
         from the working directory): a ``--resume``, or a re-run with the same config, loads the compiled
-        reset and training chunk instead of compiling them again (minutes with the MPC in the loop). XLA:CPU
-        logs a spurious "+prefer-no-gather ... SIGILL" warning for every cache entry it loads.
+        reset and training chunk instead of compiling them again; tracing remains (the smoke preset's
+        resumed first chunk: 50 s against 101 s). XLA:CPU logs a spurious "+prefer-no-gather ... SIGILL"
+        warning for every cache entry it loads.
       env: the environment.
     """
 

@@ -208,9 +208,9 @@ class Trainer:
         env_state = jax.jit(self.env.reset)(jax.random.split(k_env, self.s.num_envs))
         carry = Carry(training=training, env_state=env_state, buffer=self.replay.init(k_rb), key=k_run)
         # The chunk donates its input: give every leaf its own buffer (target_q_params starts as q_params).
-        # The explicit dtype also makes every leaf strongly typed (brax's normaliser holds ``std_eps`` as a Python
-        # float, weakly typed): a state read back from a checkpoint is strongly typed, and any difference of signature
-        # would make a resumed session recompile the chunk instead of reading it from the compilation cache.
+        # The explicit dtype also makes every leaf strongly typed (brax's normaliser holds ``std_eps`` as a
+        # Python float, weakly typed): a state read back from a checkpoint is strongly typed, and any difference
+        # of signature would make a resumed session recompile the chunk instead of loading it from the cache.
         return jax.tree_util.tree_map(lambda x: jnp.array(x, dtype=jnp.asarray(x).dtype, copy=True), carry)
 
     # -- one SGD step (brax's sgd_step) ---------------------------------------------------------------------
