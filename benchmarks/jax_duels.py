@@ -4,16 +4,14 @@
 JAX env (:class:`jaxrace.env.RaceEnv`: the 3-iteration JAX MPC for both cars, the env's opponent). This
 part of the ``fidelity`` section starts the env from each segment's start states of
 :func:`eval.closed_loop.start_states` on the same track and steps it with the committed policy (``proposed``)
-and with J_ref off (``benchmark``: ``lambda_ref`` 1e-9, the env requires it positive) until the episode ends,
-as training would: by an overtake (the opponent ahead by ``ds_pass`` for ``t_hold``), a collision, the ego
-or the opponent off the track, or the 200-step limit. How each duel ends says how far the training world is
-from the evaluation world, where (``make eval``) the same starts end in overtakes, almost never in a
-collision or off the track.
+and with J_ref off (``benchmark``: the env step's ``jref_scale`` 0, exactly ``lambda_ref = 0``; one compiled
+step serves both controllers) until the episode ends, as training would: by an overtake (the opponent ahead
+by ``ds_pass`` for ``t_hold``), a collision, the ego or the opponent off the track, or the 200-step limit.
+How each duel ends says how far the training world is from the evaluation world, where (``make eval``) the
+same starts end in overtakes, almost never in a collision or off the track.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -47,34 +45,42 @@ def run(
     from jaxrace import policy as policy_lib
 
     pol = policy_lib.load(policy_path)
+    cfg = pol.env_cfg
     track64 = trackio.load(track_name)
     track = _f32(track64)
     segs = [g for g in trackio.load_segments(track_name) if segments is None or g.id in segments]
+    env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
+    reset, step, act = jax.jit(env.reset), jax.jit(env.step), pol.act_jax
+
+    @jax.jit
+    def start(st, xe, xo):
+        """The reset state ``st`` with both cars placed at eval's start states (neutral warm starts)."""
+        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
+        opp, fr_o = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
+        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
+        obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
+        return st.replace(obs=obs, info={**st.info, "race": race})
+
+    steps = max_steps or cfg.episode_steps
+    st0 = reset(jax.random.PRNGKey(0))
+    starts = {
+        int(g.id): closed_loop.start_states(track64, g.start_s, cfg.ego_vehicle, cfg.opp_vehicle)
+        for g in segs
+    }
     out = {}
-    for name in ("benchmark", "proposed"):
-        cfg = pol.env_cfg
-        if name == "benchmark":
-            cfg = dataclasses.replace(cfg, ego_mpc=dataclasses.replace(cfg.ego_mpc, lambda_ref=1e-9))
-        env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
-        reset, step, act = jax.jit(env.reset), jax.jit(env.step), pol.act_jax
-        steps = max_steps or cfg.episode_steps
+    for name, jref_scale in (("benchmark", 0.0), ("proposed", 1.0)):
+        jref_scale = jnp.asarray(jref_scale, jnp.float32)
         per = {}
-        for g in segs:
-            st = reset(jax.random.PRNGKey(0))
-            xe, xo = closed_loop.start_states(track64, g.start_s, cfg.ego_vehicle, cfg.opp_vehicle)
-            ego, fr_e = env._car(track, jnp.asarray(xe, jnp.float32), cfg.ego_mpc, cfg.ego_solver)
-            opp, fr_o = env._car(track, jnp.asarray(xo, jnp.float32), cfg.opp_mpc, cfg.opp_solver)
-            race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
-            obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
-            st = st.replace(obs=obs, info={**st.info, "race": race})
+        for gid, (xe, xo) in starts.items():
+            st = start(st0, jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32))
             end, n = "survived", steps
             for t in range(steps):
-                st = step(st, act(st.obs))
+                st = step(st, act(st.obs), jref_scale)
                 if float(st.done):
                     hit = [k for k in ENDS if float(st.metrics[k]) > 0]
                     end, n = (hit[0] if hit else "other"), t + 1
                     break
-            per[int(g.id)] = [n, end]
+            per[gid] = [n, end]
         ends = [e for _, e in per.values()]
         out[name] = {
             "duels": len(per),

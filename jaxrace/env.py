@@ -553,7 +553,7 @@ class RaceEnv(brax_base.Env):
         c = self.cfg
         return dataclasses.replace(c.opp_mpc, lambda_ref=1.0) if c.opp_attack else c.opp_mpc
 
-    def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action):
+    def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action, jref_scale=1.0):
         """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
         then the opponent's (a preview of the ego's NEW plan). A non-finite solution falls back to the
         shifted previous plan. Returns ``((params, sol, U, X) ego, (params, sol, U, X) opponent)``.
@@ -574,6 +574,8 @@ class RaceEnv(brax_base.Env):
             cfg.refs,
             cfg.ego_vehicle,
         )
+        if not (isinstance(jref_scale, float) and jref_scale == 1.0):
+            p_e = p_e.replace(ref=p_e.ref.at[:, 4].multiply(jnp.asarray(jref_scale, p_e.ref.dtype)))
         # The opponent's attack (passing-side bias): on within the attack window, on a heuristic side.
         gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
         attack_on = references.attacking(gap, cfg.passing) & cfg.opp_attack
@@ -657,9 +659,16 @@ class RaceEnv(brax_base.Env):
         return jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
 
     # -- step -----------------------------------------------------------------------------------------------
-    def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+    def step(
+        self, state: brax_base.State, action: jax.Array, jref_scale: float | jax.Array = 1.0
+    ) -> brax_base.State:
         """One control step (module docstring). A non-finite result ends the episode with zero reward and
-        a finite observation; ``metrics["nan"] = 1`` marks it."""
+        a finite observation; ``metrics["nan"] = 1`` marks it.
+
+        ``jref_scale`` multiplies the ego's J_ref (its reference points' activity column): 1, the default
+        and what training uses, is the configured problem; 0 is the benchmark controller (no J_ref, the
+        policy's action has no effect), exactly as ``lambda_ref = 0``. Passed as an array under ``jax.jit``
+        it is a runtime value, so one compiled step serves both controllers."""
         cfg = self.cfg
         race: RaceState = state.info["race"]
         track, ego, opp = race.track, race.ego, race.opp
@@ -668,7 +677,9 @@ class RaceEnv(brax_base.Env):
         fr_e = track_lib.frenet_state(track, ego.x, ego.s)
         fr_o = track_lib.frenet_state(track, opp.x, opp.s)
 
-        (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o) = self._plan(track, ego, opp, fr_e, fr_o, action)
+        (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o) = self._plan(
+            track, ego, opp, fr_e, fr_o, action, jref_scale
+        )
 
         # Simulator: 10 RK4 sub-steps of 0.01 s per car.
         xe_next, ue = simulate(ego.x, U_e[0], cfg.ego_vehicle, cfg.dt, cfg.sim_substeps)
@@ -754,16 +765,7 @@ class RaceEnv(brax_base.Env):
             "track_end": f32(track_end),
             "nan": (~finite).astype(jnp.float32),
             "delta_s_per_step": f32(lead),
-            "mpc_fail_ego_per_step": (~sol_e.finite).astype(jnp.float32),
-            "mpc_fail_opp_per_step": (~sol_o.finite).astype(jnp.float32),
-            "mpc_stall_ego_per_step": sol_e.stalled.astype(jnp.float32),
-            "mpc_stall_opp_per_step": sol_o.stalled.astype(jnp.float32),
-            "mpc_qp_residual_ego_per_step": jnp.where(sol_e.finite, sol_e.qp_residual, 0.0).astype(
-                jnp.float32
-            ),
-            "mpc_qp_residual_opp_per_step": jnp.where(sol_o.finite, sol_o.qp_residual, 0.0).astype(
-                jnp.float32
-            ),
+            **solver_metrics(sol_e, sol_o),
         }
         return state.replace(
             obs=jnp.where(finite, obs, jnp.where(jnp.isfinite(state.obs), state.obs, 0.0)),
@@ -773,6 +775,22 @@ class RaceEnv(brax_base.Env):
             metrics={**state.metrics, **step_metrics},
             info={**state.info, "race": _where_tree(finite, new_race, race)},
         )
+
+
+def solver_metrics(sol_e: jmpc.JSolution, sol_o: jmpc.JSolution) -> dict:
+    """The step's solver metrics of both cars' solves (``ego``, ``opp``), float32 scalars: ``mpc_fail_*`` 1
+    for a non-finite solve (the env applies the shifted previous plan), ``mpc_stall_*`` 1 for a finite solve
+    that accepted no iteration (:attr:`jaxrace.jmpc.JSolution.stalled`; a failure is never a stall), and
+    ``mpc_qp_residual_*`` the solve's :attr:`~jaxrace.jmpc.JSolution.qp_residual`, 0 on a failed solve
+    (whose residual means nothing)."""
+    out = {}
+    for car, sol in (("ego", sol_e), ("opp", sol_o)):
+        out[f"mpc_fail_{car}_per_step"] = (~sol.finite).astype(jnp.float32)
+        out[f"mpc_stall_{car}_per_step"] = sol.stalled.astype(jnp.float32)
+        out[f"mpc_qp_residual_{car}_per_step"] = jnp.where(sol.finite, sol.qp_residual, 0.0).astype(
+            jnp.float32
+        )
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -108,57 +108,47 @@ def tree_equal(a, b):
 # --------------------------------------------------------------------------------------------------------
 
 
-def _iterating(*args, **kwargs):
-    """The stand-in solver reporting one accepted iteration and a QP residual of 0.25."""
-    sol = standin_solve(*args, **kwargs)
-    return sol.replace(iters=jnp.ones((), jnp.int32), qp_residual=jnp.asarray(0.25, jnp.float32))
+def _solution(iters, finite, qp_residual):
+    """A JSolution of the training horizon with the given ``iters``, ``finite`` and ``qp_residual``."""
+    n = small_config().ego_mpc.horizon
+    zero = jnp.zeros((), jnp.float32)
+    return jmpc.JSolution(
+        U=jnp.zeros((n, 2)), X=jnp.zeros((n + 1, 8)), cost=zero, penalty=zero, max_violation=zero,
+        iters=jnp.asarray(iters, jnp.int32), converged=jnp.asarray(True), finite=jnp.asarray(finite),
+        merit_history=jnp.zeros(iters + 1), multipliers=jnp.zeros((n, 1)),
+        qp_residual=jnp.asarray(qp_residual, jnp.float32),
+    )  # fmt: skip
 
 
-def _failing(*args, **kwargs):
-    """The stand-in solver reporting a non-finite solve with an infinite QP residual."""
-    sol = standin_solve(*args, **kwargs)
-    return sol.replace(qp_residual=jnp.asarray(jnp.inf, jnp.float32), finite=jnp.asarray(False))
+def test_solver_metrics_count_stalls_apart_from_failures():
+    """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept); a non-finite solve is
+    a failure (``mpc_fail_*``), never a stall. ``mpc_qp_residual_*`` is the solve's residual on a finite solve
+    and 0 on a failed one (whose residual means nothing). Each car's entries come from its own solve."""
+    cases = {  # name: (solution, stall, fail, residual)
+        "stalled": (_solution(0, True, 0.5), 1.0, 0.0, 0.5),
+        "iterating": (_solution(1, True, 0.25), 0.0, 0.0, 0.25),
+        "failed": (_solution(0, False, jnp.inf), 0.0, 1.0, 0.0),
+    }
+    for name_e, (sol_e, *want_e) in cases.items():
+        for name_o, (sol_o, *want_o) in cases.items():
+            m = env_lib.solver_metrics(sol_e, sol_o)
+            assert {k for k in m} <= set(env_lib.METRIC_NAMES)
+            for car, (stall, fail, residual) in (("ego", want_e), ("opp", want_o)):
+                got = (m[f"mpc_stall_{car}_per_step"], m[f"mpc_fail_{car}_per_step"],
+                       m[f"mpc_qp_residual_{car}_per_step"])  # fmt: skip
+                assert [float(g) for g in got] == [stall, fail, residual], (name_e, name_o, car)
+                assert all(g.dtype == jnp.float32 and g.shape == () for g in got)
 
 
-_FIRST_STEP = {}
-
-
-def first_step_metrics(solve_fn, jitted=None):
-    """The step metrics of one step from a reset, with ``solve_fn`` as both cars' MPC (``jitted``: the module
-    env's compiled ``(reset, step)``, whose solver is the stand-in). Each solver's env compiles once per
-    module."""
-    if solve_fn not in _FIRST_STEP:
-        if jitted is None:
-            env = env_lib.RaceEnv(small_config(), solve_fn=solve_fn, track_fn=standin_track)
-            jitted = jax.jit(env.reset), jax.jit(env.step)
-        reset, step = jitted
-        state = reset(jax.random.PRNGKey(0))
-        _FIRST_STEP[solve_fn] = step(state, jnp.zeros(small_config().action_size))
-    return _FIRST_STEP[solve_fn].metrics
-
-
-def test_stalled_solves_are_counted_apart_from_failed_ones(jitted):
-    """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept). The stand-in solver
-    iterates nothing (``iters = 0``), so each of its steps is a stall; the same solver reporting one accepted
-    iteration gives none, and a non-finite solve is a failure (``mpc_fail_*``), never a stall."""
-    for solve_fn, stalled, failed in (
-        (standin_solve, 1.0, 0.0),
-        (_iterating, 0.0, 0.0),
-        (_failing, 0.0, 1.0),
-    ):
-        metrics = first_step_metrics(solve_fn, jitted if solve_fn is standin_solve else None)
-        for car in ("ego", "opp"):
-            assert float(metrics[f"mpc_stall_{car}_per_step"]) == stalled
-            assert float(metrics[f"mpc_fail_{car}_per_step"]) == failed
-
-
-def test_qp_residual_of_finite_solves_is_reported_per_car(jitted):
-    """``mpc_qp_residual_*`` is the solver's :attr:`jaxrace.jmpc.JSolution.qp_residual` on a finite solve and
-    0 on a failed one (whose residual means nothing)."""
-    for solve_fn, expected in ((standin_solve, 0.0), (_iterating, 0.25), (_failing, 0.0)):
-        metrics = first_step_metrics(solve_fn, jitted if solve_fn is standin_solve else None)
-        for car in ("ego", "opp"):
-            assert float(metrics[f"mpc_qp_residual_{car}_per_step"]) == expected
+def test_step_reports_the_solver_metrics_of_both_solves(jitted):
+    """The env's step carries :func:`jaxrace.env.solver_metrics` of its solves: the stand-in solver iterates
+    nothing (``iters = 0``) and solves no QP, so each of its steps is a stall with residual 0, not a failure."""
+    reset, step = jitted
+    metrics = step(reset(jax.random.PRNGKey(0)), jnp.zeros(small_config().action_size)).metrics
+    for car in ("ego", "opp"):
+        assert float(metrics[f"mpc_stall_{car}_per_step"]) == 1.0
+        assert float(metrics[f"mpc_fail_{car}_per_step"]) == 0.0
+        assert float(metrics[f"mpc_qp_residual_{car}_per_step"]) == 0.0
 
 
 def test_shapes_and_determinism(env, jitted):
@@ -704,10 +694,12 @@ def test_real_mpc_env_runs_finite_episodes():
     assert vehicle.STATE_DIM == s.info["race"].ego.x.shape[-1]
 
 
-def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan():
-    """With SolverConfig.multipliers each car's solve receives the previous solve's multipliers, shifted by
-    one node; a failed solve hands on zeros. A stand-in returns ``lam + node index + 1`` so the plumbing is
-    visible."""
+@pytest.fixture(scope="module")
+def probe():
+    """A stand-in env whose solver makes its inputs visible, compiled once: with SolverConfig.multipliers
+    on, it returns ``lam + node index + 1`` as the multipliers, and as its QP residual the total activity of
+    the reference points it was given (``sum ref[:, 4]``). Returns ``(env, reset, step, seen)``: the jitted
+    reset and step (``jref_scale`` a runtime argument), and whether each solve received multipliers."""
     cfg0 = small_config()
     solver = dataclasses.replace(cfg0.ego_solver, multipliers=True)
     cfg = dataclasses.replace(cfg0, ego_solver=solver, opp_solver=solver)
@@ -718,15 +710,24 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan()
         sol = standin_solve(params, U_warm, vp, mcfg, solver_cfg)
         seen.append(lam is not None)
         bump = jnp.arange(1.0, N + 1.0)[:, None] * jnp.ones((1, jmpc.NUM_CONSTRAINTS))
-        return sol.replace(multipliers=lam + bump)
+        return sol.replace(multipliers=lam + bump, qp_residual=jnp.sum(params.ref[:, 4]))
 
     env = env_lib.RaceEnv(cfg, solve_fn=solve, track_fn=standin_track)
-    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    step = jax.jit(env.step)
+    return env, jax.jit(env.reset), lambda s, a, scale=1.0: step(s, a, jnp.float32(scale)), seen
+
+
+def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan(probe):
+    """With SolverConfig.multipliers each car's solve receives the previous solve's multipliers, shifted by
+    one node; a failed solve hands on zeros. The stand-in returns ``lam + node index + 1`` so the plumbing is
+    visible."""
+    env, reset, step, seen = probe
+    N = env.cfg.ego_mpc.horizon
+    s = reset(jax.random.PRNGKey(3))
     for car in (s.info["race"].ego, s.info["race"].opp):
         assert (
             car.lam_warm.shape == (N, jmpc.NUM_CONSTRAINTS) and float(jnp.max(jnp.abs(car.lam_warm))) == 0.0
         )
-    step = jax.jit(env.step)
     a = jnp.zeros(env.action_size)
     s1 = step(s, a)
     s2 = step(s1, a)
@@ -744,3 +745,16 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan()
         multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)), qp_residual=z,
     )  # fmt: skip
     assert float(jnp.max(jnp.abs(env_lib.next_multipliers(bad)))) == 0.0
+
+
+def test_jref_scale_switches_only_the_egos_reference_points_off(probe):
+    """``step(state, action, jref_scale)``: 1 hands the ego's solve its active reference points, 0 none (the
+    benchmark controller, as ``lambda_ref = 0``); the opponent's problem is the same under both. One compiled
+    step serves both values."""
+    env, reset, step, _ = probe
+    s = reset(jax.random.PRNGKey(5))
+    a = jnp.full(env.action_size, 0.5)
+    on, off = step(s, a, 1.0).metrics, step(s, a, 0.0).metrics
+    assert float(on["mpc_qp_residual_ego_per_step"]) == env.cfg.ego_mpc.num_refs  # every point active
+    assert float(off["mpc_qp_residual_ego_per_step"]) == 0.0
+    assert float(on["mpc_qp_residual_opp_per_step"]) == float(off["mpc_qp_residual_opp_per_step"])
