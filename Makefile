@@ -24,10 +24,14 @@ help:
 	@echo "make bench      speed and fidelity benchmarks -> results/bench/"
 	@echo "make tracks     rebuild tracks/*.csv from ../shared/data (needs the raw data)"
 
+# uv (pinned, from PyPI like everything else) installs what pyproject.toml lists: 21 s against pip's 97 s for
+# a fresh .venv here, most of the difference pip's resolver and its byte-compiling of every installed module.
+UV_VERSION := 0.13.15
+
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
+	$(VENV)/bin/uv pip install --quiet --python $(PY) -e '.[dev]'
 	touch $(STAMP)
 
 venv: $(STAMP)
