@@ -599,7 +599,15 @@ def test_fused_and_separate_solves_agree(env):
     np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.passing.side_offset_m, atol=0.05)
 
 
-def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env):
+@pytest.fixture(scope="module")
+def attack_only(env):
+    """The module env without ``opp_choose`` (the attack solve alone) and its jitted ``_plan``, compiled once."""
+    e = env_lib.RaceEnv(dataclasses.replace(env.cfg, opp_choose=False), solve_fn=standin_solve,
+                        track_fn=standin_track)  # fmt: skip
+    return e, jax.jit(e._plan)
+
+
+def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack_only):
     """opp_choose: of the follow and the attack solve, the plan with the lower J + P with J_ref switched off
     is applied; the bias itself never decides, and a non-finite candidate never wins."""
     cfg = env.cfg
@@ -607,10 +615,7 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env):
     tr = race.track
     fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
     a = jnp.zeros(env.action_size)
-    attack_env = env_lib.RaceEnv(
-        dataclasses.replace(cfg, opp_choose=False), solve_fn=standin_solve, track_fn=standin_track
-    )
-    attack = jax.jit(attack_env._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)[1]
+    attack = attack_only[1](tr, race.ego, race.opp, fr_e, fr_o, a)[1]
     assert np.all(np.asarray(attack[0].ref[:, 4]) == 1.0)  # the biased problem
     vp, mcfg = cfg.opp_vehicle, env._opp_solve_cfg()
     # A worse follow plan: the same problem, the opponent braking hard instead.
@@ -635,30 +640,27 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env):
     np.testing.assert_array_equal(np.asarray(choose([follow, broken])[2]), np.asarray(U_bad))
 
 
-def test_opponent_attacks_only_within_the_window(env):
+def test_opponent_attacks_only_within_the_window(attack_only):
     """Out of the attack window (60 m behind) the opponent's reference block is inactive; with
     ``opp_attack=False`` it is inactive everywhere."""
-    cfg = dataclasses.replace(
-        env.cfg, opp_choose=False
-    )  # the attack solve alone (the stand-in ignores J_ref)
-    env = env_lib.RaceEnv(cfg, solve_fn=standin_solve, track_fn=standin_track)
+    env, plan = attack_only  # the attack solve alone (the stand-in ignores J_ref)
     a = jnp.zeros(env.action_size)
 
-    def opp_ref(e, gap):
+    def opp_ref(e, gap, plan):
         race = handmade_state(e, 100.0, 0.0, 100.0 - gap, 0.0).info["race"]
         tr = race.track
         fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
-        return np.asarray(jax.jit(e._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)[1][0].ref)
+        return np.asarray(plan(tr, race.ego, race.opp, fr_e, fr_o, a)[1][0].ref)
 
-    assert np.all(opp_ref(env, 60.0)[:, 4] == 0.0)
-    near = opp_ref(env, 10.0)
+    assert np.all(opp_ref(env, 60.0, plan)[:, 4] == 0.0)
+    near = opp_ref(env, 10.0, plan)
     assert np.all(near[:, 4] == 1.0)
     # Level with the ego's line, the opponent takes the side with more room (equal here: left).
     assert np.all(near[:, 1] > 2.0)
     calm = env_lib.RaceEnv(
-        dataclasses.replace(cfg, opp_attack=False), solve_fn=standin_solve, track_fn=standin_track
+        dataclasses.replace(env.cfg, opp_attack=False), solve_fn=standin_solve, track_fn=standin_track
     )
-    assert np.all(opp_ref(calm, 10.0)[:, 4] == 0.0)
+    assert np.all(opp_ref(calm, 10.0, jax.jit(calm._plan))[:, 4] == 0.0)
 
 
 def test_passing_side_rule():
