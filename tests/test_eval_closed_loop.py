@@ -134,11 +134,20 @@ def _cli(*args, tmp_path):
         (("--solve-limit-ms", "0"), "--solve-limit-ms 0.0: expected a positive"),
     ],
 )
-def test_bad_cli_input_exits_nonzero_and_writes_nothing(args, message, tmp_path):
-    proc, out = _cli(*args, tmp_path=tmp_path)
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr, proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_bad_cli_input_exits_nonzero_and_writes_nothing(args, message, tmp_path, capsys):
+    """``eval.__main__.main`` in this process (the entry point's own subprocess runs in the corrupt-policy and
+    ``--help`` tests): exit status 2 and a message naming the input, raised as nothing, written as nothing."""
+    from eval import __main__ as eval_main
+
+    out = tmp_path / "out"
+    x64 = jax.config.jax_enable_x64  # main switches float64 on for the closed loop
+    try:
+        rc = eval_main.main([*args, "--out", str(out), "--no-laps", "--no-plots"])
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert message in err, err
     assert not out.exists()
     assert not any(tmp_path.iterdir())  # no temporary folder left behind either
 
