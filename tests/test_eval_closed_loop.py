@@ -148,6 +148,7 @@ def test_bad_cli_input_exits_nonzero_and_writes_nothing(args, message, tmp_path,
     err = capsys.readouterr().err
     assert rc == 2, err
     assert message in err, err
+    assert "Traceback" not in err  # no traceback printed, even one that was caught
     assert not out.exists()
     assert not any(tmp_path.iterdir())  # no temporary folder left behind either
 
