@@ -387,16 +387,20 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
                 return qp_ipm(*args, solver)
             return qp_admm(*args, y_rows, y_box, solver)
 
-        dvs, yrs, ybs, ress = jax.vmap(qp)(trust)  # one QP per trust scale
+        # One QP per trust scale. A single one is called directly: under an outer vmap (the env's lanes)
+        # a vmap over a size-1 axis made the ADMM's matrix-vector products about 2x slower on XLA:CPU.
+        if trust.shape[0] == 1:
+            dvs, yrs, ybs, ress = (a[None] for a in qp(trust[0]))
+        else:
+            dvs, yrs, ybs, ress = jax.vmap(qp)(trust)
         zk, zK = zeros_k, zeros_K
 
         def cand(dv, a):
             return jmpc._forward(0.0, X, V + a * dv.reshape(N, NU), zk, zK, x0, v_prev, scale, vp, cfg)
 
-        # Candidates (trust scale, step length), flattened trust-major.
-        Xc, Vc = jax.vmap(lambda dv: jax.vmap(lambda a: cand(dv, a))(alphas))(dvs)
-        Xc = Xc.reshape((-1,) + Xc.shape[2:])
-        Vc = Vc.reshape((-1,) + Vc.shape[2:])
+        # Candidates (trust scale, step length), flattened trust-major, in one vmap.
+        na = alphas.shape[0]
+        Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
         Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
         Mc = Jc + Pc
         good = (
@@ -424,7 +428,7 @@ def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSol
 
     init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
     (X, V, J, P, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
-        iteration, init, None, length=solver.iterations
+        iteration, init, None, length=solver.iterations, unroll=solver.iterations == 1
     )
     U = V * scale
     g_sol = jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
