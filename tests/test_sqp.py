@@ -2,17 +2,17 @@
 closed loop it drives.
 
 References: numpy's eigendecomposition, finite differences of the RK4 rollout, jax.grad of the objective, a
-slack formulation of the QP solved by scipy's SLSQP, the friction-limited speed sqrt(mu g R).
+slack formulation of the QP solved by qpOASES (CasADi), the friction-limited speed sqrt(mu g R).
 """
 
 import dataclasses
 import math
 
+import casadi as ca
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import optimize
 
 from jaxrace import env as env_lib
 from jaxrace import jmpc, mpc, sqp, vehicle
@@ -177,30 +177,23 @@ def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
 
 
 def _reference_qp(H, g, A, c, lo, hi, solver):
-    """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved by SLSQP in the
-    variables ``y = x / D`` (``D = diag(H)^-1/2``; SLSQP's line search fails on the unscaled problem)."""
+    """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved exactly by the
+    active-set solver qpOASES (CasADi's ``conic``) in the variables ``y = x / D`` (``D = diag(H)^-1/2``).
+    (SLSQP stopped with "Positive directional derivative for linesearch" at this optimum on an AMD EPYC,
+    though it passed on a Xeon: its verdict hangs on the BLAS's rounding.)"""
     n, m = H.shape[0], A.shape[0]
     D = 1.0 / np.sqrt(np.diag(H))
     Hs, gs, As = D[:, None] * H * D[None, :], D * g, A * D[None, :]
-
-    def f(z):
-        y, t = z[:n], z[n:]
-        return 0.5 * y @ Hs @ y + gs @ y + solver.l1_weight * t.sum() + 0.5 * solver.w_penalty * t @ t
-
-    def jac(z):
-        y, t = z[:n], z[n:]
-        return np.concatenate([Hs @ y + gs, solver.l1_weight + solver.w_penalty * t])
-
-    cons = {
-        "type": "ineq",
-        "fun": lambda z: z[n:] - (c + As @ z[:n]),
-        "jac": lambda z: np.hstack([-As, np.eye(m)]),
-    }
-    bounds = [(a / d, b / d) for a, b, d in zip(lo, hi, D)] + [(0.0, None)] * m
-    r = optimize.minimize(f, np.zeros(n + m), jac=jac, bounds=bounds, constraints=[cons], method="SLSQP",
-                          options={"maxiter": 1000, "ftol": 1e-10})  # fmt: skip
-    assert r.success, r.message
-    return D * r.x[:n], r.fun
+    Hb = np.zeros((n + m, n + m))
+    Hb[:n, :n], Hb[n:, n:] = Hs, solver.w_penalty * np.eye(m)
+    gb = np.concatenate([gs, np.full(m, solver.l1_weight)])
+    Ab = np.hstack([-As, np.eye(m)])  # t - A y >= c
+    qp = ca.conic("reference", "qpoases", {"h": ca.DM(Hb).sparsity(), "a": ca.DM(Ab).sparsity()},
+                  {"printLevel": "none", "error_on_fail": False})  # fmt: skip
+    r = qp(h=Hb, g=gb, a=Ab, lba=c, uba=np.inf, lbx=np.concatenate([lo / D, np.zeros(m)]),
+           ubx=np.concatenate([hi / D, np.full(m, np.inf)]))  # fmt: skip
+    assert qp.stats()["success"], qp.stats()["return_status"]
+    return D * np.asarray(r["x"]).ravel()[:n], float(r["cost"])
 
 
 def _random_qp(infeasible):
@@ -237,7 +230,7 @@ def _qp(qp_solver, iterations, H, g, A, c, lo, hi):
 @pytest.mark.parametrize(("qp_solver", "iterations"), [("admm", 400), ("ipm", SOLVER.ipm_iterations)])
 def test_qp_solvers_solve_the_qp_a_reference_solver_solves(qp_solver, iterations, infeasible):
     """The ADMM converged (400 iterations, not its real-time budget) and the interior point method at its
-    default budget reach SLSQP's optimum; the residual each reports is small there and over 100x larger after
+    default budget reach qpOASES's optimum; the residual each reports is small there and over 100x larger after
     three iterations."""
     H, g, A, c, lo, hi = _random_qp(infeasible)
     x, res = _qp(qp_solver, iterations, H, g, A, c, lo, hi)
