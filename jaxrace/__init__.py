@@ -7,7 +7,11 @@ Modules (import the module, not its names):
 * :mod:`jaxrace.track` — the ``Track`` pytree and its Frenet frame (seed eq. (5)–(6)).
 """
 
-from jaxrace import backend, track, vehicle
+from jaxrace import _quiet
+
+_quiet.install()  # before anything imports brax (module docstring of jaxrace._quiet)
+
+from jaxrace import backend, track, vehicle  # noqa: E402
 
 __all__ = ["backend", "track", "vehicle"]
 __version__ = "0.1.0"

@@ -160,6 +160,7 @@ def test_corrupt_policy_file_exits_nonzero(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "policy" in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()
+    assert "warp" not in proc.stdout  # brax imported; mujoco's "Failed to import warp" lines silenced
 
 
 def test_help_lists_every_option():
