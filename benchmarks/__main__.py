@@ -106,9 +106,7 @@ def run(cfg) -> dict:
     section("solve_time", solve_time)
     section("fidelity", fidelity)
     section("memory", mem)
-    fatrop = (summary.get("solve_time") or {}).get("fatrop") or {}
-    if isinstance(fatrop, dict) and "status" in fatrop:
-        notes.append(f"FATROP: {fatrop['status']}")
+    # FATROP's status is a line of its own in table.md (benchmarks.report.table), not a note.
     spread = ((summary.get("fidelity") or {}).get("details") or {}).get("spread") or {}
     own = spread.get("jax_own_cost_vs_total_cost_rel_median")
     if isinstance(own, float) and own > 1e-3:
