@@ -106,7 +106,8 @@ def table_md(summary: dict) -> str:
         "friction utilisation of the ego. Solve: mean ego MPC solve time per step (wall clock; the step-0 "
         f"initialisation solve, made before the clock starts, is excluded). Each solve is bounded to {limit:g} ms "
         f"of CPU time{limit_note}; on a loaded machine "
-        "wall time exceeds CPU time, both are listed below.",
+        "wall time exceeds CPU time, both are listed below. The opponent's time per step is the sum of its "
+        "solves: up to three within its attack range (follow, and one passing candidate per side).",
         "",
         "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | min gap (m) | "
         "ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max (CPU mean) |",
