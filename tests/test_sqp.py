@@ -180,7 +180,7 @@ def _reference_qp(H, g, A, c, lo, hi, solver):
     """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved exactly by the
     active-set solver qpOASES (CasADi's ``conic``) in the variables ``y = x / D`` (``D = diag(H)^-1/2``).
     (SLSQP stopped with "Positive directional derivative for linesearch" at this optimum on an AMD EPYC,
-    though it passed on a Xeon: its verdict hangs on the BLAS's rounding.)"""
+    though it passed on a Xeon: its verdict differed between the two CPUs.)"""
     n, m = H.shape[0], A.shape[0]
     D = 1.0 / np.sqrt(np.diag(H))
     Hs, gs, As = D[:, None] * H * D[None, :], D * g, A * D[None, :]
