@@ -21,6 +21,7 @@ Progress ``s`` is unwrapped arc length measured from the ego's start (the oppone
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 
@@ -514,12 +515,26 @@ def run_task(task: dict, progress=None) -> dict:
     ctrl = make_controller(task["controller"], cars, task["policy"], s_origin=seg.start_s)
     rec = run_duel(cars, ctrl, seg.start_s, sim, progress=progress)
     summary = summarize(rec, cars, sim)
+    summary["fallback_status"] = fallback_statuses(rec, "ego")
+    summary["fallback_status_opponent"] = fallback_statuses(rec, "opp")
     summary["mean_iters"] = float(np.mean(rec["iters_ego"][1:]))
     summary["mean_iters_opponent"] = float(np.mean(rec["iters_opp"][1:]))
     summary["cpu_ms"] = _stats(rec["cpu_ms_ego"][1:])
     summary["cpu_ms_opponent"] = _stats(rec["cpu_ms_opp"][1:])
     summary["wall_s"] = time.perf_counter() - t0
     return {"task": task, "result": summary, "record": rec}
+
+
+def fallback_statuses(record: dict, car: str) -> dict[str, int]:
+    """Why a run's solves fell back: the status of every step of ``car`` (``"ego"`` or ``"opp"``) whose
+    applied plan was a fallback, counted (IPOPT's ``Maximum_CpuTime_Exceeded``: the solve ran out of its time
+    bound; a ``/neutral`` suffix: no plan was left and the neutral input was applied). The counts sum to
+    the run's ``fallbacks``."""
+    fallback = np.asarray(record[f"fallback_{car}"], bool)
+    status = record[f"status_{car}"]
+    if len(status) != len(fallback):
+        raise ValueError(f"record has {len(status)} status_{car} entries for {len(fallback)} steps")
+    return dict(collections.Counter(str(st) for st, fb in zip(status, fallback) if fb))
 
 
 def _stats(v):

@@ -6,6 +6,7 @@ Everything is written into a folder the caller then moves into place atomically 
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import csv
 import json
@@ -53,7 +54,19 @@ def average(runs: list[dict], controller: str, segments: list[int]) -> dict:
             out[k] = {q: _mean([r[k][q] for r in rows]) for q in rows[0][k]}
         else:
             out[k] = _mean([float(r[k]) for r in rows])
+    for k in ("fallback_status", "fallback_status_opponent"):
+        if rows and k in rows[0]:
+            out[f"{k}_total"] = status_totals(rows, k)
     return out
+
+
+def status_totals(rows: list[dict], key: str) -> dict[str, int]:
+    """``{status: count}`` of ``key`` (a run's ``fallback_status`` or ``fallback_status_opponent``) summed
+    over ``rows``, most frequent first."""
+    total = collections.Counter()
+    for r in rows:
+        total.update(r.get(key, {}))
+    return dict(total.most_common())
 
 
 def average_segments(runs: list[dict], all_segments: list[int]) -> tuple[list[int], str]:
@@ -124,6 +137,15 @@ def table_md(summary: dict) -> str:
             f"{s['mean']:.1f}/{s['std']:.1f}/{s['max']:.1f}/{s['p99']:.1f} ({cpu:.1f}) | "
             f"{r.get('mean_iters', float('nan')):.1f} | {so['mean']:.1f}/{so['max']:.1f} ({cpu_o:.1f}) |"
         )
+    if any("fallback_status" in r for r in runs):
+        lines += ["", "Why the solves fell back, over all runs (the status of each fallback step):", ""]
+    for c in ctrls:
+        rows = [r for r in runs if r["controller"] == c]
+        for key, car in (("fallback_status", "ego"), ("fallback_status_opponent", "opponent")):
+            if rows and key in rows[0]:
+                counts = status_totals(rows, key)
+                text = ", ".join(f"{st} {n}" for st, n in counts.items()) or "none"
+                lines.append(f"- {CTRL_LABEL.get(c, c)}, {car}: {text}.")
     cal = summary.get("calibration", {})
     lines += ["", "## Calibration", ""]
     laps = cal.get("solo_lap_s")

@@ -250,3 +250,55 @@ def test_average_is_over_the_segments_where_the_benchmark_is_overtaken(tmp_path)
         (tmp / "new.txt").write_text("new")
     assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_fallback_statuses_are_counted_per_run_and_reported():
+    from eval import report
+
+    fell_back = np.array([False, True, True, False, True])
+    status = ["Solve_Succeeded", "Maximum_CpuTime_Exceeded", "Maximum_CpuTime_Exceeded", "x", "y/neutral"]
+    record = {"fallback_ego": fell_back, "status_ego": status}
+    counts = closed_loop.fallback_statuses(record, "ego")
+    assert counts == {"Maximum_CpuTime_Exceeded": 2, "y/neutral": 1}
+    assert sum(counts.values()) == int(fell_back.sum())  # they explain every fallback the run counts
+    with pytest.raises(ValueError, match="status_ego"):
+        closed_loop.fallback_statuses({**record, "status_ego": status[:3]}, "ego")
+
+    stats = {"mean": 30.0, "std": 1.0, "max": 90.0, "p99": 80.0}
+    runs = [
+        {
+            "segment": seg,
+            "controller": "benchmark",
+            "overtake_time_s": 5.0,
+            "overtaken": True,
+            "opponent_distance_m": 500.0,
+            "front_tire_utilization_pct": 70.0,
+            "solve_ms": stats,
+            "solve_ms_opponent": stats,
+            "collisions": 0,
+            "off_track_steps": 0,
+            "fallbacks": sum(fb.values()),
+            "fallbacks_opponent": 0,
+            "min_gap_m": 3.0,
+            "fallback_status": fb,
+            "fallback_status_opponent": {},
+        }
+        for seg, fb in ((1, {"Maximum_CpuTime_Exceeded": 3}), (2, {"Maximum_CpuTime_Exceeded": 1, "z": 2}))
+    ]
+    avg = report.average(runs, "benchmark", [1, 2])
+    assert avg["fallback_status_total"] == {"Maximum_CpuTime_Exceeded": 4, "z": 2}
+    assert avg["fallback_status_opponent_total"] == {}
+    summary = {
+        "track": "t",
+        "duration_s": 20.0,
+        "segments": [1, 2],
+        "controllers": ["benchmark"],
+        "runs": runs,
+        "average": {"benchmark": avg},
+        "average_segments": [1, 2],
+        "average_rule": "r",
+        "metric_config": {"ds_pass": 4.77, "t_hold": 1.0},
+    }
+    table = report.table_md(summary)
+    assert "- Bench., ego: Maximum_CpuTime_Exceeded 4, z 2." in table
+    assert "- Bench., opponent: none." in table
