@@ -18,6 +18,7 @@ where it succeeds with an objective within ``cost_rtol`` (relative) of the tuned
 
 from __future__ import annotations
 
+import collections
 import time
 
 import numpy as np
@@ -86,6 +87,8 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     tuned["cpu_mean_ms"] = float(np.mean([r.sol.cpu_ms for r in records]))
     tuned["fallbacks"] = int(sum(r.sol.fallback for r in records))
     tuned["fallback_fraction"] = tuned["fallbacks"] / max(len(records), 1)
+    # why they fell back: the solver's status of each fallback step (eval's table.md lists the same)
+    tuned["fallback_status"] = dict(collections.Counter(r.sol.status for r in records if r.sol.fallback))
 
     naive_idx = set(range(0, len(records), cfg.naive_every))
     fatrop_idx = set(range(0, len(records), cfg.fatrop_every))
