@@ -515,6 +515,7 @@ def run_task(task: dict, progress=None) -> dict:
     ctrl = make_controller(task["controller"], cars, task["policy"], s_origin=seg.start_s)
     rec = run_duel(cars, ctrl, seg.start_s, sim, progress=progress)
     summary = summarize(rec, cars, sim)
+    summary["steps"] = int(len(rec["fallback_ego"]))  # control steps, the step-0 initialisation included
     summary["fallback_status"] = fallback_statuses(rec, "ego")
     summary["fallback_status_opponent"] = fallback_statuses(rec, "opp")
     summary["mean_iters"] = float(np.mean(rec["iters_ego"][1:]))

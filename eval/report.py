@@ -144,7 +144,8 @@ def table_md(summary: dict) -> str:
         for key, car in (("fallback_status", "ego"), ("fallback_status_opponent", "opponent")):
             if rows and key in rows[0]:
                 counts = status_totals(rows, key)
-                text = ", ".join(f"{st} {n}" for st, n in counts.items()) or "none"
+                steps = sum(r.get("steps", 0) for r in rows)
+                text = ", ".join(f"{st} {_count_share(n, steps)}" for st, n in counts.items()) or "none"
                 lines.append(f"- {CTRL_LABEL.get(c, c)}, {car}: {text}.")
     cal = summary.get("calibration", {})
     lines += ["", "## Calibration", ""]
@@ -166,6 +167,10 @@ def table_md(summary: dict) -> str:
     for name, why in summary.get("unavailable", {}).items():
         lines.append(f"- `{name}`: {why}")
     return "\n".join(lines) + "\n"
+
+
+def _count_share(n: int, steps: int) -> str:
+    return f"{n} ({100.0 * n / steps:.1f} % of {steps} steps)" if steps else str(n)
 
 
 def runs_csv(runs: list[dict], path: Path):

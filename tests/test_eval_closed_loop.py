@@ -282,6 +282,7 @@ def test_fallback_statuses_are_counted_per_run_and_reported():
             "min_gap_m": 3.0,
             "fallback_status": fb,
             "fallback_status_opponent": {},
+            "steps": 200,
         }
         for seg, fb in ((1, {"Maximum_CpuTime_Exceeded": 3}), (2, {"Maximum_CpuTime_Exceeded": 1, "z": 2}))
     ]
@@ -300,5 +301,7 @@ def test_fallback_statuses_are_counted_per_run_and_reported():
         "metric_config": {"ds_pass": 4.77, "t_hold": 1.0},
     }
     table = report.table_md(summary)
-    assert "- Bench., ego: Maximum_CpuTime_Exceeded 4, z 2." in table
+    assert (
+        "- Bench., ego: Maximum_CpuTime_Exceeded 4 (1.0 % of 400 steps), z 2 (0.5 % of 400 steps)." in table
+    )
     assert "- Bench., opponent: none." in table
