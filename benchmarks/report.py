@@ -128,6 +128,7 @@ ROWS = [
     ("tuned MPC max", "solve_time.tuned.max_ms", "ms", "", None),
     ("tuned MPC mean iterations", "solve_time.tuned.mean_iters", "", "", None),
     ("tuned MPC fallbacks", "solve_time.tuned.fallback_fraction", "fraction", "<= 0.01", lambda v: v <= 0.01),
+    ("tuned MPC timed-out iterates applied", "solve_time.tuned.partial_fraction", "fraction", "", None),
     ("naive Opti mean", "solve_time.naive.mean_ms", "ms", "", None),
     ("FATROP mean", "solve_time.fatrop.mean_ms", "ms", "", None),
     ("ratio naive / tuned (medians)", "solve_time.ratio_naive_over_tuned", "x", ">= 3", lambda v: v >= 3),

@@ -89,6 +89,10 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     tuned["fallback_fraction"] = tuned["fallbacks"] / max(len(records), 1)
     # why they fell back: the solver's status of each fallback step (eval's table.md lists the same)
     tuned["fallback_status"] = dict(collections.Counter(r.sol.status for r in records if r.sol.fallback))
+    # steps that applied the last iterate of a solve that ran out of its budget (not fallbacks; eval counts
+    # them too: SolverOptions.iterate_max_violation)
+    tuned["partial"] = int(sum(r.sol.partial for r in records))
+    tuned["partial_fraction"] = tuned["partial"] / max(len(records), 1)
 
     naive_idx = set(range(0, len(records), cfg.naive_every))
     fatrop_idx = set(range(0, len(records), cfg.fatrop_every))

@@ -46,6 +46,8 @@ class EvalArgs:
         loop (side-by-side comparisons only).
       no_plots: skip the PNG figures.
       no_laps: skip the solo calibration laps.
+      no_timed_out_iterates: a solve that runs out of its bound always falls back to the shifted previous
+        plan, never applies its last nearly feasible iterate (the ablation of SolverOptions.iterate_max_violation).
     """
 
     segments: str = "1-9"
@@ -59,6 +61,7 @@ class EvalArgs:
     solve_limit_ms: float = 100.0
     no_plots: bool = False
     no_laps: bool = False
+    no_timed_out_iterates: bool = False
 
 
 def parser() -> argparse.ArgumentParser:
@@ -215,7 +218,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
     results = []
     bar = tqdm(total=total, unit="step", desc="eval", dynamic_ncols=True, file=sys.stderr)
     if args.workers == 1:
-        closed_loop.init_worker(args.track, args.solve_limit_ms)
+        closed_loop.init_worker(args.track, args.solve_limit_ms, not args.no_timed_out_iterates)
         for task in tasks:
             bar.set_postfix_str(_label(task))
             budget = steps if task["kind"] == "duel" else lap_steps_guess
@@ -234,7 +237,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
             args.workers,
             mp_context=ctx,
             initializer=closed_loop.init_worker,
-            initargs=(args.track, args.solve_limit_ms),
+            initargs=(args.track, args.solve_limit_ms, not args.no_timed_out_iterates),
         ) as pool:
             pending = {pool.submit(closed_loop.run_task, t): t for t in tasks}
             for fut in futures.as_completed(pending):
@@ -266,6 +269,7 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
         "start_config": dataclasses.asdict(closed_loop.StartConfig()),
         "seed": args.seed,
         "solve_limit_ms": args.solve_limit_ms,
+        "timed_out_iterates": not args.no_timed_out_iterates,
     }
     cal = {"notes": []}
     laps = {r["task"]["car"]: r["result"] for r in results if r["task"]["kind"] == "lap"}
@@ -304,7 +308,10 @@ def _main(args: EvalArgs, policy_given: bool) -> int:
             from jaxrace import trackplot
 
             cars = closed_loop.WORKER_STATE.get("cars") or closed_loop.build_cars(
-                track, closed_loop.solver_options(args.solve_limit_ms)
+                track,
+                closed_loop.solver_options(
+                    args.solve_limit_ms, timed_out_iterates=not args.no_timed_out_iterates
+                ),
             )
             trackplot.plot_track(
                 track,

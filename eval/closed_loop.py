@@ -213,7 +213,7 @@ def run_duel(
       (T+1,) unwrapped progress [m]; ``d_ego``, ``d_opp``, ``wl_ego``, ``wr_ego``, ``wl_opp``, ``wr_opp``
       (T+1,) [m]; ``u_ego``, ``u_opp`` (T, 2); ``plan_ego``, ``plan_opp`` (T, N+1, 2) planned XY [m];
       ``ref_xy`` (T, N_p, 2) (NaN without references); ``ref_sd`` (T, N_p, 2); ``solve_ms_*``, ``cpu_ms_*``,
-      ``iters_*`` (T,), ``fallback_*``, ``success_*`` (T,) bool, ``init_*`` (T,) bool (the
+      ``iters_*`` (T,), ``fallback_*``, ``success_*``, ``partial_*`` (T,) bool, ``init_*`` (T,) bool (the
       initialisation solve of step 0), ``opp_choice`` (T,) (0 follow, +-1 passing side), ``status_*`` lists.
     """
     track = cars.track
@@ -262,6 +262,8 @@ def run_duel(
             "fallback_opp",
             "success_ego",
             "success_opp",
+            "partial_ego",
+            "partial_opp",
             "status_ego",
             "status_opp",
             "opp_choice",
@@ -316,6 +318,7 @@ def run_duel(
             steprec[f"iters_{tag}"].append(sol.iters)
             steprec[f"fallback_{tag}"].append(sol.fallback)
             steprec[f"success_{tag}"].append(sol.success)
+            steprec[f"partial_{tag}"].append(sol.partial)
             steprec[f"status_{tag}"].append(sol.status)
         steprec["ref_xy"].append(ref_xy)
         steprec["ref_sd"].append(ref_sd)
@@ -433,15 +436,15 @@ def solo_lap(
 ) -> dict:
     """One car alone around the track with its MPC (:func:`drive_alone` over one lap length).
 
-    Returns ``{"lap_time_s", "solve_ms" (stats), "fallbacks", "off_track_steps", "mean_iters", "steps",
-    "wall_s"}``; ``progress(t)`` is called after each step.
+    Returns ``{"lap_time_s", "solve_ms" (stats), "fallbacks", "partial", "off_track_steps", "mean_iters",
+    "steps", "wall_s"}``; ``progress(t)`` is called after each step.
     """
     vp, ocp = (cars.vp_ego, cars.ocp_ego) if which == "ego" else (cars.vp_opp, cars.ocp_opp)
     cfg = ocp.cfg
     planner = ocp_lib.Planner(ocp, cars.track)
     other = np.zeros((cfg.horizon + 1, mpc.OTHER_DIM))
     ref = np.zeros((cfg.num_refs, mpc.REF_DIM))
-    ms, iters, fb = [], [], [0]
+    ms, iters, fb, partial = [], [], [0], [0]
 
     def control(x, u, t):
         sol = planner.step(x, u, other, ref, 0.0)
@@ -449,6 +452,7 @@ def solo_lap(
             ms.append(sol.solve_ms)
             iters.append(sol.iters)
         fb[0] += int(sol.fallback)
+        partial[0] += int(sol.partial)
         return sol.U[0]
 
     out = drive_alone(
@@ -466,6 +470,7 @@ def solo_lap(
         "solve_ms": metrics.solve_time_stats(ms),
         "mean_iters": float(np.mean(iters)) if iters else float("nan"),
         "fallbacks": fb[0],
+        "partial": partial[0],
         "off_track_steps": out["off_track_steps"],
         "steps": out["steps"],
         "wall_s": out["wall_s"],
@@ -484,13 +489,18 @@ def make_controller(name, cars: Cars, policy_path=controllers_lib.DEFAULT_POLICY
 WORKER_STATE: dict = {}
 
 
-def solver_options(solve_limit_ms: float = 100.0, codegen: bool = True) -> ocp_lib.SolverOptions:
+def solver_options(
+    solve_limit_ms: float = 100.0, codegen: bool = True, timed_out_iterates: bool = True
+) -> ocp_lib.SolverOptions:
     """The exact MPCs' settings of ``python -m eval`` (and of the benchmarks' closed loops): the defaults with
-    each solve bounded to ``solve_limit_ms`` of CPU time (``--solve-limit-ms``)."""
-    return ocp_lib.SolverOptions(max_wall_time_s=solve_limit_ms / 1e3, codegen=codegen)
+    each solve bounded to ``solve_limit_ms`` of CPU time (``--solve-limit-ms``); ``timed_out_iterates=False``
+    makes every out-of-budget solve fall back (``--no-timed-out-iterates``, the ablation of
+    :attr:`eval.ocp.SolverOptions.iterate_max_violation`)."""
+    opts = ocp_lib.SolverOptions(max_wall_time_s=solve_limit_ms / 1e3, codegen=codegen)
+    return opts if timed_out_iterates else dataclasses.replace(opts, iterate_max_violation=None)
 
 
-def init_worker(track_name: str, solve_limit_ms: float = 100.0):
+def init_worker(track_name: str, solve_limit_ms: float = 100.0, timed_out_iterates: bool = True):
     """Process initialiser: float64 JAX, the track, both cars' solvers (compiled once per process)."""
     import jax
 
@@ -498,7 +508,9 @@ def init_worker(track_name: str, solve_limit_ms: float = 100.0):
     from jaxrace import trackio
 
     track = trackio.load(track_name)
-    WORKER_STATE["cars"] = build_cars(track, solver_options(solve_limit_ms))
+    WORKER_STATE["cars"] = build_cars(
+        track, solver_options(solve_limit_ms, timed_out_iterates=timed_out_iterates)
+    )
     WORKER_STATE["segments"] = {g.id: g for g in trackio.load_segments(track_name)}
 
 
@@ -518,6 +530,9 @@ def run_task(task: dict, progress=None) -> dict:
     summary["steps"] = int(len(rec["fallback_ego"]))  # control steps, the step-0 initialisation included
     summary["fallback_status"] = fallback_statuses(rec, "ego")
     summary["fallback_status_opponent"] = fallback_statuses(rec, "opp")
+    # steps that applied the last iterate of an out-of-budget solve (Solution.partial; not fallbacks)
+    summary["partial"] = int(np.sum(rec["partial_ego"]))
+    summary["partial_opponent"] = int(np.sum(rec["partial_opp"]))
     summary["mean_iters"] = float(np.mean(rec["iters_ego"][1:]))
     summary["mean_iters_opponent"] = float(np.mean(rec["iters_opp"][1:]))
     summary["cpu_ms"] = _stats(rec["cpu_ms_ego"][1:])

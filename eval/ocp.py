@@ -48,6 +48,13 @@ NX = vehicle.STATE_DIM
 NU = vehicle.INPUT_DIM
 NH = mpc.NUM_PATH_CONSTRAINTS  # path constraints per node (jaxrace.mpc.path_constraints)
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# A solve that ran out of its budget (time or iterations) before converging; its last iterate may be applied
+# (``SolverOptions.iterate_max_violation``).
+OUT_OF_BUDGET_STATUSES = (
+    "Maximum_CpuTime_Exceeded",
+    "Maximum_WallTime_Exceeded",
+    "Maximum_Iterations_Exceeded",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +112,17 @@ class SolverOptions:
         8 s of the segment-1 duel, compiled: 0.29 instead of 0.62 ms per Hessian, 0.19 instead of 0.32 ms
         per Jacobian, 1.72 instead of 2.18 ms per IPOPT iteration in all.
       ipopt_extra: further IPOPT options as ``(name, value)`` pairs (they override the ones above).
+      iterate_max_violation: when a real-time solve runs out of its budget (:data:`OUT_OF_BUDGET_STATUSES`),
+        apply IPOPT's last iterate instead of the shifted previous plan if it is finite and no constraint
+        row is violated by more than this (unscaled: state units for the dynamics gaps, the normalised units
+        of :func:`jaxrace.mpc.path_constraints` for the path rows, which the slacks relax). Such a step is
+        not converged and not a fallback: :attr:`Solution.partial` marks it and eval counts it apart.
+        ``None`` disables it (every out-of-budget solve falls back). Why: an interior-point iterate after
+        15-30 iterations is usually much closer to the converged solution than the plan of 0.1 s ago. On
+        the 14 timed-out ego solves of a 200-step segment-1 duel that converged when re-solved with a 5 s
+        limit (a development script, session 19), the iterate's first steering rate was within 0.01 rad/s
+        of the converged one in 12, the shifted plan's in 3; the shifted plan's was off by 0.12-0.30 rad/s
+        in 5, the iterate's by 0.3 in 2. Median first-jerk error: 0.22 against 7.4 m/s^3.
     """
 
     max_wall_time_s: float = 0.1
@@ -130,8 +148,14 @@ class SolverOptions:
     fail_solves: tuple[int, ...] = ()
     structured_derivatives: bool = True
     ipopt_extra: tuple[tuple[str, object], ...] = ()
+    iterate_max_violation: float | None = 0.1
 
     def __post_init__(self):
+        if self.iterate_max_violation is not None and not self.iterate_max_violation >= 0:
+            raise ValueError(
+                "SolverOptions.iterate_max_violation must be None or >= 0 (a constraint violation), "
+                f"got {self.iterate_max_violation}"
+            )
         if not self.max_wall_time_s > 0:
             raise ValueError(f"SolverOptions.max_wall_time_s must be > 0 s, got {self.max_wall_time_s}")
         if self.limit_clock not in ("cpu", "wall"):
@@ -173,13 +197,16 @@ class Solution:
       cost: objective value (NaN on a fallback).
       success: IPOPT converged (to tolerance or to the acceptable level) with a finite point.
       status: IPOPT's return status, ``"injected_failure"`` or ``"neutral"``.
+      partial: the plan is the last iterate of a solve that ran out of its budget, applied because it met
+        ``SolverOptions.iterate_max_violation`` (``success`` and ``fallback`` are both False).
+      violation: the largest constraint violation of IPOPT's returned point (NaN when IPOPT did not run).
       iters: IPOPT iterations (summed over the solves of this step).
       solve_ms: wall time of this step's solves [ms].
       cpu_ms: process CPU time of this step's solves [ms].
       fallback: the shifted previous plan (or the neutral input) is applied instead of a new solution.
       lin: the track frames (N+1, 7) the solve used (None on a fallback).
       guess: primal-dual point to warm-start the next solve from (before shifting): the solution, or on a
-        failure IPOPT's last finite iterate (never applied).
+        failure IPOPT's last finite iterate (applied only when ``partial``).
       has_plan: ``X, U`` is an optimal (possibly shifted) plan; False while only the neutral input exists.
     """
 
@@ -195,6 +222,8 @@ class Solution:
     lin: np.ndarray | None = None
     guess: WarmStart | None = None
     has_plan: bool = True
+    partial: bool = False
+    violation: float = float("nan")
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -320,19 +349,28 @@ class Ocp:
         cost = float(res["f"])
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(cost))
         X, U = self.unpack(w)
+        violation = self.violation(w, np.asarray(res["g"]).reshape(-1)) if finite else float("inf")
         # The latest iterate warm-starts the next solve even when it is not applied (it is usually closer to
         # the optimum than the shifted old plan); a non-finite one is discarded.
         iterate = (
             WarmStart(X=X, U=U, lam_x=lam_x, lam_g=lam_g, is_plan=False, s_bar=lin[:, 4]) if finite else None
         )
-        if status not in SUCCESS_STATUSES or not finite:
-            return self._fallback(fallback_plan, warm, status, iters, solve_ms, iterate, cpu_ms)
+        partial = (
+            not init
+            and status in OUT_OF_BUDGET_STATUSES
+            and self.opts.iterate_max_violation is not None
+            and violation <= self.opts.iterate_max_violation
+        )
+        if (status not in SUCCESS_STATUSES and not partial) or not finite:
+            sol = self._fallback(fallback_plan, warm, status, iters, solve_ms, iterate, cpu_ms)
+            sol.violation = violation
+            return sol
         iterate.is_plan = True
         return Solution(
             X=X,
             U=U,
             cost=cost,
-            success=True,
+            success=not partial,
             status=status,
             iters=iters,
             solve_ms=solve_ms,
@@ -340,7 +378,16 @@ class Ocp:
             fallback=False,
             lin=lin,
             guess=iterate,
+            partial=partial,
+            violation=violation,
         )
+
+    def violation(self, w: np.ndarray, g: np.ndarray) -> float:
+        """The largest violation of a point ``w`` with constraint values ``g``: of the constraint rows
+        (``lbg <= g <= ubg``) and of the variable bounds, unscaled."""
+        rows = np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)
+        bounds = np.maximum(np.maximum(self.lbw - w, w - self.ubw), 0.0)
+        return float(max(rows.max(initial=0.0), bounds.max(initial=0.0)))
 
     def _fallback(self, plan, warm: WarmStart, status, iters, solve_ms, iterate, cpu_ms=0.0) -> Solution:
         if plan is not None:
@@ -757,7 +804,8 @@ class Planner:
 
     Per step: the warm start is the previous step's solution (or, after a failure, IPOPT's last finite
     iterate) shifted by one interval, primal and dual; the track frames are projected from it; on a failure
-    the previous *plan*, shifted, is kept and its next input applied (a fallback).
+    the previous *plan*, shifted, is kept and its next input applied (a fallback). A solve that ran out of
+    its budget with a nearly feasible iterate (:attr:`Solution.partial`) replaces the plan like a success.
 
     Args:
       ocp: the compiled NLP.
@@ -854,7 +902,7 @@ class Planner:
             sol = sol2
         self.num_steps += 1
         self.num_fallbacks += int(sol.fallback)
-        if sol.success:
+        if sol.success or sol.partial:
             self.plan, self.plan_age = (sol.X, sol.U), 0
         elif sol.has_plan:
             self.plan, self.plan_age = (sol.X, sol.U), self.plan_age + 1

@@ -47,7 +47,7 @@ def average(runs: list[dict], controller: str, segments: list[int]) -> dict:
     rows = [r for r in runs if r["controller"] == controller and r["segment"] in segments]
     out = {"num_runs": len(rows)}
     extra = ("solve_ms_opponent", "cpu_ms", "cpu_ms_opponent", "mean_iters", "mean_iters_opponent")
-    for k in METRIC_KEYS + extra + ("fallbacks_opponent", "overtaken"):
+    for k in METRIC_KEYS + extra + ("fallbacks_opponent", "partial", "partial_opponent", "overtaken"):
         if not rows or k not in rows[0]:
             continue
         if isinstance(rows[0][k], dict):
@@ -122,9 +122,10 @@ def table_md(summary: dict) -> str:
         "wall time exceeds CPU time, both are listed below. The opponent's time per step is the sum of its "
         "solves: up to three within its attack range (follow, and one passing candidate per side).",
         "",
-        "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | min gap (m) | "
-        "ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max (CPU mean) |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | timed-out iterates "
+        "ego/opp | min gap (m) | ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max "
+        "(CPU mean) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in runs:
         s, so = r["solve_ms"], r["solve_ms_opponent"]
@@ -133,12 +134,21 @@ def table_md(summary: dict) -> str:
         lines.append(
             f"| {r['segment']} | {CTRL_LABEL.get(r['controller'], r['controller'])} | "
             f"{'yes' if r['overtaken'] else 'no'} | {r['collisions']} | {r['off_track_steps']} | "
-            f"{r['fallbacks']}/{r['fallbacks_opponent']} | {r['min_gap_m']:.2f} | "
+            f"{r['fallbacks']}/{r['fallbacks_opponent']} | {r.get('partial', 0)}/{r.get('partial_opponent', 0)} | "
+            f"{r['min_gap_m']:.2f} | "
             f"{s['mean']:.1f}/{s['std']:.1f}/{s['max']:.1f}/{s['p99']:.1f} ({cpu:.1f}) | "
             f"{r.get('mean_iters', float('nan')):.1f} | {so['mean']:.1f}/{so['max']:.1f} ({cpu_o:.1f}) |"
         )
     if any("fallback_status" in r for r in runs):
-        lines += ["", "Why the solves fell back, over all runs (the status of each fallback step):", ""]
+        lines += [
+            "",
+            "Timed-out iterates: steps whose solve ran out of its budget and whose last IPOPT iterate, nearly "
+            "feasible, was applied instead of the shifted previous plan (not counted as fallbacks; "
+            "`SolverOptions.iterate_max_violation`).",
+            "",
+            "Why the solves fell back, over all runs (the status of each fallback step):",
+            "",
+        ]
     for c in ctrls:
         rows = [r for r in runs if r["controller"] == c]
         for key, car in (("fallback_status", "ego"), ("fallback_status_opponent", "opponent")):

@@ -210,6 +210,7 @@ def _check_run(out_dir, mode):
     assert isinstance(fatrop.get("status"), str)
     tuned = summary["solve_time"]["tuned"]
     assert sum(tuned["fallback_status"].values()) == tuned["fallbacks"]  # every fallback has its reason
+    assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
     duels = summary["fidelity"]["details"]["jax_duels"]

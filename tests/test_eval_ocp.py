@@ -1,6 +1,7 @@
 """The exact IPOPT MPC of ``eval``: constraint satisfaction, cost consistency with ``jaxrace.mpc``, warm-start
 shifting, and the real-time fallback rules (by fault injection)."""
 
+import copy
 import dataclasses
 
 import jax
@@ -187,6 +188,63 @@ def test_failure_without_any_plan_applies_the_neutral_input(setup):
         assert sol.U[0, 1] == VP.jerk_max and np.all(np.abs(sol.U[:, 1]) <= VP.jerk_max)
         assert sol.status.endswith("/neutral")
         assert planner.num_fallbacks == 1 and planner.plan is None
+
+
+def test_an_out_of_budget_iterate_is_applied_only_when_nearly_feasible(setup):
+    """A solve stopped by its budget (here 2 iterations) applies IPOPT's last iterate when no constraint is
+    violated by more than ``iterate_max_violation``, counted as ``partial`` (neither a success nor a
+    fallback); otherwise, or with the option off, the shifted previous plan applies as before."""
+    with jax.enable_x64(True):
+        track, _ = setup
+        o = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, max_iter=2))
+        x0, other = _problem(track, o)
+        ref = np.zeros((CFG.num_refs, 5))
+        planner = ocp.Planner(o, track)
+        sol0 = planner.step(x0, np.zeros(2), other, ref, 0.0)  # the initialisation solve: no such limit
+        assert sol0.success
+        x1 = np.array(closed_loop.plant_step(x0, sol0.U[0], VP, closed_loop.SimConfig()))
+        x1[1] += 0.5  # pushed 0.5 m sideways (the straight runs along X): two iterations cannot converge
+        runs = {}
+        for name, limit in (("inf", np.inf), ("off", None)):
+            o.opts = dataclasses.replace(OPTS, max_iter=2, iterate_max_violation=limit)
+            p = copy.copy(planner)  # the same state after step 0 for every variant
+            runs[name] = (p, p.step(x1, sol0.U[0], other, ref, 0.0))
+        p, part = runs["inf"]
+        assert part.status == "Maximum_Iterations_Exceeded"
+        assert part.partial and not part.success and not part.fallback and np.isfinite(part.cost)
+        assert 0.0 < part.violation < np.inf
+        np.testing.assert_array_equal(part.U, part.guess.U)  # the iterate itself
+        assert not np.allclose(part.U[0], sol0.U[1])  # ... not the shifted previous plan
+        assert p.plan[1] is part.U and p.plan_age == 0 and p.num_fallbacks == 0
+        p, fb = runs["off"]
+        assert fb.fallback and not fb.partial and fb.status == "Maximum_Iterations_Exceeded"
+        np.testing.assert_array_equal(fb.U[0], sol0.U[1])
+        assert fb.violation == part.violation and p.num_fallbacks == 1
+        # A bound below the iterate's violation rejects it.
+        o.opts = dataclasses.replace(OPTS, max_iter=2, iterate_max_violation=0.5 * part.violation)
+        strict = copy.copy(planner).step(x1, sol0.U[0], other, ref, 0.0)
+        assert strict.fallback and not strict.partial
+        np.testing.assert_array_equal(strict.U[0], sol0.U[1])
+    with pytest.raises(ValueError, match="iterate_max_violation"):
+        ocp.SolverOptions(iterate_max_violation=-1.0)
+
+
+def test_violation_is_the_largest_unscaled_row_or_bound_violation(setup):
+    _, o = setup
+    w = 0.5 * (np.where(np.isfinite(o.lbw), o.lbw, -1.0) + np.where(np.isfinite(o.ubw), o.ubw, 1.0))
+    g = np.where(np.isfinite(o.lbg), o.lbg, o.ubg - 1.0)  # equalities met, inequalities strictly inside
+    assert o.violation(w, g) == 0.0
+    g2 = g.copy()
+    g2[3] += 0.3  # a gap in the initial-state equality
+    assert o.violation(w, g2) == pytest.approx(0.3)
+    ineq = int(np.flatnonzero(~np.isfinite(o.lbg))[0])
+    g3 = g.copy()
+    g3[ineq] = o.ubg[ineq] + 0.7  # a path row over its limit
+    assert o.violation(w, g3) == pytest.approx(0.7)
+    w2 = w.copy()
+    k = int(np.flatnonzero(np.isfinite(o.ubw))[0])
+    w2[k] = o.ubw[k] + 0.2  # a variable past its bound
+    assert o.violation(w2, g) == pytest.approx(0.2)
 
 
 def test_nan_parameters_are_rejected_at_the_boundary(setup):
