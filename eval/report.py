@@ -146,9 +146,17 @@ def table_md(summary: dict) -> str:
             "feasible, was applied instead of the shifted previous plan (not counted as fallbacks; "
             "`SolverOptions.iterate_max_violation`).",
             "",
-            "Why the solves fell back, over all runs (the status of each fallback step):",
-            "",
         ]
+        for c in ctrls:
+            rows = [r for r in runs if r["controller"] == c]
+            if rows and "partial" in rows[0]:
+                steps = sum(r.get("steps", 0) for r in rows)
+                ego = _count_share(sum(r["partial"] for r in rows), steps)
+                opp = _count_share(sum(r.get("partial_opponent", 0) for r in rows), steps)
+                lines.append(
+                    f"- {CTRL_LABEL.get(c, c)}: timed-out iterates applied, ego {ego}, opponent {opp}."
+                )
+        lines += ["", "Why the solves fell back, over all runs (the status of each fallback step):", ""]
     for c in ctrls:
         rows = [r for r in runs if r["controller"] == c]
         for key, car in (("fallback_status", "ego"), ("fallback_status_opponent", "opponent")):

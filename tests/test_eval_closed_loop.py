@@ -252,7 +252,7 @@ def test_average_is_over_the_segments_where_the_benchmark_is_overtaken(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
-def test_fallback_statuses_are_counted_per_run_and_reported():
+def test_fallback_statuses_and_timed_out_iterates_are_counted_per_run_and_reported():
     from eval import report
 
     fell_back = np.array([False, True, True, False, True])
@@ -283,6 +283,8 @@ def test_fallback_statuses_are_counted_per_run_and_reported():
             "fallback_status": fb,
             "fallback_status_opponent": {},
             "steps": 200,
+            "partial": seg * 5,
+            "partial_opponent": 1,
         }
         for seg, fb in ((1, {"Maximum_CpuTime_Exceeded": 3}), (2, {"Maximum_CpuTime_Exceeded": 1, "z": 2}))
     ]
@@ -305,3 +307,10 @@ def test_fallback_statuses_are_counted_per_run_and_reported():
         "- Bench., ego: Maximum_CpuTime_Exceeded 4 (1.0 % of 400 steps), z 2 (0.5 % of 400 steps)." in table
     )
     assert "- Bench., opponent: none." in table
+    # the applied iterates of out-of-budget solves are counted apart from the fallbacks
+    assert avg["partial"] == 7.5 and avg["partial_opponent"] == 1.0
+    assert "| 1 | Bench. | yes | 0 | 0 | 3/0 | 5/1 |" in table
+    assert (
+        "- Bench.: timed-out iterates applied, ego 15 (3.8 % of 400 steps), opponent 2 (0.5 % of 400 steps)."
+        in table
+    )
