@@ -123,6 +123,9 @@ class SolverOptions:
         limit (a development script, session 19), the iterate's first steering rate was within 0.01 rad/s
         of the converged one in 12, the shifted plan's in 3; the shifted plan's was off by 0.12-0.30 rad/s
         in 5, the iterate's by 0.3 in 2. Median first-jerk error: 0.22 against 7.4 m/s^3.
+        In ``python -m eval --controllers benchmark,proposed`` with and without it, side by side, the egos'
+        fallbacks fell from 9.7 % and 6.7 % of the steps to 1.0 % and 0.7 %, with no more collision or
+        off-track steps (README, "Out-of-budget solves").
     """
 
     max_wall_time_s: float = 0.1
@@ -199,7 +202,8 @@ class Solution:
       status: IPOPT's return status, ``"injected_failure"`` or ``"neutral"``.
       partial: the plan is the last iterate of a solve that ran out of its budget, applied because it met
         ``SolverOptions.iterate_max_violation`` (``success`` and ``fallback`` are both False).
-      violation: the largest constraint violation of IPOPT's returned point (NaN when IPOPT did not run).
+      violation: the largest constraint violation of IPOPT's returned point (inf for a non-finite point, NaN
+        when IPOPT did not run).
       iters: IPOPT iterations (summed over the solves of this step).
       solve_ms: wall time of this step's solves [ms].
       cpu_ms: process CPU time of this step's solves [ms].
