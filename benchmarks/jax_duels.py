@@ -9,6 +9,12 @@ step serves both controllers) until the episode ends, as training would: by an o
 by ``ds_pass`` for ``t_hold``), a collision, the ego or the opponent off the track, or the 200-step limit.
 How each duel ends says how far the training world is from the evaluation world, where (``make eval``) the
 same starts end in overtakes, almost never in a collision or off the track.
+
+Each duel that ends in a collision also records how the cars stood at the step before the contact
+(:func:`contact_geometry`): the ego's lead along the track and its lateral offset, both speeds and both
+longitudinal accelerations, and which kind of contact it was (:func:`contact_kind`). The counts per kind
+say whether the training world's contacts are the opponent running into a braking ego's tail
+(benchmarks/NOTES.md, "Why the training world's duels end in contact").
 """
 
 from __future__ import annotations
@@ -18,6 +24,35 @@ import jax.numpy as jnp
 import numpy as np
 
 ENDS = ("overtaken", "collision", "off_track", "opp_off_track", "nan")
+CONTACT_KINDS = ("opponent_into_ego_tail", "ego_into_opponent_tail", "side_by_side")
+
+
+def contact_geometry(track, race) -> dict:
+    """How the two cars of ``race`` (a :class:`jaxrace.env.RaceState`) stand: ``ds_m`` the ego's lead along
+    the track (positive: the ego ahead), ``dd_m`` the ego's lateral offset from the opponent [m], the speeds
+    ``v_ego``, ``v_opp`` [m/s] and the longitudinal acceleration commands ``a_ego``, ``a_opp`` [m/s^2]."""
+    from jaxrace import track as track_lib
+
+    fe = track_lib.frenet_state(track, race.ego.x, race.ego.s)
+    fo = track_lib.frenet_state(track, race.opp.x, race.opp.s)
+    return {
+        "ds_m": float(track_lib.delta_s(track, fe["s"], fo["s"])),
+        "dd_m": float(fe["d"] - fo["d"]),
+        "v_ego": float(race.ego.x[3]),
+        "v_opp": float(race.opp.x[3]),
+        "a_ego": float(race.ego.x[7]),
+        "a_opp": float(race.opp.x[7]),
+    }
+
+
+def contact_kind(geometry: dict, body_length: float) -> str:
+    """One of :data:`CONTACT_KINDS` for the :func:`contact_geometry` of the step before a contact: a car more
+    than half a body length ahead of the other was hit in its tail; otherwise the two were side by side."""
+    if geometry["ds_m"] > 0.5 * body_length:
+        return "opponent_into_ego_tail"
+    if geometry["ds_m"] < -0.5 * body_length:
+        return "ego_into_opponent_tail"
+    return "side_by_side"
 
 
 def _f32(track):
@@ -30,7 +65,10 @@ def run(
     track_name: str, policy_path: str, solve_fn=None, segments=None, max_steps: int | None = None
 ) -> dict:
     """``{controller: {"duels", "survived", "overtaken", "collision", "off_track", "opp_off_track", "nan",
-    "mean_steps", "per_segment": {id: [steps, end]}}}`` for ``benchmark`` and ``proposed``.
+    "mean_steps", "per_segment": {id: [steps, end]}, "contacts": {id: contact_geometry() + {"kind"}},
+    "contact_kinds": {kind: count}, "contacts_ego_braking": n}}`` for ``benchmark`` and ``proposed``
+    (``contacts_ego_braking``: the contacts of kind ``opponent_into_ego_tail`` with the ego braking,
+    ``a_ego < 0``).
 
     Args:
       track_name: a shipped track with segments (eval's default: thunderhill_west).
@@ -62,6 +100,7 @@ def run(
         return st.replace(obs=obs, info={**st.info, "race": race})
 
     steps = max_steps or cfg.episode_steps
+    body_length = 0.5 * (cfg.ego_vehicle.length + cfg.opp_vehicle.length)
     st0 = reset(jax.random.PRNGKey(0))
     starts = {
         int(g.id): closed_loop.start_states(track64, g.start_s, cfg.ego_vehicle, cfg.opp_vehicle)
@@ -70,23 +109,33 @@ def run(
     out = {}
     for name, jref_scale in (("benchmark", 0.0), ("proposed", 1.0)):
         jref_scale = jnp.asarray(jref_scale, jnp.float32)
-        per = {}
+        per, contacts = {}, {}
         for gid, (xe, xo) in starts.items():
             st = start(st0, jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32))
             end, n = "survived", steps
             for t in range(steps):
+                before = st.info["race"]
                 st = step(st, act(st.obs), jref_scale)
                 if float(st.done):
                     hit = [k for k in ENDS if float(st.metrics[k]) > 0]
                     end, n = (hit[0] if hit else "other"), t + 1
+                    if end == "collision":
+                        geo = contact_geometry(track, before)
+                        contacts[gid] = {**geo, "kind": contact_kind(geo, body_length)}
                     break
             per[gid] = [n, end]
         ends = [e for _, e in per.values()]
+        kinds = [c["kind"] for c in contacts.values()]
         out[name] = {
             "duels": len(per),
             "survived": ends.count("survived"),
             **{k: ends.count(k) for k in ENDS},
             "mean_steps": float(np.mean([n for n, _ in per.values()])) if per else float("nan"),
             "per_segment": per,
+            "contacts": contacts,
+            "contact_kinds": {k: kinds.count(k) for k in CONTACT_KINDS},
+            "contacts_ego_braking": sum(
+                c["kind"] == "opponent_into_ego_tail" and c["a_ego"] < 0.0 for c in contacts.values()
+            ),
         }
     return out

@@ -193,6 +193,33 @@ def test_opti_objective_equals_the_tuned_nlp_objective():
     assert isinstance(naive.opti, ca.Opti)
 
 
+def test_contact_geometry_and_kind_on_a_straight():
+    """On a straight along x (Frenet s = x, d = y): the ego's lead, lateral offset, speeds and accelerations
+    at the step before a contact, and the contact's kind by the half-body-length rule."""
+    import types
+
+    from benchmarks import jax_duels
+    from jaxrace import track as track_lib
+
+    x = np.linspace(0.0, 200.0, 201)
+    w = np.full(x.shape, 6.0)
+    track = track_lib.from_centerline(x, np.zeros_like(x), w, w, closed=False)
+
+    def car(px, py, vx, ax, s):
+        state = jax.numpy.array([px, py, 0.0, vx, 0.0, 0.0, 0.0, ax], jax.numpy.float32)
+        return types.SimpleNamespace(x=state, s=jax.numpy.float32(s))
+
+    race = types.SimpleNamespace(ego=car(60.0, 1.0, 10.0, -5.0, 60.0), opp=car(55.0, 0.0, 18.0, 4.0, 55.0))
+    geo = jax_duels.contact_geometry(track, race)
+    assert geo["ds_m"] == pytest.approx(5.0, abs=1e-3) and geo["dd_m"] == pytest.approx(1.0, abs=1e-3)
+    assert (geo["v_ego"], geo["v_opp"], geo["a_ego"], geo["a_opp"]) == pytest.approx((10.0, 18.0, -5.0, 4.0))
+    length = vehicle.ego_params().length
+    assert jax_duels.contact_kind(geo, length) == "opponent_into_ego_tail"
+    assert jax_duels.contact_kind({**geo, "ds_m": -5.0}, length) == "ego_into_opponent_tail"
+    assert jax_duels.contact_kind({**geo, "ds_m": 0.4 * length}, length) == "side_by_side"
+    assert jax_duels.contact_kind({**geo, "ds_m": -0.4 * length}, length) == "side_by_side"
+
+
 # --------------------------------------------------------------------------------------------------------
 # End to end
 # --------------------------------------------------------------------------------------------------------
@@ -220,6 +247,9 @@ def _check_run(out_dir, mode):
             d[k] for k in ("overtaken", "collision", "off_track", "opp_off_track", "nan")
         )
         assert d["duels"] >= 1 and ends <= d["duels"] and len(d["per_segment"]) == d["duels"]
+        # every collision has its geometry and one kind; the braking ones are a subset of one kind
+        assert len(d["contacts"]) == d["collision"] == sum(d["contact_kinds"].values())
+        assert 0 <= d["contacts_ego_braking"] <= d["contact_kinds"]["opponent_into_ego_tail"]
     runs = summary["fidelity"]["details"]["solo_runs"]
     n = len(runs["starts_m"])
     assert n >= 1 and runs["starts_m"][0] == 0.0
