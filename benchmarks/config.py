@@ -23,6 +23,7 @@ import typing
 SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
 MODES = ("full", "quick", "smoke")
 JAX_SOLVERS = ("training", "ipm", "ilqr")
+JAX_DUEL_WORLDS = ("policy", "training")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +72,9 @@ class BenchConfig:
       policy: the policy file of the JAX-world duels (fidelity section, :mod:`benchmarks.jax_duels`).
       jax_duel_segments: segment ids of those duels (empty: every segment of ``track``).
       jax_duel_steps: steps per JAX-world duel (0: the policy's episode length, 200).
+      jax_duel_world: the JAX MPC of both cars in those duels: ``policy`` (the solver the policy file records,
+        the world it was trained in) or ``training`` (the current training default,
+        ``EnvConfig().ego_solver`` / ``opp_solver``: the world a retrain would see).
       memory_num_envs: env lanes of the training run whose peak RSS is measured.
       memory_replay_size: its replay buffer capacity [transitions].
       memory_vector_steps: vectorised env steps of that run (one compiled chunk).
@@ -109,6 +113,7 @@ class BenchConfig:
     policy: str = "policies/proposed.npz"
     jax_duel_segments: tuple[int, ...] = ()
     jax_duel_steps: int = 0
+    jax_duel_world: str = "policy"
     memory_num_envs: int = 256
     memory_replay_size: int = 1_000_000
     memory_vector_steps: int = 4
@@ -215,6 +220,8 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         raise ValueError(
             f"--solo_runs must be >= 0 and --solo_run_s > 0 s, got {cfg.solo_runs} and {cfg.solo_run_s}"
         )
+    if cfg.jax_duel_world not in JAX_DUEL_WORLDS:
+        raise ValueError(f"--jax_duel_world {cfg.jax_duel_world!r}: expected one of {JAX_DUEL_WORLDS}")
     if cfg.jax_duel_steps < 0:
         raise ValueError(f"--jax_duel_steps must be >= 0 (0: the episode length), got {cfg.jax_duel_steps}")
     if not os.path.isfile(cfg.policy) and "fidelity" in cfg.sections:

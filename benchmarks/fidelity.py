@@ -381,6 +381,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         solve_fn=solve_fn,
         segments=set(cfg.jax_duel_segments) or None,
         max_steps=cfg.jax_duel_steps or None,
+        world=cfg.jax_duel_world,
     )
 
     # ---- solo runs from evenly spaced starts (after the laps: they reset both controllers) ----
@@ -425,5 +426,6 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "jax_lap_qp_residual": jax_residuals,
             "solo_runs": runs,
             "jax_duels": duels,
+            "jax_duel_world": cfg.jax_duel_world,
         },
     }

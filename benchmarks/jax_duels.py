@@ -19,6 +19,8 @@ say whether the training world's contacts are the opponent running into a brakin
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,7 +64,12 @@ def _f32(track):
 
 
 def run(
-    track_name: str, policy_path: str, solve_fn=None, segments=None, max_steps: int | None = None
+    track_name: str,
+    policy_path: str,
+    solve_fn=None,
+    segments=None,
+    max_steps: int | None = None,
+    world: str = "policy",
 ) -> dict:
     """``{controller: {"duels", "survived", "overtaken", "collision", "off_track", "opp_off_track", "nan",
     "mean_steps", "per_segment": {id: [steps, end]}, "contacts": {id: contact_geometry() + {"kind"}},
@@ -76,6 +83,9 @@ def run(
       solve_fn: the env's MPC solver (None: :func:`jaxrace.jmpc.solve`; the smoke mode passes the stand-in).
       segments: segment ids (None: all).
       max_steps: steps per duel (None: the policy's ``episode_steps``).
+      world: ``"policy"``: both cars on the JAX MPC the policy file records (the world it was trained in);
+        ``"training"``: both on the current training default (``EnvConfig().ego_solver``, ``opp_solver``).
+        The rest of the env config is the policy's either way.
     """
     from eval import closed_loop
     from jaxrace import env as env_lib
@@ -84,6 +94,11 @@ def run(
 
     pol = policy_lib.load(policy_path)
     cfg = pol.env_cfg
+    if world == "training":
+        default = env_lib.EnvConfig()
+        cfg = dataclasses.replace(cfg, ego_solver=default.ego_solver, opp_solver=default.opp_solver)
+    elif world != "policy":
+        raise ValueError(f"world {world!r}: expected 'policy' or 'training'")
     track64 = trackio.load(track_name)
     track = _f32(track64)
     segs = [g for g in trackio.load_segments(track_name) if segments is None or g.id in segments]

@@ -260,6 +260,13 @@ def table(summary: dict) -> str:
     fatrop = _get(summary, "solve_time.fatrop.status")
     if fatrop:
         lines += ["", f"FATROP: {fatrop}."]
+    world = _get(summary, "fidelity.details.jax_duel_world")
+    if world:
+        which = {
+            "policy": "the JAX MPC the policy file records (the world it was trained in)",
+            "training": "the current training default JAX MPC (`EnvConfig().ego_solver`, `opp_solver`)",
+        }.get(world, world)
+        lines += ["", f"JAX-world duels: both cars on {which} (`--jax_duel_world {world}`)."]
     notes = run.get("notes") or []
     if notes:
         lines += ["", "Notes:", ""] + [f"* {n}" for n in notes]

@@ -56,6 +56,7 @@ def test_modes_and_overrides():
         (["--controller", "proposed"], "--controller"),
         (["--mode", "full", "--quick"], "--mode"),
         (["--solve_limit_ms", "0"], "--solve_limit_ms"),
+        (["--jax_duel_world", "eval"], "--jax_duel_world"),
     ],
 )
 def test_bad_input_names_the_flag(argv, flag, capsys):
@@ -241,6 +242,8 @@ def _check_run(out_dir, mode):
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
     duels = summary["fidelity"]["details"]["jax_duels"]
+    assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
+    assert "`--jax_duel_world policy`" in (out_dir / "table.md").read_text()
     for ctrl in ("benchmark", "proposed"):
         d = duels[ctrl]
         ends = d["survived"] + sum(
