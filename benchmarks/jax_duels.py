@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.config import JAX_DUEL_WORLDS
+
 ENDS = ("overtaken", "collision", "off_track", "opp_off_track", "nan")
 CONTACT_KINDS = ("opponent_into_ego_tail", "ego_into_opponent_tail", "side_by_side")
 
@@ -97,8 +99,8 @@ def run(
     if world == "training":
         default = env_lib.EnvConfig()
         cfg = dataclasses.replace(cfg, ego_solver=default.ego_solver, opp_solver=default.opp_solver)
-    elif world != "policy":
-        raise ValueError(f"world {world!r}: expected 'policy' or 'training'")
+    elif world not in JAX_DUEL_WORLDS:
+        raise ValueError(f"world {world!r}: expected one of {JAX_DUEL_WORLDS}")
     track64 = trackio.load(track_name)
     track = _f32(track64)
     segs = [g for g in trackio.load_segments(track_name) if segments is None or g.id in segments]
