@@ -1,11 +1,13 @@
 """Typed configuration of ``python -m benchmarks``, its three modes, and the command line generated from it.
 
-* ``full`` (default, ``make bench``) — the sizes issue 5 asks for; about 10-15 minutes on an idle 2-core
-  machine (XLA compiles the MPC-carrying env step once per ``num_envs``; that is most of the time).
+* ``full`` (default, ``make bench``) — the sizes issue 5 asks for. Measured 16 to 25 minutes on idle 2-core
+  AMD EPYC VMs (969 s and 1,473 s, before the naive baseline and the env repeats were halved): XLA compiling
+  the MPC-carrying env step once per ``num_envs`` (60-100 s each) and the naive baseline's solves (about 10 s
+  each) are most of it.
 * ``quick`` — the same measurements with fewer steps, states and solves, every key filled, with JAX's
-  persistent compilation cache in ``build/jax_cache``: measured 5 min 46 s with a cold cache and 3 min 5 s with
-  a warm one (then the four env compiles are cache loads, and tracing the env step, 10-15 s per batch size,
-  is most of what is left).
+  persistent compilation cache in ``build/jax_cache``: 830 s with a cold cache on an AMD EPYC VM (the four
+  env compiles 484 s of it). With a warm cache the compiles are cache loads, and tracing the env step, 10-20 s
+  per batch size, is most of what is left.
 * ``smoke`` — seconds of each code path for the tests: the JAX env and the training run use the cheap
   stand-in MPC and track of :mod:`benchmarks.standin`, the IPOPT/FATROP parts a handful of solves. Its figures
   measure nothing; it exists so that the benchmark cannot rot.
@@ -52,7 +54,8 @@ class BenchConfig:
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
       controller: the ego controller of that duel (benchmark, hold_inside).
       solve_steps: control steps of the solve-time duel (seed: 200).
-      naive_every: the naive Opti baseline re-solves every n-th problem of that duel (about 2-4 s per solve).
+      naive_every: the naive Opti baseline re-solves every n-th problem of that duel (about 10 s per solve on an AMD
+        EPYC VM: 20 re-solves were 200 of a full run's 1,473 s, so the default takes 10).
       fatrop_every: FATROP re-solves every n-th problem.
       baseline_max_iter: iteration limit of the naive IPOPT and of FATROP.
       fatrop_same_fraction: FATROP counts as reaching the tuned optimum when at least this fraction of its
@@ -90,7 +93,7 @@ class BenchConfig:
     standin: bool = False
     num_envs: tuple[int, ...] = (1, 64, 256, 1024)
     jax_steps: tuple[int, ...] = (40, 10, 4, 2)
-    jax_repeats: int = 3
+    jax_repeats: int = 2
     casadi_steps: int = 101
     casadi_windows: int = 4
     codegen: bool = True
@@ -99,7 +102,7 @@ class BenchConfig:
     segment: int = 1
     controller: str = "benchmark"
     solve_steps: int = 200
-    naive_every: int = 10
+    naive_every: int = 20
     fatrop_every: int = 4
     baseline_max_iter: int = 500
     fatrop_same_fraction: float = 0.95
