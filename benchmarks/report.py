@@ -242,6 +242,11 @@ def table(summary: dict) -> str:
         + ", ".join(f"{k} {v}" for k, v in (m.get("versions") or {}).items() if v)
         + f"; load average {m.get('load_average_start')} at the start, {run.get('load_average_end')} at the end; "
         f"{m.get('date_utc')}.",
+    ]
+    sections = run.get("section_wall_s") or {}
+    if sections:
+        lines += ["", "Sections (wall): " + ", ".join(f"{k} {_fmt(v)} s" for k, v in sections.items()) + "."]
+    lines += [
         "",
         "Ratios are measured side by side in this one run; absolute times depend on the machine and its load.",
         "",
@@ -259,6 +264,12 @@ def table(summary: dict) -> str:
         lines.append(f"| {label} | {_fmt(v)} | {unit} | {target} | {met} |")
     fatrop = _get(summary, "solve_time.fatrop.status")
     if fatrop:
+        unverified = _get(summary, "solve_time.fatrop.unverified") or {}
+        if _is_finite_number(unverified.get("mean_ms")):
+            fatrop += (
+                f"; its times, not reported as FATROP's: {_fmt(unverified['mean_ms'])} ms mean, "
+                f"{_fmt(unverified.get('ratio_over_tuned'))}x the tuned replays' median"
+            )
         lines += ["", f"FATROP: {fatrop}."]
     world = _get(summary, "fidelity.details.jax_duel_world")
     if world:

@@ -126,6 +126,20 @@ def test_table_says_when_a_lap_did_not_finish():
     assert report.unfinished_laps(s) == []
 
 
+def test_table_gives_section_times_and_unverified_fatrop_times():
+    s = _complete_summary()
+    assert "Sections (wall)" not in report.table(s)
+    s["run"] = {"mode": "full", "wall_s": 966.4, "section_wall_s": {"throughput": 394.8, "solve_time": 187.1}}
+    s["solve_time"]["fatrop"] = {
+        "status": "FATROP does not reach the tuned optimum reliably: within 0.001 relative on 40 of 44 problems",
+        "unverified": {"mean_ms": 594.7, "ratio_over_tuned": 15.84},
+    }
+    md = report.table(s)
+    assert "Sections (wall): throughput 395 s, solve_time 187 s." in md
+    assert "on 40 of 44 problems; its times, not reported as FATROP's: 595 ms mean, 15.8x" in md
+    assert "| FATROP mean | — | ms |" in md  # the row stays empty: the time is not FATROP's verified figure
+
+
 def test_sanitize_and_atomic_write(tmp_path):
     clean = report.sanitize({"a": np.float32(1.5), "b": float("inf"), "c": (np.int64(3), np.bool_(True))})
     assert clean == {"a": 1.5, "b": None, "c": [3, True]}
@@ -241,6 +255,8 @@ def _check_run(out_dir, mode):
     assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
+    assert set(summary["run"]["section_wall_s"]) == {"throughput", "solve_time", "fidelity", "memory"}
+    assert "Sections (wall): throughput " in (out_dir / "table.md").read_text()
     duels = summary["fidelity"]["details"]["jax_duels"]
     assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
     assert "`--jax_duel_world policy`" in (out_dir / "table.md").read_text()
