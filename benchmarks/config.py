@@ -1,9 +1,8 @@
 """Typed configuration of ``python -m benchmarks``, its three modes, and the command line generated from it.
 
-* ``full`` (default, ``make bench``) — the sizes issue 5 asks for. Measured 16 to 25 minutes on idle 2-core
-  AMD EPYC VMs (969 s and 1,473 s, before the naive baseline and the env repeats were halved): XLA compiling
-  the MPC-carrying env step once per ``num_envs`` (60-100 s each) and the naive baseline's solves (about 10 s
-  each) are most of it.
+* ``full`` (default, ``make bench``) — the sizes issue 5 asks for. Measured on idle 2-core AMD EPYC VMs: 969 s
+  and 1,473 s before the naive baseline's re-solves and the env repeats were halved, 966 s after (a fast day).
+  XLA compiling the MPC-carrying env step once per ``num_envs`` (56-101 s each) is most of it.
 * ``quick`` — the same measurements with fewer steps, states and solves, every key filled, with JAX's
   persistent compilation cache in ``build/jax_cache``: 830 s with a cold cache on an AMD EPYC VM (the four
   env compiles 484 s of it). With a warm cache the compiles are cache loads, and tracing the env step, 10-20 s
@@ -54,8 +53,8 @@ class BenchConfig:
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
       controller: the ego controller of that duel (benchmark, hold_inside).
       solve_steps: control steps of the solve-time duel (seed: 200).
-      naive_every: the naive Opti baseline re-solves every n-th problem of that duel (about 10 s per solve on an AMD
-        EPYC VM: 20 re-solves were 200 of a full run's 1,473 s, so the default takes 10).
+      naive_every: the naive Opti baseline re-solves every n-th problem of that duel (8-10 s per solve on an AMD
+        EPYC VM, so the default's 10 re-solves take one and a half minutes).
       fatrop_every: FATROP re-solves every n-th problem.
       baseline_max_iter: iteration limit of the naive IPOPT and of FATROP.
       fatrop_same_fraction: FATROP counts as reaching the tuned optimum when at least this fraction of its
