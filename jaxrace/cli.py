@@ -1,0 +1,185 @@
+"""What every command of the project does at its boundary: output folders it may write, one-line errors, and
+clean stops on Ctrl-C / SIGTERM. Standard library only, so that it runs before JAX or CasADi load.
+
+**Output folders.** A command writes only into a folder that it creates, or one that a jaxrace command marked
+as its output earlier (a marker file :data:`MARKER` holding ``{"tool": ...}``):
+
+============================================  ====================================================
+what is at ``--out``                          what happens
+============================================  ====================================================
+nothing                                       created (with its parents), marked
+an empty folder                               used, marked
+a folder marked by the same tool              replaced (atomically, by the command's own writer)
+a folder marked by another jaxrace tool       refused; ``--force`` replaces it
+anything else (a user's folder, a file)       refused, ``--force`` or not: nothing of it is deleted
+============================================  ====================================================
+
+Each refusal is a :class:`UsageError` whose message names the path, the flag and the way out.
+
+**Stops.** :func:`run_main` runs a command's body in a worker thread while the main thread waits for it, so
+SIGINT and SIGTERM are seen at once even while XLA compiles or IPOPT solves: the command prints one line
+(``PROG: interrupted (SIGINT) ...``), child processes are terminated and the process exits with status 130
+(SIGINT) or 143 (SIGTERM). Writers of the project are atomic (temporary file or folder, then
+``os.replace``), so a stop at any moment leaves either the previous result or nothing, never half of one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+MARKER = ".jaxrace-output"
+EXIT_USAGE = 2
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class UsageError(Exception):
+    """A user's mistake (a flag, a path, a file): printed as ``PROG: error: MESSAGE``, exit status 2."""
+
+
+def read_marker(path) -> dict | None:
+    """The marker of an output folder (``{"tool": ...}``), or None where there is none or it is unreadable."""
+    try:
+        data = json.loads((Path(path) / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("tool"), str) else None
+
+
+def write_marker(path, tool: str) -> None:
+    """Mark folder ``path`` as output of ``tool`` (called inside the folder a writer is about to publish)."""
+    text = json.dumps({"tool": tool, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}) + "\n"
+    (Path(path) / MARKER).write_text(text)
+
+
+def _writable_ancestor(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists():
+        if p.parent == p:
+            break
+        p = p.parent
+    return p
+
+
+def check_out_dir(path, tool: str, flag: str = "--out", force: bool = False) -> Path:
+    """Check, before any work, that ``tool`` may write its output folder ``path`` (rules: module docstring).
+
+    Args:
+      path: the folder the user asked for.
+      tool: the command's name in the marker (``"eval"``, ``"train"``, ``"bench"``).
+      flag: the flag that named the path, for the message.
+      force: replace a folder that another jaxrace tool marked.
+    Returns:
+      ``Path(path)``.
+    Raises:
+      UsageError: the path is taken by something this tool may not replace, or it cannot be written.
+    """
+    out = Path(path)
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise UsageError(f"{flag} {str(path)!r} is an existing file, not a folder; choose another {flag}")
+    if out.is_dir():
+        marker = read_marker(out)
+        try:
+            empty = not any(out.iterdir())
+        except OSError as e:
+            raise UsageError(f"{flag} {str(path)!r}: cannot read the folder ({e.strerror})") from None
+        if marker is None and not empty:
+            raise UsageError(
+                f"{flag} {str(path)!r} exists and is not a jaxrace output folder (no {MARKER} file); "
+                f"nothing was touched: choose a new {flag}, or move that folder away yourself "
+                "(--force replaces only folders that jaxrace marked)"
+            )
+        if marker is not None and marker["tool"] != tool and not force:
+            raise UsageError(
+                f"{flag} {str(path)!r} holds the output of 'python -m {marker['tool']}'; "
+                f"choose another {flag}, or pass --force to replace it"
+            )
+        if not os.access(out, os.W_OK | os.X_OK) or not os.access(out.parent.absolute(), os.W_OK | os.X_OK):
+            raise UsageError(f"{flag} {str(path)!r}: the folder or its parent is not writable")
+        return out
+    anc = _writable_ancestor(out)
+    if not anc.is_dir():
+        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {str(path)!r}: cannot create it, {str(anc)!r} is not writable")
+    return out
+
+
+def fail(prog: str, message: str) -> int:
+    """Print ``PROG: error: MESSAGE`` (one line) to stderr; return the usage exit status 2."""
+    print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
+    return EXIT_USAGE
+
+
+def _terminate_children():
+    try:
+        import multiprocessing
+
+        for child in multiprocessing.active_children():
+            child.terminate()
+    except Exception:  # noqa: BLE001 - best effort while exiting
+        pass
+
+
+def run_main(prog: str, body, on_interrupt=None) -> int:
+    """Run ``body()`` (returns an exit status) so that Ctrl-C and SIGTERM stop it within a fraction of a second.
+
+    ``body`` runs in a worker thread; the main thread waits for it with signal handlers installed. A
+    :class:`UsageError` raised by ``body`` becomes ``PROG: error: ...`` and status 2. On SIGINT/SIGTERM,
+    ``on_interrupt()`` (if given) is called for its one-line explanation (what was kept or discarded), child
+    processes are terminated, and the process exits at once with 130 / 143 (``os._exit``: nothing of the
+    body's state is flushed, so every writer must be atomic, as the project's are).
+
+    Outside the main thread (a test calling ``main`` from a thread) ``body`` simply runs in place.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        try:
+            return body()
+        except UsageError as e:
+            return fail(prog, str(e))
+    box: dict = {}
+
+    def target():
+        try:
+            box["rc"] = body()
+        except BaseException as e:  # noqa: BLE001 - re-raised in the main thread
+            box["exc"] = e
+
+    got: list[int] = []
+
+    def handler(signum, _frame):
+        got.append(signum)
+
+    old = {s: signal.signal(s, handler) for s in EXIT_SIGNAL}
+    worker = threading.Thread(target=target, name=f"{prog} body", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive() and not got:
+            worker.join(0.1)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if got:
+        signum = got[0]
+        name = signal.Signals(signum).name
+        what = ""
+        if on_interrupt is not None:
+            try:
+                what = on_interrupt() or ""
+            except Exception:  # noqa: BLE001 - the stop must not fail
+                what = ""
+        print(f"\n{prog}: interrupted ({name}){'; ' + what if what else ''}", file=sys.stderr, flush=True)
+        _terminate_children()
+        sys.stdout.flush()
+        os._exit(EXIT_SIGNAL[signum])
+    if "exc" in box:
+        exc = box["exc"]
+        if isinstance(exc, UsageError):
+            return fail(prog, str(exc))
+        raise exc
+    return int(box.get("rc", 0) or 0)
