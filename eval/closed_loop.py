@@ -51,6 +51,11 @@ class StartConfig:
         the ego's grip mu_f g = 10.1 m/s^2, so neither car starts beyond its limit; segments 2 and 5 of
         Thunderhill West start in bends of R ~ 35 m and get ~ 17 m/s).
       lookahead_m: how far beyond the ego's start the curvature is checked [m].
+      ego_speed_delta: added to the ego's start speed [m/s], the sum capped by the bend's speed above
+        (0 for the nominal start; :mod:`eval.starts` draws others).
+      opp_speed_delta: the same for the opponent [m/s].
+
+    Lateral offsets are clipped so that the body stays ``offset_margin_m`` inside the local edge.
     """
 
     speed: float = 25.0
@@ -59,6 +64,9 @@ class StartConfig:
     opp_offset_m: float = 0.0
     lat_accel_max: float = 8.0
     lookahead_m: float = 40.0
+    ego_speed_delta: float = 0.0
+    opp_speed_delta: float = 0.0
+    offset_margin_m: float = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,18 +132,33 @@ def steady_state(track, s: float, d: float, speed: float, vp: vehicle.VehiclePar
 def start_states(track, start_s: float, vp_ego, vp_opp, cfg: StartConfig = StartConfig()):
     """``(x_ego, x_opp)`` (8,) each, per :class:`StartConfig`."""
     s_opp = float(track_lib.wrap_s(track, jnp.asarray(start_s - cfg.gap_m)))
-    speed = start_speed(track, start_s, cfg)
+    speed, cap = start_speed(track, start_s, cfg), _speed_cap(track, start_s, cfg)
+    v_e = float(np.clip(speed + cfg.ego_speed_delta, 1.0, cap))
+    v_o = float(np.clip(speed + cfg.opp_speed_delta, 1.0, cap))
     return (
-        steady_state(track, start_s, cfg.ego_offset_m, speed, vp_ego),
-        steady_state(track, s_opp, cfg.opp_offset_m, speed, vp_opp),
+        steady_state(track, start_s, _offset(track, start_s, cfg.ego_offset_m, vp_ego, cfg), v_e, vp_ego),
+        steady_state(track, s_opp, _offset(track, s_opp, cfg.opp_offset_m, vp_opp, cfg), v_o, vp_opp),
     )
+
+
+def _offset(track, s: float, d: float, vp, cfg: StartConfig) -> float:
+    """``d`` clipped so that the body stays ``offset_margin_m`` inside both edges at ``s``."""
+    if d == 0.0:
+        return 0.0
+    c = _np(_interp(track, jnp.asarray(s)))
+    room = 0.5 * vp.width + cfg.offset_margin_m
+    return float(np.clip(d, -(c["w_right"] - room), c["w_left"] - room))
+
+
+def _speed_cap(track, start_s: float, cfg: StartConfig) -> float:
+    s = jnp.arange(start_s - cfg.gap_m, start_s + cfg.lookahead_m + 0.5, 1.0)
+    kappa = float(jnp.max(jnp.abs(_interp(track, s)["kappa"])))
+    return float(np.sqrt(cfg.lat_accel_max / max(kappa, 1e-9)))
 
 
 def start_speed(track, start_s: float, cfg: StartConfig = StartConfig()) -> float:
     """``min(speed, sqrt(lat_accel_max / max |kappa|))`` over ``[start_s - gap_m, start_s + lookahead_m]``."""
-    s = jnp.arange(start_s - cfg.gap_m, start_s + cfg.lookahead_m + 0.5, 1.0)
-    kappa = float(jnp.max(jnp.abs(_interp(track, s)["kappa"])))
-    return float(min(cfg.speed, np.sqrt(cfg.lat_accel_max / max(kappa, 1e-9))))
+    return float(min(cfg.speed, _speed_cap(track, start_s, cfg)))
 
 
 def plant_step(x, u, vp, sim: SimConfig):
@@ -500,23 +523,31 @@ def solver_options(
     return opts if timed_out_iterates else dataclasses.replace(opts, iterate_max_violation=None)
 
 
-def init_worker(track_name: str, solve_limit_ms: float = 100.0, timed_out_iterates: bool = True):
-    """Process initialiser: float64 JAX, the track, both cars' solvers (compiled once per process)."""
+def init_worker(track_name: str, solve_limit_ms: float = 100.0, timed_out_iterates: bool = True, track=None):
+    """Process initialiser: float64 JAX, the track (``track`` if the caller loaded it) and its segments, both
+    cars' solvers (compiled once per process). In a worker process SIGINT is ignored: the parent stops the
+    pool (:func:`jaxrace.cli.run_main`)."""
+    import multiprocessing
+    import signal
+
     import jax
 
+    if multiprocessing.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     jax.config.update("jax_enable_x64", True)
     from jaxrace import trackio
 
-    track = trackio.load(track_name)
+    track = track if track is not None else trackio.load(track_name)
     WORKER_STATE["cars"] = build_cars(
         track, solver_options(solve_limit_ms, timed_out_iterates=timed_out_iterates)
     )
-    WORKER_STATE["segments"] = {g.id: g for g in trackio.load_segments(track_name)}
+    WORKER_STATE["segments"] = {g.id: g for g in trackio.segments_for(track_name, track)[0]}
 
 
 def run_task(task: dict, progress=None) -> dict:
     """One unit of ``python -m eval``: a duel ``{"kind": "duel", "segment", "controller", "duration",
-    "policy"}`` or a solo lap ``{"kind": "lap", "car"}``, in a process set up by :func:`init_worker`."""
+    "policy"}`` (optionally ``"start_config"``, the fields of a :class:`StartConfig`, default the nominal
+    start) or a solo lap ``{"kind": "lap", "car"}``, in a process set up by :func:`init_worker`."""
     cars = WORKER_STATE["cars"]
     sim = SimConfig(duration_s=task["duration"])
     t0 = time.perf_counter()
@@ -524,8 +555,9 @@ def run_task(task: dict, progress=None) -> dict:
         out = solo_lap(cars, task["car"], sim=sim, progress=progress)
         return {"task": task, "result": out}
     seg = WORKER_STATE["segments"][task["segment"]]
+    start = StartConfig(**task["start_config"]) if task.get("start_config") else StartConfig()
     ctrl = make_controller(task["controller"], cars, task["policy"], s_origin=seg.start_s)
-    rec = run_duel(cars, ctrl, seg.start_s, sim, progress=progress)
+    rec = run_duel(cars, ctrl, seg.start_s, sim, start, progress=progress)
     summary = summarize(rec, cars, sim)
     summary["steps"] = int(len(rec["fallback_ego"]))  # control steps, the step-0 initialisation included
     summary["fallback_status"] = fallback_statuses(rec, "ego")

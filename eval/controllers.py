@@ -22,11 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval import registry
 from jaxrace import mpc, references, vehicle
 from jaxrace import track as track_lib
 
-CONTROLLERS = ("benchmark", "proposed", "hold_inside")
-DEFAULT_POLICY = os.path.join("policies", "proposed.npz")
+CONTROLLERS = registry.CONTROLLERS
+DEFAULT_POLICY = registry.DEFAULT_POLICY
 
 
 class ControllerUnavailable(RuntimeError):

@@ -1,7 +1,28 @@
-"""The evaluation report: ``summary.json``, ``table.md`` (seed Table II), ``runs.csv``, per-run records and the
-figures (seed Fig. 5: track with numbered segments, Fig. 6: solve-time histogram, Fig. 7: duel frames).
+"""The evaluation report: ``summary.json``, ``table.md`` (the paper's Table II), ``runs.csv``, per-run records
+and the figures (the paper's Fig. 5: track with numbered segments, Fig. 6: solve-time histogram, Fig. 7: duel
+frames; and the overtake time of every start).
 
 Everything is written into a folder the caller then moves into place atomically (:func:`write_atomically`).
+
+``summary.json`` (schema :data:`SCHEMA_VERSION`; the one place it is documented):
+
+* ``track``, ``segment_source`` (the segment file's path, or ``"rule"``: :mod:`jaxrace.segments`),
+  ``duration_s``, ``segments`` (ids run), ``starts`` (per segment), ``controllers``, ``unavailable``
+  (``{name: why}``), ``seed``, ``solve_limit_ms``, ``timed_out_iterates``, ``workers``, ``wall_time_s``.
+* ``runs``: one record per (segment, start, controller): ``segment``, ``start`` (0 = nominal),
+  ``controller``, ``start_perturbation`` (:func:`eval.starts.describe`) and the metrics of
+  :func:`jaxrace.metrics.duel_summary` (``overtake_time_s``, ``overtaken``, ``opponent_distance_m``,
+  ``front_tire_utilization_pct``, ``collisions``, ``off_track_steps``, ``fallbacks``, ``min_gap_m``,
+  ``solve_ms`` {mean, std, max, p99}, ...) plus the solver counts of :func:`eval.closed_loop.run_task`.
+* ``average``: ``{controller: mean of each metric}`` over ``average_segments`` / ``average_rule``
+  (:func:`average_runs`: the runs in which the benchmark is overtaken).
+* ``per_segment``: ``{controller: {segment: {metric: {mean, std, n}}}}`` over the starts
+  (:func:`eval.stats.per_segment`).
+* ``ratio_vs_benchmark``: ``{controller: {"overtaken_segments" | "paper_segments_5_9": {mean, ci95: [lo, hi],
+  segments, num_runs, ot_mean_s: {controller, benchmark}, censored: {controller, benchmark}}}}`` for every
+  controller other than ``benchmark`` (:func:`eval.stats.ratios_vs_benchmark`).
+* ``metric_config``, ``start_config`` (the nominal start), ``start_perturbation`` (its ranges),
+  ``calibration`` (solo laps, the nominal starts' overtaken segments, warnings).
 """
 
 from __future__ import annotations
@@ -28,6 +49,9 @@ METRIC_KEYS = (
     "fallbacks",
     "min_gap_m",
 )
+#: The metrics summarised per segment over the starts (``per_segment``).
+STAT_KEYS = METRIC_KEYS + ("overtaken", "fallbacks_opponent", "partial", "partial_opponent")
+SCHEMA_VERSION = 2
 CTRL_LABEL = {"benchmark": "Bench.", "proposed": "Prop.", "hold_inside": "Inside"}
 EGO_COLOR, OPP_COLOR = "tab:blue", "tab:red"
 
@@ -42,9 +66,19 @@ def _mean(values):
     return float(np.mean(values)) if values else float("nan")
 
 
-def average(runs: list[dict], controller: str, segments: list[int]) -> dict:
-    """Mean of every metric of ``controller`` over ``segments`` (``solve_ms`` entry by entry)."""
-    rows = [r for r in runs if r["controller"] == controller and r["segment"] in segments]
+def average(runs: list[dict], controller: str, segments) -> dict:
+    """Mean of every metric of ``controller`` over its runs in ``segments`` (``solve_ms`` entry by entry).
+
+    ``segments`` holds segment ids (every start of those segments) or ``(segment, start)`` pairs (exactly
+    those runs), as :func:`average_segments` returns them.
+    """
+    keys = set(segments)
+    rows = [
+        r
+        for r in runs
+        if r["controller"] == controller
+        and (r["segment"] in keys or (r["segment"], r.get("start", 0)) in keys)
+    ]
     out = {"num_runs": len(rows)}
     extra = ("solve_ms_opponent", "cpu_ms", "cpu_ms_opponent", "mean_iters", "mean_iters_opponent")
     for k in METRIC_KEYS + extra + ("fallbacks_opponent", "partial", "partial_opponent", "overtaken"):
@@ -70,15 +104,28 @@ def status_totals(rows: list[dict], key: str) -> dict[str, int]:
 
 
 def average_segments(runs: list[dict], all_segments: list[int]) -> tuple[list[int], str]:
-    """The segments the average is taken over: those in which the benchmark is overtaken (seed Sec. IV-B);
-    all evaluated segments if the benchmark was not run or is never overtaken (the rule says which)."""
+    """The segments the average is taken over: those in which the benchmark is overtaken (the paper's
+    Sec. IV-B) in at least one start; all evaluated segments if the benchmark was not run or is never
+    overtaken (the rule says which)."""
     bench = [r for r in runs if r["controller"] == "benchmark"]
     if not bench:
         return list(all_segments), "all evaluated segments (the benchmark was not run)"
-    passed = sorted(r["segment"] for r in bench if r["overtaken"])
+    passed = sorted({r["segment"] for r in bench if r["overtaken"]})
     if not passed:
         return list(all_segments), "all evaluated segments (the benchmark is never overtaken)"
     return passed, "segments in which the benchmark is overtaken"
+
+
+def average_runs(runs: list[dict], all_segments: list[int]) -> tuple[list, list[int], str]:
+    """What the Avg rows average over, as ``(keys, segments, rule)``: the ``(segment, start)`` runs in which
+    the benchmark is overtaken (with one start per segment: :func:`average_segments`' segments), or every
+    run of the evaluated segments when the benchmark was not run or never passed."""
+    segs, rule = average_segments(runs, all_segments)
+    bench = [r for r in runs if r["controller"] == "benchmark"]
+    if bench and any(r["overtaken"] for r in bench):
+        keys = sorted((r["segment"], r.get("start", 0)) for r in bench if r["overtaken"])
+        return keys, segs, "runs (segment, start) in which the benchmark is overtaken"
+    return list(segs), segs, rule
 
 
 def table_md(summary: dict) -> str:
@@ -95,21 +142,61 @@ def table_md(summary: dict) -> str:
         "| --- | --- | ---: | ---: | ---: | ---: |",
     ]
 
-    def row(seg, c, r):
+    def row(seg, c, r, ot_std=None):
+        ot = f"{r['overtake_time_s']:.1f}" + (f" ± {ot_std:.1f}" if ot_std is not None else "")
         return (
-            f"| {seg} | {CTRL_LABEL.get(c, c)} | {r['overtake_time_s']:.1f} | {r['opponent_distance_m']:.1f} | "
+            f"| {seg} | {CTRL_LABEL.get(c, c)} | {ot} | {r['opponent_distance_m']:.1f} | "
             f"{r['front_tire_utilization_pct']:.1f} | {r['solve_ms']['mean']:.1f} |"
         )
 
+    starts = summary.get("starts", 1)
     for seg in summary["segments"]:
         for c in ctrls:
-            r = next((r for r in runs if r["segment"] == seg and r["controller"] == c), None)
-            if r is not None:
-                lines.append(row(seg, c, r))
+            rows = [r for r in runs if r["segment"] == seg and r["controller"] == c]
+            if len(rows) == 1:
+                lines.append(row(seg, c, rows[0]))
+            elif rows:
+                std = summary["per_segment"][c][str(seg)]["overtake_time_s"]["std"]
+                lines.append(row(seg, c, average(runs, c, [seg]), ot_std=std))
     for c in ctrls:
         a = summary["average"].get(c)
         if a and a.get("num_runs"):
             lines.append(row("Avg", c, a))
+    if starts > 1:
+        lines += [
+            "",
+            f"{starts} starts per segment (start 0 nominal, the others drawn by `eval.starts` with seed "
+            f"{summary.get('seed', 0)}; every controller from the same starts): each segment row is the mean "
+            "over its starts, OT with its standard deviation.",
+        ]
+    ratios = summary.get("ratio_vs_benchmark") or {}
+    if ratios:
+        lines += [
+            "",
+            "| Ctrl. | over | OT ratio vs Bench. [95 % CI] | runs | OT mean (s) ctrl / Bench. | never passed ctrl / Bench. |",
+            "| --- | --- | ---: | ---: | ---: | ---: |",
+        ]
+        for c, sets in ratios.items():
+            for key, label in (
+                ("overtaken_segments", "Bench. overtaken"),
+                ("paper_segments_5_9", "segments 5–9"),
+            ):
+                q = sets[key]
+                if not q["num_runs"]:
+                    lines.append(f"| {CTRL_LABEL.get(c, c)} | {label} | — | 0 | — | — |")
+                    continue
+                lines.append(
+                    f"| {CTRL_LABEL.get(c, c)} | {label} | {q['mean']:.2f}x [{q['ci95'][0]:.2f}, {q['ci95'][1]:.2f}] | "
+                    f"{q['num_runs']} | {q['ot_mean_s']['controller']:.1f} / {q['ot_mean_s']['benchmark']:.1f} | "
+                    f"{q['censored']['controller']} / {q['censored']['benchmark']} |"
+                )
+        lines += [
+            "",
+            "OT ratio: mean overtake time of the controller over that of the benchmark on the same (segment, start) "
+            "runs; the interval is a 95 % percentile bootstrap over those paired runs. A run in which the "
+            f"opponent never passed enters at the window ({summary['duration_s']:g} s), a lower bound "
+            "(`eval.stats`).",
+        ]
     lines += [
         "",
         f"Avg: mean over segments {summary['average_segments']} ({summary['average_rule']}).",
@@ -122,17 +209,17 @@ def table_md(summary: dict) -> str:
         "wall time exceeds CPU time, both are listed below. The opponent's time per step is the sum of its "
         "solves: up to three within its attack range (follow, and one passing candidate per side).",
         "",
-        "| Seg. | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | timed-out iterates "
+        "| Seg. | Start | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | timed-out iterates "
         "ego/opp | min gap (m) | ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max "
         "(CPU mean) |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in runs:
         s, so = r["solve_ms"], r["solve_ms_opponent"]
         cpu = r.get("cpu_ms", {}).get("mean", float("nan"))
         cpu_o = r.get("cpu_ms_opponent", {}).get("mean", float("nan"))
         lines.append(
-            f"| {r['segment']} | {CTRL_LABEL.get(r['controller'], r['controller'])} | "
+            f"| {r['segment']} | {r.get('start', 0)} | {CTRL_LABEL.get(r['controller'], r['controller'])} | "
             f"{'yes' if r['overtaken'] else 'no'} | {r['collisions']} | {r['off_track_steps']} | "
             f"{r['fallbacks']}/{r['fallbacks_opponent']} | {r.get('partial', 0)}/{r.get('partial_opponent', 0)} | "
             f"{r['min_gap_m']:.2f} | "
@@ -346,27 +433,80 @@ def plot_solve_hist(path: Path, solve_ms: dict, cpu_ms: dict | None = None, limi
     plt.close(fig)
 
 
+def plot_overtake_scatter(path: Path, runs: list[dict], controllers: list[str], window_s: float):
+    """Per-segment overtake time of each controller: a dot per start, a bar at the mean; runs in which the
+    opponent never passed sit on the window's dashed line (censored)."""
+    plt = _plt()
+    segs = sorted({r["segment"] for r in runs})
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(segs) + 2.0), 4.0))
+    width = 0.8 / max(len(controllers), 1)
+    for j, c in enumerate(controllers):
+        color = f"C{j}"
+        for i, g in enumerate(segs):
+            rows = sorted(
+                (r for r in runs if r["controller"] == c and r["segment"] == g),
+                key=lambda r: r.get("start", 0),
+            )
+            if not rows:
+                continue
+            x0 = i + (j - 0.5 * (len(controllers) - 1)) * width
+            ot = np.array([r["overtake_time_s"] for r in rows])
+            jitter = np.linspace(-0.25, 0.25, len(rows)) * width if len(rows) > 1 else np.zeros(1)
+            passed = np.array([bool(r["overtaken"]) for r in rows])
+            ax.scatter(x0 + jitter[passed], ot[passed], s=18, color=color, zorder=3)
+            ax.scatter(x0 + jitter[~passed], ot[~passed], s=22, facecolors="none", edgecolors=color, zorder=3)
+            ax.hlines(ot.mean(), x0 - 0.4 * width, x0 + 0.4 * width, color=color, lw=2.0, zorder=4)
+        ax.plot([], [], "o", color=color, label=f"{CTRL_LABEL.get(c, c)} (dot: a start; bar: mean)")
+    ax.axhline(window_s, color="k", ls="--", lw=0.8, label=f"window {window_s:g} s (hollow: never passed)")
+    ax.set_xticks(range(len(segs)), [str(g) for g in segs])
+    ax.set_xlabel("segment")
+    ax.set_ylabel("overtake time [s]")
+    ax.set_ylim(0.0, window_s * 1.08)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Atomic output
 # --------------------------------------------------------------------------------------------------------
 
 
+#: Temporary folders being written now (removed by a command's interrupt handler).
+PENDING: set = set()
+
+
 @contextlib.contextmanager
 def write_atomically(out: Path):
     """Yield a fresh temporary folder next to ``out``; on success it replaces ``out`` (``os.replace`` of the
-    folder, the old one removed), on any exception it is deleted and ``out`` is left untouched."""
+    folder, the old one removed), on any exception it is deleted and ``out`` is left untouched.
+
+    The caller checks first that ``out`` may be replaced (:func:`jaxrace.cli.check_out_dir`): this function
+    replaces whatever folder is there."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    PENDING.add(tmp)
     try:
         yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        PENDING.discard(tmp)
         raise
     old = None
     if out.exists():
         old = out.parent / f".{out.name}.old-{os.getpid()}"
         os.replace(out, old)
     os.replace(tmp, out)
+    PENDING.discard(tmp)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def discard_pending():
+    """Remove the temporary folders of writes in progress (they are this process's own)."""
+    for tmp in list(PENDING):
+        shutil.rmtree(tmp, ignore_errors=True)
+        PENDING.discard(tmp)

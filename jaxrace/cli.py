@@ -99,15 +99,29 @@ def check_out_dir(path, tool: str, flag: str = "--out", force: bool = False) -> 
                 f"{flag} {str(path)!r} holds the output of 'python -m {marker['tool']}'; "
                 f"choose another {flag}, or pass --force to replace it"
             )
-        if not os.access(out, os.W_OK | os.X_OK) or not os.access(out.parent.absolute(), os.W_OK | os.X_OK):
-            raise UsageError(f"{flag} {str(path)!r}: the folder or its parent is not writable")
+        # results are published by os.replace of a sibling folder: the parent must take a new folder
+        if not _can_create_in(out.parent.absolute()):
+            raise UsageError(f"{flag} {str(path)!r}: its parent folder is not writable")
         return out
     anc = _writable_ancestor(out)
     if not anc.is_dir():
         raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
-    if not os.access(anc, os.W_OK | os.X_OK):
+    if not _can_create_in(anc):
         raise UsageError(f"{flag} {str(path)!r}: cannot create it, {str(anc)!r} is not writable")
     return out
+
+
+def _can_create_in(folder: Path) -> bool:
+    """Whether a folder can be made in ``folder``: tried for real (permissions, read-only mounts, /proc), with
+    a uniquely named probe that is removed at once."""
+    import tempfile
+
+    try:
+        probe = tempfile.mkdtemp(prefix=".jaxrace-probe-", dir=folder)
+    except OSError:
+        return False
+    os.rmdir(probe)
+    return True
 
 
 def fail(prog: str, message: str) -> int:

@@ -434,3 +434,38 @@ def save_segments(segments, path, comment: str = ""):
     head = "".join(f"# {ln}\n" for ln in comment.splitlines())
     body = "".join(f"{g.id},{g.start_s:.1f},{g.entry_s:.1f},{g.corner_s:.1f},{g.corner}\n" for g in segments)
     atomic_write_text(path, head + ",".join(SEGMENT_COLUMNS) + "\n" + body)
+
+
+def segment_file(name_or_path) -> Path:
+    """Where the segment file of a track lives: ``tracks/<name>_segments.csv`` for a shipped name,
+    ``<stem>_segments.csv`` beside a track CSV given by path (it need not exist)."""
+    if _is_path(name_or_path):
+        p = Path(name_or_path)
+        return p.with_name(f"{p.stem}_segments.csv")
+    return tracks_dir() / f"{name_or_path}_segments.csv"
+
+
+def segments_for(name_or_path, track=None) -> tuple[list[Segment], str]:
+    """The evaluation segments of a track (a shipped name or a TUMFTM CSV path) and where they came from.
+
+    The track's segment file (:func:`segment_file`) when it exists; otherwise the curvature rule of
+    :mod:`jaxrace.segments` with its defaults, applied to the track now (up to 9 segments).
+
+    Args:
+      name_or_path: as for :func:`load`.
+      track: the loaded track, if the caller has it (else it is loaded).
+    Returns:
+      ``(segments, source)``: ``source`` is the file's path or ``"rule"``.
+    Raises:
+      TrackFileError: a bad track or segment file, or a circuit where the rule finds no corner.
+    """
+    path = segment_file(name_or_path)
+    if path.is_file():
+        return load_segments(path), str(path)
+    from jaxrace import segments as segments_lib
+
+    trk = track if track is not None else load(name_or_path)
+    try:
+        return segments_lib.find_segments(trk, strict=False), "rule"
+    except ValueError as e:
+        raise TrackFileError(str(e)) from None

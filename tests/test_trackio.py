@@ -225,7 +225,42 @@ def test_available_and_unknown_name():
     with pytest.raises(trackio.TrackFileError, match="unknown track 'nowhere'.*thunderhill_west"):
         trackio.load("nowhere")
     with pytest.raises(trackio.TrackFileError, match="no segment file"):
-        trackio.load_segments("monza")
+        trackio.load_segments("nowhere")
+
+
+def test_segment_rule_reproduces_every_committed_segment_file():
+    """Thunderhill West's file was made by the rule; the held-out circuits' files too: recomputing gives
+    the same segments to the 0.1 m they are written with."""
+    from jaxrace import segments as segments_lib
+    from tracks import __main__ as cli
+
+    for name in ("thunderhill_west", *HELD_OUT):
+        have = trackio.load_segments(name)
+        got = segments_lib.find_segments(trackio.load(name), strict=False)
+        assert cli._same(have, got), (name, have, got)
+    assert len(trackio.load_segments("thunderhill_west")) == 9
+    assert cli.main(["segments", "all", "--check"]) == 0
+
+
+def test_a_circuit_without_a_segment_file_gets_the_rule(tmp_path):
+    """A TUMFTM CSV outside tracks/ with no segment file beside it: the rule's segments, computed at load;
+    for a copy of Thunderhill West they equal the committed file."""
+    src = Path(trackio.tracks_dir(), "thunderhill_west.csv")
+    copy = tmp_path / "my_circuit.csv"
+    copy.write_text(src.read_text())
+    segs, source = trackio.segments_for(copy)
+    assert source == "rule"
+    from tracks import __main__ as cli
+
+    assert cli._same(segs, trackio.load_segments("thunderhill_west"))
+    # a segment file beside the CSV wins
+    trackio.save_segments(segs[:2], tmp_path / "my_circuit_segments.csv")
+    segs2, source2 = trackio.segments_for(copy)
+    assert source2.endswith("my_circuit_segments.csv") and len(segs2) == 2
+    # a circuit without corners: the rule's error names the track
+    oval = write(tmp_path, circle_rows(), "round.csv")
+    with pytest.raises(trackio.TrackFileError, match="round: no straight anywhere"):
+        trackio.segments_for(oval)
 
 
 def test_shipped_tracks_live_in_the_package():

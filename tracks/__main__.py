@@ -1,8 +1,11 @@
-"""``python -m tracks {list, info, plot}`` — look at the shipped tracks (or any TUMFTM CSV by path).
+"""``python -m tracks {list, info, plot, segments}`` — look at the shipped tracks (or any TUMFTM CSV by path)
+and write their evaluation segments.
 
 Examples::
 
     python -m tracks list
+    python -m tracks segments monza        # tracks/monza_segments.csv by the rule of jaxrace.segments
+    python -m tracks segments all --check  # every shipped circuit's file matches the rule
     python -m tracks info thunderhill_west
     python -m tracks plot thunderhill_west --out results/tracks/thunderhill_west.png
 """
@@ -20,11 +23,43 @@ def _load(name: str):
     from jaxrace import trackio
 
     trk = trackio.load(name)
-    try:
-        segments = trackio.load_segments(name)
-    except trackio.TrackFileError:
-        segments = []
+    segments, _ = trackio.segments_for(name, trk)
     return trk, segments
+
+
+def _segments(args) -> int:
+    from jaxrace import segments as segments_lib
+    from jaxrace import trackio
+
+    names = trackio.available() if args.name == "all" else [args.name]
+    stale = []
+    for name in names:
+        trk = trackio.load(name)
+        segs = segments_lib.find_segments(trk, strict=False)
+        path = trackio.segment_file(name)
+        if args.check:
+            have = trackio.load_segments(path) if path.is_file() else None
+            ok = have is not None and _same(have, segs)
+            print(f"{name}: {path} {'matches the rule' if ok else 'MISSING' if have is None else 'DIFFERS'}")
+            stale += [] if ok else [name]
+            continue
+        comment = segments_lib.file_comment(name, segments_lib.SegmentRule(), "python -m tracks segments")
+        trackio.save_segments(segs, path, comment)
+        print(f"{name}: wrote {len(segs)} segments to {path}")
+    return 1 if stale else 0
+
+
+def _same(a, b) -> bool:
+    """Segment lists equal to the 0.1 m the files are written with."""
+    return len(a) == len(b) and all(
+        x.id == y.id
+        and x.corner == y.corner
+        and all(
+            abs(u - v) <= 0.051
+            for u, v in zip((x.start_s, x.entry_s, x.corner_s), (y.start_s, y.entry_s, y.corner_s))
+        )
+        for x, y in zip(a, b)
+    )
 
 
 def _info(args) -> int:
@@ -69,13 +104,22 @@ def main(argv=None) -> int:
         "--out", type=Path, default=None, help=f"PNG to write (default: {DEFAULT_PLOT_DIR}/<name>.png)"
     )
     p.set_defaults(func=_plot)
+    p = sub.add_parser(
+        "segments",
+        help="write <name>_segments.csv by the curvature rule of jaxrace.segments ('all': every one)",
+    )
+    p.add_argument("name", help="a shipped track name, or 'all'")
+    p.add_argument(
+        "--check", action="store_true", help="only compare the files with the rule (status 1 if not)"
+    )
+    p.set_defaults(func=_segments)
     args = parser.parse_args(argv)
     from jaxrace import trackio
 
     try:
         return args.func(args)
     except trackio.TrackFileError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"python -m tracks: error: {e}", file=sys.stderr)
         return 2
 
 

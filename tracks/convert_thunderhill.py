@@ -24,18 +24,10 @@ Centre line
    between the first points of the two edge traces (both start on the main straight, side by side).
 5. Half-widths ``w_left, w_right`` are the final nearest distances to the two edges.
 
-Segments (the seed's nine evaluation corners, 20 s from each)
--------------------------------------------------------------
-The rule, applied to the centre line's curvature ``kappa(s)`` (see :func:`find_segments`):
-
-1. Smooth kappa with a periodic Gaussian (sigma ``kappa_sigma_m``).
-2. A corner is a maximal run of samples where the smoothed ``|kappa| > 1 / corner_radius_max_m`` with one
-   sign; its turning angle is ``|integral kappa ds|`` over the run, its entry the run's first sample, its
-   apex the sample of largest smoothed ``|kappa|``, its radius ``1 / max |kappa|`` (unsmoothed).
-3. Corners are taken greedily by decreasing turning angle, skipping any whose apex is within
-   ``min_separation_m`` of an apex already taken, until ``count`` are chosen.
-4. Each segment starts ``lead_m`` before its corner's entry; segments are numbered 1.. in increasing start
-   ``s`` (driving order from the start/finish line).
+Segments
+--------
+``tracks/thunderhill_west_segments.csv`` comes from the curvature rule of :mod:`jaxrace.segments` (the
+paper's nine evaluation corners, 20 s from each), applied to the written centre line.
 """
 
 from __future__ import annotations
@@ -47,9 +39,10 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
-from scipy import interpolate, ndimage, sparse, spatial
+from scipy import interpolate, sparse, spatial
 from scipy.sparse import linalg as sparse_linalg
 
+from jaxrace import segments as segments_lib
 from jaxrace import track as track_lib
 from jaxrace import trackio
 
@@ -81,26 +74,6 @@ class CenterlineConfig:
     )
     ds_m: float = dataclasses.field(default=1.0, metadata={"help": "spacing of the written centre line [m]"})
     iterations: int = dataclasses.field(default=6, metadata={"help": "re-centring iterations"})
-
-
-@dataclasses.dataclass(frozen=True)
-class SegmentRule:
-    """The deterministic rule that picks the evaluation segments from the curvature profile."""
-
-    count: int = dataclasses.field(default=9, metadata={"help": "number of segments (the seed has 9)"})
-    kappa_sigma_m: float = dataclasses.field(
-        default=10.0,
-        metadata={"help": "sigma of the Gaussian that smooths kappa(s) for corner detection [m]"},
-    )
-    corner_radius_max_m: float = dataclasses.field(
-        default=200.0, metadata={"help": "a corner is where the smoothed radius is below this [m]"}
-    )
-    min_separation_m: float = dataclasses.field(
-        default=150.0, metadata={"help": "least arc length between the apexes of two chosen corners [m]"}
-    )
-    lead_m: float = dataclasses.field(
-        default=150.0, metadata={"help": "a segment starts this far before its corner's entry [m]"}
-    )
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -267,74 +240,6 @@ def build_centerline(edge_a, edge_b, travel, start, cfg: CenterlineConfig):
 
 
 # --------------------------------------------------------------------------------------------------------
-# Segments
-# --------------------------------------------------------------------------------------------------------
-
-
-def find_corners(track, rule: SegmentRule) -> list[dict]:
-    """All corners of a closed track by the rule in the module docstring, in the order of their entries.
-
-    Returns:
-      dicts with ``entry_s, exit_s, apex_s`` [m], ``turn_rad`` (signed, + left), ``radius_m``.
-    """
-    t = track.to_numpy()
-    n, ds = t.n, t.ds
-    kappa_s = ndimage.gaussian_filter1d(t.kappa, rule.kappa_sigma_m / ds, mode="wrap")
-    sign = np.where(kappa_s > 1.0 / rule.corner_radius_max_m, 1, 0)
-    sign = np.where(kappa_s < -1.0 / rule.corner_radius_max_m, -1, sign)
-    if np.all(sign != 0):
-        raise ValueError(f"{t.name}: no straight anywhere; cannot delimit corners")
-    # Walk the loop from a straight so no run is split at s = 0.
-    i0 = int(np.argmax(sign == 0))
-    order = (np.arange(n) + i0) % n
-    runs, i = [], 0
-    while i < n:
-        if sign[order[i]] == 0:
-            i += 1
-            continue
-        j = i
-        while j < n and sign[order[j]] == sign[order[i]]:
-            j += 1
-        runs.append(order[i:j])
-        i = j
-    corners = []
-    for idx in runs:
-        apex = idx[np.argmax(np.abs(kappa_s[idx]))]
-        corners.append(
-            {
-                "entry_s": float(idx[0] * ds),
-                "exit_s": float(((idx[-1] + 1) % n) * ds),
-                "apex_s": float(apex * ds),
-                "turn_rad": float(np.sum(t.kappa[idx]) * ds),
-                "radius_m": float(1.0 / np.max(np.abs(t.kappa[idx]))),
-            }
-        )
-    return sorted(corners, key=lambda c: c["entry_s"])
-
-
-def find_segments(track, rule: SegmentRule) -> list[trackio.Segment]:
-    """The ``rule.count`` evaluation segments of a closed track (rule: module docstring), numbered from 1 in
-    increasing start s."""
-    length = float(track.length)
-    chosen = []
-    for c in sorted(find_corners(track, rule), key=lambda c: -abs(c["turn_rad"])):
-        gaps = [abs(float(track_lib.delta_s(track, c["apex_s"], o["apex_s"]))) for o in chosen]
-        if all(g >= rule.min_separation_m for g in gaps):
-            chosen.append(c)
-        if len(chosen) == rule.count:
-            break
-    if len(chosen) < rule.count:
-        raise ValueError(f"{track.name}: only {len(chosen)} corners satisfy the rule, {rule.count} wanted")
-    starts = [(c["entry_s"] - rule.lead_m) % length for c in chosen]
-    segments = []
-    for k, (start, c) in enumerate(sorted(zip(starts, chosen, strict=True), key=lambda p: p[0]), start=1):
-        side = "left" if c["turn_rad"] > 0 else "right"
-        desc = f"{side} R={c['radius_m']:.0f}m {math.degrees(abs(c['turn_rad'])):.0f}deg"
-        segments.append(trackio.Segment(k, start, c["entry_s"], c["apex_s"], desc))
-    return segments
-
-
-# --------------------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------------------
 
@@ -350,7 +255,7 @@ def _from_args(cls, args):
     return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
 
 
-def convert(kml: Path, out: Path, cfg: CenterlineConfig, rule: SegmentRule) -> dict:
+def convert(kml: Path, out: Path, cfg: CenterlineConfig, rule: segments_lib.SegmentRule) -> dict:
     """Read the KML, write ``out`` and ``<out stem>_segments.csv``; return statistics."""
     lines = parse_kml(kml)
     missing = [n for n in (*EDGE_NAMES, TRAVEL_TRACE) if n not in lines]
@@ -367,14 +272,9 @@ def convert(kml: Path, out: Path, cfg: CenterlineConfig, rule: SegmentRule) -> d
     trackio.check_curvature(trk, path=out)
     trackio.write_points(out, c[:, 0], c[:, 1], w_right, w_left)
     trk = trackio.load_csv(out, name=out.stem)  # what users will get, validated
-    segments = find_segments(trk, rule)
+    segments = segments_lib.find_segments(trk, rule)
     seg_path = out.with_name(f"{out.stem}_segments.csv")
-    comment = (
-        f"Evaluation segments of {out.stem} (made by python -m tracks.convert_thunderhill; rule in "
-        "tracks/README.md).\n"
-        f"{rule}\n"
-        "start_s: where both cars start [m]; entry_s: corner entry [m]; corner_s: apex (peak |kappa|) [m]."
-    )
+    comment = segments_lib.file_comment(out.stem, rule, "python -m tracks.convert_thunderhill")
     trackio.save_segments(segments, seg_path, comment)
     t = trk.to_numpy()
     width = t.w_left + t.w_right
@@ -403,10 +303,13 @@ def main(argv=None):
         "--out", type=Path, default=DEFAULT_OUT, help="centre-line CSV to write (default: %(default)s)"
     )
     _add_dataclass_args(parser, CenterlineConfig)
-    _add_dataclass_args(parser, SegmentRule)
+    _add_dataclass_args(parser, segments_lib.SegmentRule)
     args = parser.parse_args(argv)
     stats = convert(
-        args.kml.resolve(), args.out, _from_args(CenterlineConfig, args), _from_args(SegmentRule, args)
+        args.kml.resolve(),
+        args.out,
+        _from_args(CenterlineConfig, args),
+        _from_args(segments_lib.SegmentRule, args),
     )
     for key, value in stats.items():
         if key != "segments":
