@@ -29,6 +29,7 @@ import json
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -108,6 +109,56 @@ def check_out_dir(path, tool: str, flag: str = "--out", force: bool = False) -> 
     if not os.access(anc, os.W_OK | os.X_OK):
         raise UsageError(f"{flag} {str(path)!r}: cannot create it, {str(anc)!r} is not writable")
     return out
+
+
+def check_out_file(path, flag: str) -> Path:
+    """Check, before any work, that file ``path`` (named by ``flag``) can be written: not a folder, and its
+    folder exists and is writable or can be created. Returns ``Path(path)``; raises :class:`UsageError`."""
+    out = Path(path)
+    if out.is_dir():
+        raise UsageError(f"{flag} {str(path)!r} is a folder, not a file; choose another {flag}")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise UsageError(f"{flag} {str(path)!r}: the file is not writable")
+    anc = _writable_ancestor(out.absolute().parent)
+    if not anc.is_dir():
+        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {str(path)!r}: cannot write there, {str(anc)!r} is not writable")
+    return out
+
+
+def check_writable_folder(path, flag: str) -> Path:
+    """Check that folder ``path`` (a cache, say: no marker needed) is writable or can be created. Returns
+    ``Path(path)``; raises :class:`UsageError`."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{flag} {str(path)!r} is an existing file, not a folder; choose another {flag}")
+    anc = _writable_ancestor(out)
+    if not anc.is_dir():
+        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is not writable")
+    return out
+
+
+def atomic_write(path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` through a temporary file (``.tmp-*``) in the same folder, fsync and
+    ``os.replace``: a reader, or a stop at any moment, sees the old file or the new one, never a part."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the result is an ordinary shared file
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def fail(prog: str, message: str) -> int:

@@ -1,0 +1,124 @@
+"""Nested frozen config dataclasses <-> JSON-able dicts, and the fields where two configs differ.
+
+Standard library only, so that a command can compare a stored configuration (a checkpoint record, a policy
+file's ``meta``) with the one it was asked for before JAX loads. :mod:`jaxrace.policy` and the training CLI
+share these helpers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+
+ABSENT = "<absent>"
+
+
+def to_dict(cfg) -> dict:
+    """A (nested) dataclass as a JSON-able dict (tuples become lists, NumPy scalars Python numbers)."""
+
+    def conv(v):
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (tuple, list)):
+            return [conv(x) for x in v]
+        if type(v).__module__ == "numpy" and hasattr(v, "item"):
+            return v.item()
+        return v
+
+    return conv(cfg)
+
+
+def _coerce(tp, value, where: str):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected a mapping for {tp.__name__}, got {type(value).__name__}")
+        return from_dict(tp, value, where)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(args[0], value, where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{where}: expected a sequence, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, where) for v in value)
+        if len(value) != len(args):
+            raise TypeError(f"{where}: expected {len(args)} entries, got {value!r}")
+        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise TypeError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp in (int, float) and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise TypeError(f"{where}: expected a number, got {value!r}")
+    if tp is float:
+        return float(value)
+    if tp is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise TypeError(f"{where}: expected an integer, got {value!r}")
+        return int(value)
+    if tp is str and not isinstance(value, str):
+        raise TypeError(f"{where}: expected a string, got {value!r}")
+    return value
+
+
+def from_dict(cls, data: dict, where: str = ""):
+    """Rebuild a (nested) config dataclass ``cls`` from :func:`to_dict` output. Unknown keys and values of
+    the wrong type raise ``TypeError`` naming the dotted field; missing keys take the class default (so
+    records written before a field was added still load); the classes' own checks raise ``ValueError``."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise TypeError(f"{where or cls.__name__}: unknown field(s) {unknown} for {cls.__name__}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            kwargs[f.name] = _coerce(hints[f.name], data[f.name], f"{where}.{f.name}" if where else f.name)
+    return cls(**kwargs)
+
+
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """``{"env": {"obs": {"layout": ...}}}`` -> ``{"env.obs.layout": ...}`` (leaves: anything but a dict)."""
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def same(a, b) -> bool:
+    """Equal as config values: numbers by value (1 == 1.0, NaN == NaN), sequences entry by entry."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return float(a) == float(b) or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def differences(a, b) -> list[tuple[str, object, object]]:
+    """``(dotted name, value in a, value in b)`` of every field where two configs (dataclasses, nested dicts
+    or flat dotted dicts) differ, sorted by name; a field one of them lacks has the value :data:`ABSENT`."""
+    fa = flatten(a if isinstance(a, dict) else to_dict(a))
+    fb = flatten(b if isinstance(b, dict) else to_dict(b))
+    out = []
+    for k in sorted(set(fa) | set(fb)):
+        va, vb = fa.get(k, ABSENT), fb.get(k, ABSENT)
+        if not same(va, vb):
+            out.append((k, va, vb))
+    return out
+
+
+def diff(a, b, prefix: str = "") -> list[str]:
+    """``"name: a vs b"`` for each of :func:`differences` (names prefixed with ``prefix``)."""
+    return [f"{prefix}{k}: {va!r} vs {vb!r}" for k, va, vb in differences(a, b)]
