@@ -14,18 +14,20 @@ File format (``.npz``, written by :func:`save`; NumPy's zip of arrays, read with
     "params/<path>"          the brax policy network's parameters, one array per leaf
                              (e.g. "params/params/hidden_0/kernel")
 
-:func:`load` checks the file (present, readable, the right format and version, array shapes that agree with
-the stored observation/action sizes and configs) and, when given the configs the caller will run the policy
-with, that they match the ones it was trained with — the observation layout and scales
-(:class:`jaxrace.observation.ObsConfig`), the action scaling (:class:`jaxrace.references.ReferenceConfig`)
-and the ego MPC's reference nodes and weights (:class:`jaxrace.mpc.MPCConfig`). Any problem raises
-:class:`PolicyFileError` naming the file and the mismatch.
+:func:`load` checks the file — present, a readable archive, the right format and version, the ``meta`` keys,
+exactly the arrays of the stored network with the shapes, dtypes and finite values it needs — and, when given
+the configs the caller will run the policy with, that they are the ones it was trained with, field by field:
+the observation layout and scales (:class:`jaxrace.observation.ObsConfig`), the action scaling
+(:class:`jaxrace.references.ReferenceConfig`) and the ego MPC problem the reference points enter
+(:class:`jaxrace.mpc.MPCConfig`: horizon, dt, reference nodes and weights, every cost weight and margin; not
+the projection numerics :data:`MPC_NUMERICS`). Any problem raises :class:`PolicyFileError` naming the file
+and what is wrong; a mismatch names each field with the file's value and the expected one.
 
 :meth:`Policy.act` is the deterministic (mean) action ``tanh(loc)`` of brax's tanh-Gaussian policy, on a
 single observation (obs,) or a batch (B, obs), NumPy or JAX in, NumPy out.
 
-The generic helpers :func:`config_to_dict`, :func:`config_from_dict` and :func:`config_diff` (nested frozen
-dataclasses <-> JSON-able dicts) are shared with the training CLI.
+``config_to_dict``, ``config_from_dict`` and ``config_diff`` are the helpers of :mod:`jaxrace.config_io`
+under their older names.
 """
 
 from __future__ import annotations
@@ -35,14 +37,14 @@ import io
 import json
 import os
 import platform
-import tempfile
-import types
 import typing
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization, traverse_util
+
+from jaxrace import cli, config_io
 
 FORMAT = "jaxrace-policy"
 FORMAT_VERSION = 1
@@ -52,95 +54,10 @@ class PolicyFileError(ValueError):
     """A policy file is missing, unreadable, malformed, or does not match the configuration it is used with."""
 
 
-# --------------------------------------------------------------------------------------------------------
-# Nested config dataclasses <-> dicts
-# --------------------------------------------------------------------------------------------------------
-
-
-def config_to_dict(cfg) -> dict:
-    """A (nested) dataclass as a JSON-able dict (tuples become lists)."""
-
-    def conv(v):
-        if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
-        if isinstance(v, (tuple, list)):
-            return [conv(x) for x in v]
-        if isinstance(v, (np.generic,)):
-            return v.item()
-        return v
-
-    return conv(cfg)
-
-
-def _field_types(cls) -> dict:
-    return typing.get_type_hints(cls)
-
-
-def _coerce(tp, value, where: str):
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise TypeError(f"{where}: expected a mapping for {tp.__name__}, got {type(value).__name__}")
-        return config_from_dict(tp, value, where)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None:
-            return None
-        return _coerce(args[0], value, where)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise TypeError(f"{where}: expected a sequence, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(args[0], v, where) for v in value)
-        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
-    if tp is float:
-        return float(value)
-    if tp is int:
-        if isinstance(value, float) and not value.is_integer():
-            raise TypeError(f"{where}: expected an integer, got {value!r}")
-        return int(value)
-    if tp is bool:
-        return bool(value)
-    return value
-
-
-def config_from_dict(cls, data: dict, where: str = ""):
-    """Rebuild a (nested) config dataclass ``cls`` from :func:`config_to_dict` output. Unknown keys raise;
-    missing keys take the class default (so files written before a field was added still load)."""
-    hints = _field_types(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise TypeError(f"{where or cls.__name__}: unknown field(s) {unknown} for {cls.__name__}")
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in data:
-            kwargs[f.name] = _coerce(hints[f.name], data[f.name], f"{where}.{f.name}" if where else f.name)
-    return cls(**kwargs)
-
-
-def config_diff(a, b, prefix: str = "") -> list[str]:
-    """Dotted names of the fields where two configs (dataclasses or their dicts) differ, with both values."""
-    da = a if isinstance(a, dict) else config_to_dict(a)
-    db = b if isinstance(b, dict) else config_to_dict(b)
-    out = []
-    for k in sorted(set(da) | set(db)):
-        name = f"{prefix}{k}"
-        va, vb = da.get(k, "<absent>"), db.get(k, "<absent>")
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out.extend(config_diff(va, vb, name + "."))
-        elif not _same(va, vb):
-            out.append(f"{name}: {va!r} vs {vb!r}")
-    return out
-
-
-def _same(a, b) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        return float(a) == float(b) or (np.isnan(a) and np.isnan(b))
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    return a == b
+# The config <-> dict helpers live in the JAX-free jaxrace.config_io; these names are kept for callers.
+config_to_dict = config_io.to_dict
+config_from_dict = config_io.from_dict
+config_diff = config_io.diff
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -255,24 +172,6 @@ def _versions() -> dict:
     }
 
 
-def _atomic_write(path: str, data: bytes):
-    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the result is an ordinary shared file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None = None) -> str:
     """Write a policy file atomically.
 
@@ -314,8 +213,115 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
     arrays.update({f"params/{k}": np.asarray(v, np.float32) for k, v in flat.items()})
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    _atomic_write(path, buf.getvalue())
+    cli.atomic_write(path, buf.getvalue())
     return path
+
+
+# Fields of MPCConfig that do not change what an action means: the search numerics of the track-frame
+# projection (the frames found are the same while the window covers the car). Every other field shapes the
+# problem that the reference points enter, so it is compared on load.
+MPC_NUMERICS = ("frame_window", "frame_step_factor")
+_ARRAYS = ("meta", "normalizer/mean", "normalizer/std")
+
+
+def _fail(path, problem: str) -> PolicyFileError:
+    return PolicyFileError(f"policy file {path!r} {problem}")
+
+
+def _read_arrays(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise _fail(path, "does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile / numpy raise several unrelated types on garbage
+        raise _fail(path, f"is not a readable .npz archive ({type(e).__name__}: {e})") from e
+
+
+def _read_meta(path: str, arrays: dict) -> dict:
+    if "meta" not in arrays:
+        raise _fail(path, f"has no 'meta' record (arrays: {sorted(arrays)[:6]})")
+    raw = arrays["meta"]
+    if raw.shape != () or raw.dtype.kind != "U":
+        raise _fail(path, f"has a 'meta' array of shape {raw.shape} {raw.dtype}, expected one JSON string")
+    try:
+        meta = json.loads(str(raw))
+    except ValueError as e:
+        raise _fail(path, f"has a 'meta' record that is not JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise _fail(path, f"is not a {FORMAT} file (format={_get(meta, 'format')!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise _fail(
+            path,
+            f"has format_version {meta.get('format_version')!r}; this jaxrace reads version {FORMAT_VERSION}",
+        )
+    for key, kind, what in (
+        ("env", dict, "a mapping"),
+        ("network", dict, "a mapping"),
+        ("observation_size", int, "an integer"),
+        ("action_size", int, "an integer"),
+    ):
+        if key not in meta:
+            raise _fail(path, f"has a 'meta' record without {key!r}")
+        if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            raise _fail(path, f"has 'meta' {key} = {meta[key]!r}, expected {what}")
+    hidden = meta["network"].get("hidden_layer_sizes")
+    if not (
+        isinstance(hidden, list)
+        and hidden
+        and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)
+    ):
+        raise _fail(path, f"has 'meta' network.hidden_layer_sizes = {hidden!r}, expected positive integers")
+    return meta
+
+
+def _check_arrays(path: str, arrays: dict, obs_size: int, expected_params: dict):
+    """Names, shapes, dtypes and finiteness of every array against the stored architecture."""
+    missing = [k for k in _ARRAYS if k not in arrays]
+    if missing:
+        raise _fail(path, f"lacks the array(s) {missing}")
+    unexpected = sorted(k for k in arrays if k not in _ARRAYS and not k.startswith("params/"))
+    if unexpected:
+        raise _fail(path, f"has unexpected array(s) {unexpected}")
+    got = {k: v for k, v in arrays.items() if k.startswith("params/")}
+    want = {"normalizer/mean": (obs_size,), "normalizer/std": (obs_size,), **expected_params}
+    absent = sorted(set(want) - set(arrays))
+    extra = sorted(set(got) - set(want))
+    if absent or extra:
+        raise _fail(
+            path,
+            f"does not hold the parameters of its stored network (hidden_layer_sizes and sizes in 'meta'): "
+            f"missing {absent}, unexpected {extra}",
+        )
+    for name, shape in want.items():
+        v = arrays[name]
+        if v.dtype.kind != "f":
+            raise _fail(path, f"has array {name!r} of dtype {v.dtype}, expected floating point")
+        if tuple(v.shape) != tuple(shape):
+            raise _fail(
+                path, f"has array {name!r} of shape {tuple(v.shape)}, its stored network needs {tuple(shape)}"
+            )
+        if not np.all(np.isfinite(v)):
+            raise _fail(path, f"has non-finite entries in array {name!r}")
+    if not np.all(arrays["normalizer/std"] > 0):
+        raise _fail(path, "has non-positive entries in array 'normalizer/std'")
+
+
+def _compare(trained_env, obs_cfg, ref_cfg, mpc_cfg) -> list[str]:
+    """``"field: the file has X, expected Y"`` for each field of the given configs that differs from the
+    trained one (the ego MPC's fields but :data:`MPC_NUMERICS`)."""
+    out = []
+    for section, trained, requested, skip in (
+        ("obs", trained_env.obs, obs_cfg, ()),
+        ("refs", trained_env.refs, ref_cfg, ()),
+        ("ego_mpc", trained_env.ego_mpc, mpc_cfg, MPC_NUMERICS),
+    ):
+        if requested is None:
+            continue
+        for name, have, want in config_io.differences(trained, requested):
+            if name not in skip:
+                out.append(f"{section}.{name}: the file has {have!r}, expected {want!r}")
+    return out
 
 
 def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> Policy:
@@ -324,98 +330,65 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
     Args:
       path: the file written by :func:`save`.
       obs_cfg, ref_cfg, mpc_cfg: if given, the observation, reference and ego-MPC configs the caller will
-        use; each must equal the trained one (for ``mpc_cfg`` the fields that define the action:
-        ``horizon``, ``dt``, ``ref_nodes``, ``ref_weights``).
-      env_cfg: if given, a full :class:`jaxrace.env.EnvConfig` whose ``obs``, ``refs`` and ego MPC are
-        checked as above.
+        run the policy with; each must equal the trained one field by field (for ``mpc_cfg`` every field
+        but the projection numerics :data:`MPC_NUMERICS`: horizon, dt, weights such as ``q_s``, ``q_d``,
+        ``w_progress``, ``w_avoid``, ``lambda_ref``, reference nodes and weights, margins).
+      env_cfg: if given, a full :class:`jaxrace.env.EnvConfig` whose ``obs``, ``refs`` and ``ego_mpc``
+        stand in for those not given.
     Raises:
-      PolicyFileError: naming ``path`` and what is wrong.
+      PolicyFileError: naming ``path`` and what is wrong (for a mismatch: each field, the file's value and
+        the expected one).
     """
     from jaxrace import env as env_lib
 
-    if not os.path.isfile(path):
-        raise PolicyFileError(f"policy file {path!r} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile / numpy raise several unrelated types on garbage
-        raise PolicyFileError(
-            f"policy file {path!r} is not a readable .npz archive ({type(e).__name__}: {e})"
-        ) from e
-    try:
-        meta = json.loads(str(arrays["meta"]))
-    except (KeyError, ValueError) as e:
-        raise PolicyFileError(
-            f"policy file {path!r} has no readable 'meta' record ({type(e).__name__}: {e})"
-        ) from e
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise PolicyFileError(
-            f"policy file {path!r} is not a {FORMAT} file (format={_get(meta, 'format')!r})"
-        )
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise PolicyFileError(
-            f"policy file {path!r} has format_version {meta.get('format_version')!r}; this jaxrace reads "
-            f"version {FORMAT_VERSION}"
-        )
+    arrays = _read_arrays(path)
+    meta = _read_meta(path, arrays)
     try:
         trained_env = config_from_dict(env_lib.EnvConfig, meta["env"], "env")
-        hidden = tuple(int(h) for h in meta["network"]["hidden_layer_sizes"])
-        mean = np.asarray(arrays["normalizer/mean"], np.float32)
-        std = np.asarray(arrays["normalizer/std"], np.float32)
-        params = traverse_util.unflatten_dict(
-            {k[len("params/") :]: v for k, v in arrays.items() if k.startswith("params/")}, sep="/"
-        )
-    except (KeyError, TypeError, ValueError) as e:
-        raise PolicyFileError(f"policy file {path!r} is malformed: {type(e).__name__}: {e}") from e
-
+    except TypeError as e:
+        raise _fail(path, f"has a malformed 'meta' env record: {e}") from e
+    except ValueError as e:
+        raise _fail(path, f"stores an invalid configuration: {e}") from e
+    hidden = tuple(meta["network"]["hidden_layer_sizes"])
     obs_size, act_size = trained_env.obs.size, 2 * trained_env.ego_mpc.num_refs
-    problems = []
-    if meta.get("observation_size") != obs_size or mean.shape != (obs_size,) or std.shape != (obs_size,):
-        problems.append(
-            f"observation size: the stored ObsConfig gives {obs_size}, the file says {meta.get('observation_size')}, "
-            f"the normaliser has shape {mean.shape}"
+    if meta["observation_size"] != obs_size:
+        raise _fail(
+            path,
+            f"is inconsistent: its ObsConfig gives {obs_size} observations, 'meta' observation_size says "
+            f"{meta['observation_size']}",
         )
-    if meta.get("action_size") != act_size:
-        problems.append(f"action size: 2 N_p = {act_size}, the file says {meta.get('action_size')}")
-    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
-        problems.append("the observation normaliser has non-finite or non-positive entries")
-    leaves = jax.tree_util.tree_leaves(params)
-    if not leaves or not all(np.all(np.isfinite(np.asarray(v))) for v in leaves):
-        problems.append("the network parameters are empty or non-finite")
-    else:
-        try:
-            expected = jax.eval_shape(
-                _network(obs_size, act_size, hidden).policy_network.init, jax.random.PRNGKey(0)
-            )
-            want = jax.tree_util.tree_map(lambda s: tuple(s.shape), serialization.to_state_dict(expected))
-            got = jax.tree_util.tree_map(lambda v: tuple(np.shape(v)), params)
-            if want != got:
-                problems.append(
-                    f"network parameter shapes {got} differ from the stored architecture's {want}"
-                )
-        except Exception as e:
-            problems.append(f"cannot rebuild the network ({type(e).__name__}: {e})")
-    if problems:
-        raise PolicyFileError(f"policy file {path!r} is inconsistent: " + "; ".join(problems))
+    if meta["action_size"] != act_size:
+        raise _fail(
+            path,
+            f"is inconsistent: 2 N_p = {act_size} actions, 'meta' action_size says {meta['action_size']}",
+        )
+    net = _network(obs_size, act_size, hidden)
+    shapes = jax.eval_shape(net.policy_network.init, jax.random.PRNGKey(0))
+    expected = {
+        f"params/{k}": tuple(v.shape)
+        for k, v in traverse_util.flatten_dict(serialization.to_state_dict(shapes), sep="/").items()
+    }
+    _check_arrays(path, arrays, obs_size, expected)
+    mean = np.asarray(arrays["normalizer/mean"], np.float32)
+    std = np.asarray(arrays["normalizer/std"], np.float32)
+    params = traverse_util.unflatten_dict(
+        {
+            k[len("params/") :]: np.asarray(v, np.float32)
+            for k, v in arrays.items()
+            if k.startswith("params/")
+        },
+        sep="/",
+    )
 
-    checks = []
     if env_cfg is not None:
         obs_cfg = obs_cfg or env_cfg.obs
         ref_cfg = ref_cfg or env_cfg.refs
         mpc_cfg = mpc_cfg or env_cfg.ego_mpc
-    if obs_cfg is not None:
-        checks += [f"obs.{d}" for d in config_diff(trained_env.obs, obs_cfg)]
-    if ref_cfg is not None:
-        checks += [f"refs.{d}" for d in config_diff(trained_env.refs, ref_cfg)]
-    if mpc_cfg is not None:
-        keys = ("horizon", "dt", "ref_nodes", "ref_weights")
-        a = {k: getattr(trained_env.ego_mpc, k) for k in keys}
-        b = {k: getattr(mpc_cfg, k) for k in keys}
-        checks += [f"ego_mpc.{d}" for d in config_diff(config_to_dict(a), config_to_dict(b))]
-    if checks:
-        raise PolicyFileError(
-            f"policy file {path!r} was trained with a different configuration (trained vs requested): "
-            + "; ".join(checks)
+    mismatches = _compare(trained_env, obs_cfg, ref_cfg, mpc_cfg)
+    if mismatches:
+        raise _fail(
+            path,
+            "was trained with a different configuration than the one given: " + "; ".join(mismatches),
         )
     return Policy(
         path=path,

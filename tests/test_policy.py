@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -80,16 +82,191 @@ def test_missing_and_corrupt_files_raise_naming_the_file(tmp_path, saved):
 def test_config_mismatch_raises_naming_the_fields(saved):
     path, cfg, _, _ = saved
     seed_obs = observation.ObsConfig(layout="seed")
-    with pytest.raises(policy_lib.PolicyFileError, match=r"policy.npz.*obs\.layout: 'preview' vs 'seed'"):
+    with pytest.raises(
+        policy_lib.PolicyFileError, match=r"policy.npz.*obs\.layout: the file has 'preview', expected 'seed'"
+    ):
         policy_lib.load(path, obs_cfg=seed_obs)
     refs = dataclasses.replace(cfg.refs, dd_max=3.0)
-    with pytest.raises(policy_lib.PolicyFileError, match=r"refs\.dd_max: 6\.0 vs 3\.0"):
+    with pytest.raises(policy_lib.PolicyFileError, match=r"refs\.dd_max: the file has 6\.0, expected 3\.0"):
         policy_lib.load(path, ref_cfg=refs)
     other_nodes = mpc.ego_config(ref_nodes=(5, 15, 25))
     with pytest.raises(policy_lib.PolicyFileError, match=r"ego_mpc\.ref_nodes"):
         policy_lib.load(path, mpc_cfg=other_nodes)
-    # Fields that do not change the policy's meaning (e.g. MPC weights) are not a mismatch.
-    policy_lib.load(path, mpc_cfg=mpc.ego_config(w_tube=20.0))
+    # The MPC's weights change what an action does, so they are compared too ...
+    with pytest.raises(
+        policy_lib.PolicyFileError, match=r"ego_mpc\.w_tube: the file has 10\.0, expected 20\.0"
+    ):
+        policy_lib.load(path, mpc_cfg=mpc.ego_config(w_tube=20.0))
+    # ... but not the projection's search numerics.
+    policy_lib.load(path, mpc_cfg=mpc.ego_config(frame_window=30, frame_step_factor=2.0))
+
+
+def _rewrite(src, dst, edit_meta=None, edit_arrays=None):
+    """Copy policy file ``src`` to ``dst`` with its meta record and / or its arrays edited."""
+    with np.load(src) as z:
+        arrays = {k: z[k] for k in z.files}
+    if edit_meta is not None:
+        meta = json.loads(str(arrays["meta"]))
+        edit_meta(meta)
+        arrays["meta"] = np.array(json.dumps(meta))
+    if edit_arrays is not None:
+        edit_arrays(arrays)
+    np.savez(dst, **arrays)
+    return str(dst)
+
+
+@pytest.mark.parametrize(
+    "section, field, value, shown",
+    [
+        ("ego_mpc", "w_avoid", 1.0, "1500.0"),
+        ("ego_mpc", "q_s", 0.1, "0.5"),
+        ("ego_mpc", "q_d", 9.0, "2.0"),
+        ("ego_mpc", "w_progress", 3.0, "1.0"),
+        ("ego_mpc", "lambda_ref", 2.0, "1.0"),
+        ("ego_mpc", "horizon", 40, "30"),
+        ("refs", "ds_max", 12.5, "25.0"),
+        ("refs", "pace_floor", 5.0, "10.0"),
+    ],
+)
+def test_an_edited_stored_field_is_named_on_load(tmp_path, saved, section, field, value, shown):
+    """A file whose stored config was edited (here: one field) no longer matches the config the caller runs
+    with: the error names the field, the file's value and the expected one."""
+    path, cfg, _, _ = saved
+    edited = _rewrite(path, tmp_path / "edited.npz", lambda m: m["env"][section].update({field: value}))
+    policy_lib.load(edited)  # a consistent file on its own
+    want = re.escape(f"{section}.{field}: the file has {value!r}, expected {shown}")
+    with pytest.raises(policy_lib.PolicyFileError, match=want):
+        policy_lib.load(edited, env_cfg=cfg)
+    if section == "ego_mpc":  # eval's call: the ego MPC alone
+        with pytest.raises(policy_lib.PolicyFileError, match=want):
+            policy_lib.load(edited, mpc_cfg=mpc.ego_config())
+
+
+def _set(tree, dotted, value):
+    *heads, leaf = dotted.split(".")
+    for h in heads:
+        tree = tree[h]
+    tree[leaf] = value
+
+
+def _drop(arrays, key):
+    del arrays[key]
+
+
+KERNEL0 = "params/params/hidden_0/kernel"
+# (name, edit of the meta record, edit of the arrays, the message expected after "policy file '...' ")
+MALFORMED = [
+    ("no_meta", None, lambda a: _drop(a, "meta"), r"has no 'meta' record"),
+    ("meta_vector", None, lambda a: a.update(meta=np.array(["{}", "{}"])), r"'meta' array of shape \(2,\)"),
+    ("meta_not_json", None, lambda a: a.update(meta=np.array("{oops")), r"'meta' record that is not JSON"),
+    (
+        "wrong_format",
+        lambda m: m.update(format="other"),
+        None,
+        r"is not a jaxrace-policy file \(format='other'\)",
+    ),
+    ("version_99", lambda m: m.update(format_version=99), None, r"has format_version 99; this jaxrace reads"),
+    ("no_network", lambda m: m.pop("network"), None, r"has a 'meta' record without 'network'"),
+    ("no_env", lambda m: m.pop("env"), None, r"has a 'meta' record without 'env'"),
+    (
+        "size_text",
+        lambda m: m.update(observation_size="36"),
+        None,
+        r"has 'meta' observation_size = '36', expected an integer",
+    ),
+    (
+        "zero_layer",
+        lambda m: _set(m, "network.hidden_layer_sizes", [0]),
+        None,
+        r"network\.hidden_layer_sizes = \[0\], expected positive integers",
+    ),
+    (
+        "unknown_env_field",
+        lambda m: _set(m, "env.ego_mpc.bogus", 1),
+        None,
+        r"malformed 'meta' env record: env\.ego_mpc: unknown field\(s\) \['bogus'\] for MPCConfig",
+    ),
+    (
+        "env_wrong_type",
+        lambda m: _set(m, "env.ego_mpc.horizon", "thirty"),
+        None,
+        r"env\.ego_mpc\.horizon: expected a number, got 'thirty'",
+    ),
+    (
+        "env_invalid",
+        lambda m: _set(m, "env.ego_mpc.ref_nodes", [10, 20, 40]),
+        None,
+        r"stores an invalid configuration: MPCConfig\.ref_nodes .* outside the horizon",
+    ),
+    ("obs_size", lambda m: m.update(observation_size=12), None, r"observation_size says 12"),
+    ("action_size", lambda m: m.update(action_size=5), None, r"2 N_p = 6 actions, 'meta' action_size says 5"),
+    ("no_std", None, lambda a: _drop(a, "normalizer/std"), r"lacks the array\(s\) \['normalizer/std'\]"),
+    ("extra_array", None, lambda a: a.update(junk=np.zeros(3)), r"has unexpected array\(s\) \['junk'\]"),
+    (
+        "missing_leaf",
+        None,
+        lambda a: _drop(a, "params/params/hidden_0/bias"),
+        r"missing \['params/params/hidden_0/bias'\], unexpected \[\]",
+    ),
+    (
+        "extra_leaf",
+        None,
+        lambda a: a.update({"params/params/extra": np.zeros(2, np.float32)}),
+        r"missing \[\], unexpected \['params/params/extra'\]",
+    ),
+    (
+        "wrong_kernel_shape",
+        None,
+        lambda a: a.update({KERNEL0: np.zeros((3, 8), np.float32)}),
+        r"array 'params/params/hidden_0/kernel' of shape \(3, 8\), its stored network needs \(\d+, 8\)",
+    ),
+    (
+        "hidden_sizes_disagree",
+        lambda m: _set(m, "network.hidden_layer_sizes", [16, 16]),
+        None,
+        r"has array 'params/params/hidden_0/bias' of shape \(8,\), its stored network needs \(16,\)",
+    ),
+    (
+        "wrong_mean_shape",
+        None,
+        lambda a: a.update({"normalizer/mean": np.zeros(5, np.float32)}),
+        r"'normalizer/mean' of shape \(5,\), its stored network needs \(\d+,\)",
+    ),
+    (
+        "nan_weight",
+        None,
+        lambda a: a["params/params/hidden_1/kernel"].__setitem__((0, 0), np.nan),
+        r"non-finite entries in array 'params/params/hidden_1/kernel'",
+    ),
+    (
+        "zero_std",
+        None,
+        lambda a: a["normalizer/std"].__setitem__(0, 0.0),
+        r"non-positive entries in array 'normalizer/std'",
+    ),
+    (
+        "integer_weights",
+        None,
+        lambda a: a.update({KERNEL0: a[KERNEL0].astype(np.int64)}),
+        r"array 'params/params/hidden_0/kernel' of dtype int64, expected floating point",
+    ),
+]
+
+
+@pytest.mark.parametrize("name, edit_meta, edit_arrays, message", MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_malformed_policy_files_raise_their_message(tmp_path, saved, name, edit_meta, edit_arrays, message):
+    bad = _rewrite(saved[0], tmp_path / f"{name}.npz", edit_meta, edit_arrays)
+    with pytest.raises(policy_lib.PolicyFileError, match=rf"^policy file '[^']*/{name}\.npz' .*{message}"):
+        policy_lib.load(bad)
+
+
+@pytest.mark.parametrize("keep", [0.1, 0.5, 0.9, 0.999])
+def test_truncated_policy_files_are_unreadable(tmp_path, saved, keep):
+    data = open(saved[0], "rb").read()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(data[: int(keep * len(data))])
+    with pytest.raises(policy_lib.PolicyFileError, match=r"cut\.npz' is not a readable \.npz archive"):
+        policy_lib.load(str(cut))
 
 
 def test_inconsistent_file_raises(tmp_path, saved):

@@ -32,6 +32,7 @@ import time
 
 import jax
 
+from jaxrace import cli
 from jaxrace import policy as policy_lib
 from train import config as config_lib
 from train import plot as plot_lib
@@ -45,7 +46,7 @@ KEEP_CHECKPOINTS = 2
 
 
 def _atomic_json(path: str, obj):
-    policy_lib._atomic_write(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+    cli.atomic_write(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
 def enable_compilation_cache(path: str):
@@ -155,7 +156,7 @@ def run(
         carry = sac_lib.load_state(marker["path"], template)
         step, wall_before = int(marker["step"]), float(marker.get("wall_s", 0.0))
         rows = [r for r in plot_lib.read_jsonl(metrics_path) if r.get("step", 0) <= step]
-        policy_lib._atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        cli.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
     else:
         carry, step, wall_before = trainer.init(key), 0, 0.0
     start = step

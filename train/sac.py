@@ -43,8 +43,8 @@ from brax.training.acme import running_statistics, specs
 from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
 
+from jaxrace import cli
 from jaxrace import env as env_lib
-from jaxrace import policy as policy_lib
 
 STATE_FORMAT = "jaxrace-train-state"
 STATE_FORMAT_VERSION = 1
@@ -375,7 +375,7 @@ def save_state(path: str, carry: Carry, meta: dict, include_replay: bool = True)
     arrays.update({f"leaf_{i:05d}": np.asarray(v) for i, v in enumerate(leaves)})
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    policy_lib._atomic_write(path, buf.getvalue())
+    cli.atomic_write(path, buf.getvalue())
 
 
 def read_state_meta(path: str) -> dict:
