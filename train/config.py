@@ -1,24 +1,30 @@
-"""Typed training configuration, its presets, and the command line generated from it.
+"""Typed training configuration and its presets.
 
 Every field of :class:`TrainConfig` — and, with dotted names, of the nested :class:`jaxrace.env.EnvConfig`
 and its sub-configs — is a flag of ``python -m train``; the help text of each flag is the field's entry in
 the ``Attributes:`` section of its class docstring (one place documents a knob for the code and the CLI).
-A preset (``--preset paper|quick``) supplies the defaults, explicit flags override them, and
+A preset (``--preset paper|quick|smoke``) supplies the defaults, explicit flags override them, and
 :func:`validate` rejects impossible values with a message naming the flag before anything is compiled.
+
+The command line itself is :mod:`train.flags`, which reads the fields from ``train/flags.json`` so that it
+runs before JAX loads; ``python -m train.config`` regenerates that table from the classes here
+(:func:`flag_table`).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
+import json
 import os
 import re
+import sys
 import types
 import typing
 
+from jaxrace import cli, config_io, jmpc
 from jaxrace import env as env_lib
-from jaxrace import jmpc
+from train import flags
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,14 +89,8 @@ class TrainConfig:
 
 
 # Fields that may differ between an interrupted run and its --resume.
-RESUME_FREE = (
-    "out_dir",
-    "export_path",
-    "compilation_cache",
-    "num_timesteps",
-    "log_every",
-    "checkpoint_every",
-)
+RESUME_FREE = flags.RESUME_FREE
+PRESETS = flags.PRESETS
 
 
 def preset(name: str) -> TrainConfig:
@@ -139,60 +139,25 @@ def preset(name: str) -> TrainConfig:
     raise ValueError(f"unknown preset {name!r}; expected one of {PRESETS}")
 
 
-PRESETS = ("paper", "quick", "smoke")
-
-
 def validate(cfg: TrainConfig) -> TrainConfig:
-    """Reject impossible values with a message naming the flag (the nested configs validate themselves on
-    construction). Returns ``cfg``."""
-    pos = (
-        "num_timesteps",
-        "num_envs",
-        "batch_size",
-        "replay_size",
-        "grad_updates_per_step",
-        "log_every",
-        "checkpoint_every",
-    )
-    for name in pos:
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"--{name} must be >= 1, got {getattr(cfg, name)}")
-    for name in ("min_replay_size", "bank_size", "resets_per_step"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"--{name} must be >= 0, got {getattr(cfg, name)}")
-    if not cfg.learning_rate > 0:
-        raise ValueError(f"--learning_rate must be > 0, got {cfg.learning_rate}")
-    if not 0 < cfg.discounting < 1:
-        raise ValueError(f"--discounting must lie in (0, 1), got {cfg.discounting}")
-    if not 0 < cfg.tau <= 1:
-        raise ValueError(f"--tau must lie in (0, 1], got {cfg.tau}")
-    if not cfg.reward_scaling > 0:
-        raise ValueError(f"--reward_scaling must be > 0, got {cfg.reward_scaling}")
-    if not cfg.hidden_layer_sizes or min(cfg.hidden_layer_sizes) < 1:
-        raise ValueError(f"--hidden_layer_sizes must be positive layer widths, got {cfg.hidden_layer_sizes}")
-    if cfg.replay_size < cfg.batch_size:
-        raise ValueError(
-            f"--replay_size {cfg.replay_size} must hold at least one --batch_size {cfg.batch_size}"
-        )
-    if cfg.min_replay_size >= cfg.num_timesteps:
-        raise ValueError(
-            f"--min_replay_size {cfg.min_replay_size} must be below --num_timesteps {cfg.num_timesteps} "
-            "(no training would happen)"
-        )
-    if cfg.log_every < cfg.num_envs:
-        raise ValueError(
-            f"--log_every {cfg.log_every} must be at least one vectorised step (--num_envs {cfg.num_envs})"
-        )
-    for name in ("log_every", "checkpoint_every"):
-        if getattr(cfg, name) > cfg.num_timesteps:
-            raise ValueError(f"--{name} {getattr(cfg, name)} exceeds --num_timesteps {cfg.num_timesteps}")
-    if not cfg.out_dir:
-        raise ValueError("--out_dir must not be empty")
+    """Reject impossible values with a message naming the flag (:func:`train.flags.check_values`; the nested
+    configs validate themselves on construction). Returns ``cfg``."""
+    flags.check_values({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
     return cfg
 
 
+def build(preset_name: str, updates: dict) -> TrainConfig:
+    """The validated config of preset ``preset_name`` with the dotted-name fields ``updates`` replaced.
+    Raises ``ValueError`` naming the field."""
+    try:
+        cfg = replace_dotted(preset(preset_name), updates)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"invalid configuration: {e}") from e
+    return validate(cfg)
+
+
 # --------------------------------------------------------------------------------------------------------
-# Dataclass -> argparse
+# Leaf fields of the nested config classes
 # --------------------------------------------------------------------------------------------------------
 
 
@@ -222,25 +187,23 @@ def attribute_docs(cls) -> dict[str, str]:
     return out
 
 
-def _scalar_type(tp):
-    """(parse function, metavar, nargs) for a field type; None for nested dataclasses."""
+def _scalar_type(tp) -> dict:
+    """``{"kind", "nargs", "optional"}`` of a leaf field type for the table of flags."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        inner, metavar, nargs = _scalar_type(args[0])
-        return (lambda s: None if s.lower() == "none" else inner(s)), metavar + "|none", nargs
+        return {**_scalar_type(args[0]), "optional": True}
     if origin is tuple:
         args = typing.get_args(tp)
-        elem = args[0]
         nargs = "+" if (len(args) == 2 and args[1] is Ellipsis) else len(args)
-        return elem, elem.__name__.upper(), nargs
+        return {**_scalar_type(args[0]), "nargs": nargs}
     if tp in (int, float, str):
-        return tp, tp.__name__.upper(), None
+        return {"kind": tp.__name__, "nargs": None, "optional": False}
     raise TypeError(f"no command-line form for field type {tp!r}")
 
 
 def _walk(cls, prefix=""):
-    """(dotted name, field type, default, help) of every leaf field of a nested config class."""
+    """(dotted name, field type, help text, owning class) of every leaf field of a nested config class."""
     hints = typing.get_type_hints(cls)
     docs = attribute_docs(cls)
     for f in dataclasses.fields(cls):
@@ -249,13 +212,7 @@ def _walk(cls, prefix=""):
         if dataclasses.is_dataclass(tp):
             yield from _walk(tp, name + ".")
         else:
-            yield name, tp, docs.get(f.name, "").replace("%", "%%"), cls
-
-
-def _get(cfg, dotted: str):
-    for part in dotted.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
+            yield name, tp, docs.get(f.name, ""), cls
 
 
 def replace_dotted(cfg, updates: dict):
@@ -273,64 +230,50 @@ def replace_dotted(cfg, updates: dict):
     return dataclasses.replace(cfg, **direct) if direct else cfg
 
 
-def build_parser(defaults: TrainConfig) -> argparse.ArgumentParser:
-    """The CLI of ``python -m train``: ``--preset``, ``--resume`` and one flag per config field (nested ones
-    as ``--env.reward.lambda_prog`` etc.), defaults from ``defaults``."""
-    p = argparse.ArgumentParser(
-        prog="python -m train",
-        description="Train the strategic SAC policy of the RL-guided MPC defender (seed Sec. III-C, IV-A) with "
-        "brax's SAC on procedurally generated tracks, both cars driven by the JAX MPC.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--preset", choices=PRESETS, default="paper", help="defaults to start from")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from the latest checkpoint in --out_dir: it holds the whole training state (networks, "
-        "optimiser moments, temperature, normaliser, env states, key, step count, and the replay buffer unless "
-        f"--no-checkpoint_replay); only {', '.join(RESUME_FREE)} may differ from the interrupted run's",
-    )
-    groups: dict[str, argparse._ArgumentGroup] = {}
-    for name, tp, help_text, owner in _walk(TrainConfig):
-        group_name = name.rpartition(".")[0] or "training"
-        if group_name not in groups:
-            groups[group_name] = p.add_argument_group(
-                f"{group_name} ({owner.__name__})" if group_name != "training" else "training (TrainConfig)"
-            )
-        g = groups[group_name]
-        default = _get(defaults, name)
-        flags = [f"--{name}"]
-        if tp is bool:
-            g.add_argument(
-                *flags, dest=name, action=argparse.BooleanOptionalAction, default=default, help=help_text
-            )
-            continue
-        parse, metavar, nargs = _scalar_type(tp)
-        kw = {"type": parse, "metavar": metavar, "default": default, "help": help_text or " "}
-        if nargs is not None:
-            kw["nargs"] = nargs
-        g.add_argument(*flags, dest=name, **kw)
-    return p
-
-
-def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    """``(config, namespace)`` from the command line: the preset's defaults, then explicit flags. Raises
-    ``SystemExit`` (argparse) on malformed flags and ``ValueError`` on invalid values."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", choices=PRESETS, default="paper")
-    known, _ = pre.parse_known_args(argv)
-    defaults = preset(known.preset)
-    parser = build_parser(defaults)
-    ns = parser.parse_args(argv)
-    updates = {}
-    for name, tp, _, _ in _walk(TrainConfig):
-        value = getattr(ns, name)
-        if typing.get_origin(tp) is tuple and value is not None:
-            value = tuple(value)
-        if value != _get(defaults, name):
-            updates[name] = value
+def parse_args(argv=None) -> tuple[TrainConfig, flags.Command]:
+    """``(config, command)`` from a command line (:func:`train.flags.parse`, then :func:`build`). Raises
+    ``SystemExit`` after ``--help`` and ``ValueError`` on malformed flags and invalid values."""
     try:
-        cfg = replace_dotted(defaults, updates)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"invalid configuration: {e}") from e
-    return validate(cfg), ns
+        cmd = flags.parse(argv)
+    except cli.UsageError as e:
+        raise ValueError(str(e)) from None
+    return build(cmd.preset, cmd.updates), cmd
+
+
+# --------------------------------------------------------------------------------------------------------
+# The table of flags (train/flags.json)
+# --------------------------------------------------------------------------------------------------------
+
+
+def flag_table() -> dict:
+    """The contents of ``train/flags.json`` (:mod:`train.flags`) generated from :class:`TrainConfig`: one
+    entry per leaf field and each preset's defaults."""
+    fields = []
+    for name, tp, help_text, owner in _walk(TrainConfig):
+        group = name.rpartition(".")[0]
+        entry = {
+            "name": name,
+            "group": f"{group} ({owner.__name__})" if group else "training (TrainConfig)",
+            "help": help_text,
+        }
+        if tp is bool:
+            entry.update(kind="bool", nargs=None, optional=False)
+        else:
+            entry.update(_scalar_type(tp))
+        fields.append(entry)
+    defaults = {p: config_io.flatten(config_io.to_dict(preset(p))) for p in PRESETS}
+    return {
+        "about": "Generated by `python -m train.config` from train.config.TrainConfig; do not edit.",
+        "fields": fields,
+        "defaults": defaults,
+    }
+
+
+def write_flag_table(path=flags.TABLE) -> None:
+    """Regenerate ``train/flags.json``."""
+    cli.atomic_write(path, json.dumps(flag_table(), indent=1, sort_keys=True) + "\n")
+
+
+if __name__ == "__main__":
+    write_flag_table()
+    print(f"wrote {flags.TABLE}", file=sys.stderr)

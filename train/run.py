@@ -1,51 +1,36 @@
 """The training driver: brax SAC (:mod:`train.sac`) on :class:`jaxrace.env.RaceEnv` with a progress bar,
 JSON-lines metrics, a learning curve, atomic checkpoints, ``--resume`` and the final export.
 
-Layout of ``out_dir``::
-
-    metrics.jsonl         one JSON object per chunk of log_every env steps: {"step", "wall_s", "sps",
-                          "episode/return", "episode/overtaken", ..., "training/critic_loss", ...}
-    learning_curve.png    return, overtake rate, collision rate, mean Δs vs env steps (train.plot)
-    checkpoints/step_000000050048.npz   the full training state (train.sac.save_state), last two kept
-    checkpoint.json       the commit record of the latest complete checkpoint
-    policy.npz            the exported policy (jaxrace.policy)
-    summary.json          steps, wall time, throughput, final metrics
-
-**Checkpoints** are written every ``checkpoint_every`` env steps (at the first chunk boundary past each
-multiple) and at the end: the whole carry — networks, optimiser moments, entropy temperature, observation
-normaliser, replay buffer (unless ``--no-checkpoint_replay``), the in-flight episodes and the PRNG key —
-as one ``.npz`` through a temporary file and ``os.replace``; then ``checkpoint.json`` is replaced the same
-way. A crash at any moment leaves the record pointing at a complete checkpoint: an interrupted run loses at
-most one checkpoint interval. ``--resume`` loads it and continues; with the replay buffer stored, the
+The layout of ``out_dir``, the rules for starting, starting over and resuming in it, and how a checkpoint
+is committed are :mod:`train.layout`'s. **Checkpoints** are written every ``checkpoint_every`` env steps (at
+the first chunk boundary past each multiple) and at the end: the whole carry — networks, optimiser moments,
+entropy temperature, observation normaliser, replay buffer (unless ``--no-checkpoint_replay``), the
+in-flight episodes and the PRNG key — as one ``.npz``, then the record ``checkpoint.json``, each replaced
+atomically; a stop at any moment leaves the record naming a complete checkpoint, so an interrupted run loses
+at most one checkpoint interval. ``--resume`` loads it and continues; with the replay buffer stored, the
 resumed run is the uninterrupted one up to the PRNG stream and the metric lines of the lost interval, which
 are dropped from ``metrics.jsonl``.
 """
 
 from __future__ import annotations
 
-import glob
 import json
 import os
-import shutil
 import sys
 import time
+from pathlib import Path
 
 import jax
 
-from jaxrace import cli
+from jaxrace import cli, config_io
 from jaxrace import policy as policy_lib
 from train import config as config_lib
+from train import layout
 from train import plot as plot_lib
 from train import sac as sac_lib
 
-MARKER = "checkpoint.json"
-METRICS = "metrics.jsonl"
-CURVE = "learning_curve.png"
-POLICY = "policy.npz"
-KEEP_CHECKPOINTS = 2
 
-
-def _atomic_json(path: str, obj):
+def _write_json(path: str, obj):
     cli.atomic_write(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
@@ -57,33 +42,6 @@ def enable_compilation_cache(path: str):
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-
-
-def read_marker(out_dir: str) -> dict | None:
-    """The commit record of the latest complete checkpoint, or None."""
-    path = os.path.join(out_dir, MARKER)
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
-
-
-def _check_resume(cfg: config_lib.TrainConfig, marker: dict, out_dir: str):
-    stored = dict(marker["config"])
-    now = policy_lib.config_to_dict(cfg)
-    for k in config_lib.RESUME_FREE:
-        stored.pop(k, None)
-        now.pop(k, None)
-    diff = policy_lib.config_diff(stored, now)
-    if diff:
-        raise ValueError(
-            f"--resume: the configuration differs from the checkpointed run in {out_dir!r} (stored vs now): "
-            + "; ".join(diff)
-        )
-    if not os.path.isfile(marker["path"]):
-        raise ValueError(
-            f"--resume: checkpoint {marker['path']!r} named in {os.path.join(out_dir, MARKER)} is missing"
-        )
 
 
 def settings(cfg: config_lib.TrainConfig) -> sac_lib.SACSettings:
@@ -111,6 +69,7 @@ def run(
     solve_fn=None,
     track_fn=None,
     progress: bool = True,
+    force: bool = False,
 ) -> dict:
     """Train (or resume), export, and return a summary dict.
 
@@ -120,6 +79,10 @@ def run(
       command: the command line, recorded in the exported policy.
       solve_fn, track_fn: passed to :class:`jaxrace.env.RaceEnv` (tests use cheap stand-ins).
       progress: show the tqdm bar.
+      force: start over in ``out_dir`` when it holds a training run (:mod:`train.layout`).
+    Raises:
+      jaxrace.cli.UsageError: ``out_dir`` may not be used so, or the resumed run's configuration differs
+        (:func:`train.layout.check`, :func:`train.layout.check_resume_config`), before anything is written.
     Returns:
       ``{"policy", "steps", "wall_s", "compile_s", "steady_env_steps_per_s", "final_metrics",
       "resumed_from", ...}``: ``compile_s`` and ``steady_env_steps_per_s`` describe the whole run
@@ -129,48 +92,41 @@ def run(
 
     config_lib.validate(cfg)
     out_dir = cfg.out_dir
-    os.makedirs(out_dir, exist_ok=True)
+    plan = layout.check(out_dir, resume=resume, force=force)
+    if plan.mode == "resume":
+        layout.check_resume_config(plan.record, config_io.to_dict(cfg), out_dir)
+    if cfg.export_path:
+        cli.check_out_file(cfg.export_path, "--export_path")
+    layout.prepare(plan)
     enable_compilation_cache(cfg.compilation_cache)
-    metrics_path = os.path.join(out_dir, METRICS)
-    ckpt_dir = os.path.join(out_dir, "checkpoints")
-
-    marker = read_marker(out_dir) if resume else None
-    if resume and marker is None:
-        raise ValueError(f"--resume: no checkpoint record {MARKER} in {out_dir!r}")
-    if marker is not None:
-        _check_resume(cfg, marker, out_dir)
-    else:
-        for stale in (ckpt_dir, os.path.join(out_dir, MARKER), metrics_path):
-            if os.path.isdir(stale):
-                shutil.rmtree(stale)
-            elif os.path.exists(stale):
-                os.unlink(stale)
-    os.makedirs(ckpt_dir, exist_ok=True)
+    metrics_path = os.path.join(out_dir, layout.METRICS)
+    record = plan.record
 
     t0 = time.time()
     _, wrapped = sac_lib.make_env(cfg, solve_fn=solve_fn, track_fn=track_fn)
     trainer = sac_lib.Trainer(wrapped, settings(cfg))
     key = jax.random.PRNGKey(cfg.seed)
-    if marker is not None:
+    if record is not None:
         template = jax.eval_shape(trainer.init, key)
-        carry = sac_lib.load_state(marker["path"], template)
-        step, wall_before = int(marker["step"]), float(marker.get("wall_s", 0.0))
+        carry = sac_lib.load_state(record["path"], template)
+        step, wall_before = int(record["step"]), float(record.get("wall_s", 0.0))
         rows = [r for r in plot_lib.read_jsonl(metrics_path) if r.get("step", 0) <= step]
-        cli.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        cli.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         carry, step, wall_before = trainer.init(key), 0, 0.0
     start = step
-    cfg_dict = policy_lib.config_to_dict(cfg)
+    cfg_dict = config_io.to_dict(cfg)
     chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
 
     def checkpoint(carry, step, wall):
-        path = os.path.join(ckpt_dir, f"step_{step:012d}.npz")
         meta = {"step": step, "config": cfg_dict, "wall_s": wall}
-        sac_lib.save_state(path, carry, meta, include_replay=cfg.checkpoint_replay)
-        _atomic_json(os.path.join(out_dir, MARKER), {"path": path, **meta})
-        for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.npz")))[:-KEEP_CHECKPOINTS]:
-            os.unlink(old)
+        layout.commit_checkpoint(
+            out_dir,
+            step,
+            meta,
+            lambda path: sac_lib.save_state(path, carry, meta, include_replay=cfg.checkpoint_replay),
+        )
 
     bar = tqdm(total=cfg.num_timesteps, initial=step, unit="step", disable=not progress, dynamic_ncols=True)
     bar.set_description("compiling (MPC in the loop)")
@@ -207,7 +163,7 @@ def run(
         if step >= next_ckpt or step >= cfg.num_timesteps:
             checkpoint(carry, step, wall)
             next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-        plot_lib.plot_learning_curve(plot_lib.read_jsonl(metrics_path), os.path.join(out_dir, CURVE))
+        plot_lib.plot_learning_curve(plot_lib.read_jsonl(metrics_path), os.path.join(out_dir, layout.CURVE))
     bar.close()
 
     wall = time.time() - t0
@@ -220,23 +176,22 @@ def run(
         "session_compile_s": round(compile_s, 1) if compile_s is not None else None,
         "session_env_steps_per_s": round((step - start) / wall, 1) if wall > 0 and step > start else None,
         **run_rates,
-        "resumed_from": start if marker is not None else None,
+        "resumed_from": start if record is not None else None,
         "final_metrics": plot_lib.final_metrics(rows),
         "last_chunk": {k: v for k, v in last.items() if isinstance(v, (int, float))},
     }
     training = {"command": command, "config": cfg_dict, **summary, "python": sys.version.split()[0]}
     policy_path = policy_lib.save(
-        os.path.join(out_dir, POLICY),
+        os.path.join(out_dir, layout.POLICY),
         trainer.params(carry),
         cfg.env,
         cfg.hidden_layer_sizes,
         training=training,
     )
     if cfg.export_path:
-        os.makedirs(os.path.dirname(os.path.abspath(cfg.export_path)), exist_ok=True)
-        shutil.copyfile(policy_path, cfg.export_path)
+        cli.atomic_write(cfg.export_path, Path(policy_path).read_bytes())
     summary["policy"] = cfg.export_path or policy_path
-    _atomic_json(os.path.join(out_dir, "summary.json"), summary)
+    _write_json(os.path.join(out_dir, layout.SUMMARY), summary)
     return summary
 
 
