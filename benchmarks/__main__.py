@@ -1,9 +1,15 @@
 """``python -m benchmarks [--quick | --smoke] [--out DIR] [--sections ...] [--<field> VALUE ...]`` — see
 ``--help`` and :mod:`benchmarks`.
 
-Runs the sections in order (throughput, solve_time, fidelity, memory), rewriting ``OUT/summary.json`` and
+Checks everything it can refuse before the work (:func:`benchmarks.config.check_inputs`: the flags, the
+``--out`` folder by :func:`jaxrace.cli.check_out_dir`'s rules, the track and its segments, the policy file,
+the compilation cache), each refusal one line ``python -m benchmarks: error: ...`` with exit status 2. Then
+runs the sections in order (throughput, solve_time, fidelity, memory), rewriting ``OUT/summary.json`` and
 ``OUT/table.md`` atomically after each one, so a long run shows its progress and a failed section leaves the
-others' figures (its block then holds ``{"error": ...}`` and the exit status is 1).
+others' figures: its block holds ``{"error": ...}``, ``summary.json``'s ``failed_sections`` maps its name to
+``"ExceptionType: message"``, ``table.md`` names it at the top, and the exit status is 1. Ctrl-C / SIGTERM
+stop the run at once (exit status 130 / 143; :func:`jaxrace.cli.run_main`), the training child of the memory
+section with it, and the files hold the sections finished before the stop.
 """
 
 from __future__ import annotations
@@ -14,14 +20,22 @@ import sys
 import time
 import traceback
 
-EXIT_BAD_INPUT = 2
+from jaxrace import cli
+
+PROG = "python -m benchmarks"
+EXIT_BAD_INPUT = cli.EXIT_USAGE
 
 
-def run(cfg) -> dict:
+def run(cfg, state: dict | None = None) -> dict:
     """Run the benchmark of :class:`benchmarks.config.BenchConfig` ``cfg``; returns the summary (also
-    written to ``cfg.out``)."""
-    from benchmarks import machine, report
+    written to ``cfg.out``, which is created and marked first). ``state`` (optional) receives what a stop
+    needs to know: ``"saved"`` (the sections written so far) and ``"memory"`` (the training child)."""
+    from benchmarks import config, machine, report
     from train.run import enable_compilation_cache
+
+    state = {} if state is None else state
+    config.prepare_out(cfg.out)
+    state["out"] = cfg.out
 
     enable_compilation_cache(cfg.compilation_cache)
     t_start = time.perf_counter()
@@ -50,12 +64,14 @@ def run(cfg) -> dict:
     for name in report.SECTION_KEYS:
         summary[name] = None
 
+    errors = []
+    summary["failed_sections"] = {}
+
     def save():
         summary["run"]["wall_s"] = round(time.perf_counter() - t_start, 1)
         summary["run"]["load_average_end"] = machine.load_average()
         report.write(cfg.out, summary)
-
-    errors = []
+        state["saved"] = [n for n in summary["run"]["section_wall_s"] if n not in summary["failed_sections"]]
 
     def section(name, fn):
         if name not in cfg.sections:
@@ -68,6 +84,7 @@ def run(cfg) -> dict:
             traceback.print_exc()
             errors.append(name)
             summary[name] = {"error": f"{type(e).__name__}: {e}"}
+            summary["failed_sections"][name] = summary[name]["error"]
         summary["run"]["section_wall_s"][name] = round(time.perf_counter() - t0, 1)
         save()
 
@@ -75,6 +92,7 @@ def run(cfg) -> dict:
 
     # In stand-in (smoke) mode nothing is timed for real, so the training child overlaps the other sections.
     mem_handle = memory.start(cfg) if ("memory" in cfg.sections and cfg.standin) else None
+    state["memory"] = mem_handle
     thunderhill = {}
 
     def th():
@@ -100,7 +118,9 @@ def run(cfg) -> dict:
         return mod.run(cfg, th())
 
     def mem():
-        return memory.finish(mem_handle) if mem_handle is not None else memory.run(cfg)
+        handle = mem_handle or memory.start(cfg)
+        state["memory"] = handle
+        return memory.finish(handle)
 
     section("throughput", throughput)
     section("solve_time", solve_time)
@@ -115,9 +135,7 @@ def run(cfg) -> dict:
             "it does not optimise a term these problems carry (such as J_term with MPCParams.v_term), so the "
             "cost gap mixes model and solver; see fidelity.details.spread.cost_gap_pct_without_terminal_term."
         )
-    notes.append(
-        "GPU (issue 5, item 5): measured only where a device machine is lent; see the README for such figures."
-    )
+    notes.append("GPU figures come only from a machine with a GPU; see the README for such figures.")
     summary["run"]["errors"] = errors
     bad = [k for k in report.missing_or_bad(summary) if k.split(".")[0] in ("machine", *cfg.sections)]
     summary["run"]["missing_or_non_finite"] = bad
@@ -125,26 +143,49 @@ def run(cfg) -> dict:
     return summary
 
 
-def main(argv=None) -> int:
+def _body(argv, state: dict) -> int:
     from benchmarks import config
 
     try:
         cfg = config.parse_args(argv)
+        config.check_inputs(cfg)
     except ValueError as e:
-        print(f"python -m benchmarks: error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    summary = run(cfg)
+        raise cli.UsageError(str(e)) from None
+    summary = run(cfg, state)
     out = os.path.join(cfg.out, "summary.json")
     print(open(os.path.join(cfg.out, "table.md")).read())
     print(f"wrote {out} and {os.path.join(cfg.out, 'table.md')} ({summary['run']['wall_s']} s)")
-    if summary["run"]["errors"] or summary["run"]["missing_or_non_finite"]:
+    if summary["failed_sections"] or summary["run"]["missing_or_non_finite"]:
         print(
-            f"python -m benchmarks: sections failed: {summary['run']['errors']}; missing or non-finite: "
+            f"{PROG}: sections failed: {summary['failed_sections'] or 'none'}; missing or non-finite: "
             f"{summary['run']['missing_or_non_finite']}",
             file=sys.stderr,
         )
         return 1
     return 0
+
+
+def interrupt_note(state: dict) -> str:
+    """Stop the memory section's training child and say what the output folder holds."""
+    handle = state.get("memory")
+    if handle is not None:
+        from benchmarks import memory
+
+        memory.stop(handle)
+    if "out" not in state:
+        return "nothing was written"
+    if not state.get("saved"):
+        return f"{state['out']} holds no results yet (no section had finished)"
+    done = ", ".join(state["saved"])
+    return (
+        f"{os.path.join(state['out'], 'summary.json')} and table.md hold the sections finished before the stop "
+        f"({done})"
+    )
+
+
+def main(argv=None) -> int:
+    state: dict = {}
+    return cli.run_main(PROG, lambda: _body(argv, state), on_interrupt=lambda: interrupt_note(state))
 
 
 if __name__ == "__main__":

@@ -16,10 +16,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import inspect
+import json
 import os
 import re
 import typing
+from pathlib import Path
+
+from jaxrace import cli
 
 SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
 MODES = ("full", "quick", "smoke")
@@ -256,10 +261,17 @@ def _attribute_docs() -> dict[str, str]:
     return out
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (:class:`jaxrace.cli.UsageError`, no usage block)."""
+
+    def error(self, message):
+        raise cli.UsageError(f"{message} (`python -m benchmarks --help` lists the options)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """``--mode`` / ``--quick`` / ``--smoke`` and one flag per :class:`BenchConfig` field (help from its
     docstring; ``None`` defaults mean "the mode's")."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="python -m benchmarks",
         description="Speed and fidelity benchmarks of issue 5 -> OUT/summary.json and OUT/table.md: JAX env "
         "throughput vs the CasADi/IPOPT loop, exact MPC solve time vs a naive Opti formulation and FATROP, "
@@ -288,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv=None) -> BenchConfig:
     """The configuration of a command line: the mode's preset, then the explicit flags. Raises
-    ``SystemExit`` on malformed flags and ``ValueError`` on invalid values."""
+    :class:`jaxrace.cli.UsageError` on malformed flags and ``ValueError`` on invalid values."""
     ns = build_parser().parse_args(argv)
     mode = ns.mode or ("smoke" if ns.smoke else "quick" if ns.quick else "full")
     if ns.mode and (ns.quick or ns.smoke) and ns.mode != ("smoke" if ns.smoke else "quick"):
@@ -301,3 +313,89 @@ def parse_args(argv=None) -> BenchConfig:
             continue
         updates[f.name] = tuple(v) if isinstance(v, list) else v
     return validate(dataclasses.replace(cfg, **updates))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Inputs and the output folder, checked before the work
+# --------------------------------------------------------------------------------------------------------
+
+TOOL = "bench"
+OUTPUTS = ("summary.json", "table.md")
+
+
+def _older_output(path: Path) -> bool:
+    """A folder an older version of the benchmark wrote (before output folders were marked): nothing but
+    summary.json and table.md, the summary with its ``run`` record."""
+    names = {p.name for p in path.iterdir() if not p.name.startswith(".tmp-")}
+    if not names or not names <= set(OUTPUTS) or "summary.json" not in names:
+        return False
+    try:
+        return isinstance(json.loads((path / "summary.json").read_text()).get("run"), dict)
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_out(path) -> Path:
+    """Check that the benchmark may write its folder ``path`` (:func:`jaxrace.cli.check_out_dir`'s rules;
+    an older version's benchmark folder counts as the benchmark's). Raises :class:`jaxrace.cli.UsageError`."""
+    out = Path(path)
+    if out.is_dir() and not out.is_symlink() and cli.read_marker(out) is None and _older_output(out):
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise cli.UsageError(f"--out {str(path)!r}: the folder is not writable")
+        return out
+    return cli.check_out_dir(out, tool=TOOL, flag="--out")
+
+
+def prepare_out(path) -> None:
+    """Create (with its parents) and mark the output folder (after :func:`check_out`)."""
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    cli.write_marker(out, TOOL)
+
+
+def _shipped_tracks() -> list[str]:
+    """:func:`jaxrace.trackio.available` without loading JAX (the same ``tracks`` package directory)."""
+    spec = importlib.util.find_spec("tracks")
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    folder = Path(next(iter(spec.submodule_search_locations)))
+    return sorted(p.stem for p in folder.glob("*.csv") if not p.stem.endswith("_segments"))
+
+
+def check_inputs(cfg: BenchConfig) -> None:
+    """Everything the run could fail on for its input, checked before the work: the output folder, the track
+    and its segments (solve_time, fidelity), the policy file (fidelity) and the compilation cache.
+
+    Raises:
+      jaxrace.cli.UsageError: for the folders.
+      ValueError: naming the flag, the value and what was expected.
+    """
+    check_out(cfg.out)
+    if cfg.compilation_cache:
+        cli.check_writable_folder(cfg.compilation_cache, "--compilation_cache")
+    if {"solve_time", "fidelity"} & set(cfg.sections):
+        names = _shipped_tracks()
+        if cfg.track not in names:
+            raise ValueError(
+                f"--track {cfg.track!r}: no such shipped track; expected one of {', '.join(names)}"
+            )
+        from jaxrace import trackio  # loads JAX
+
+        try:
+            ids = [g.id for g in trackio.load_segments(cfg.track)]
+        except trackio.TrackFileError as e:
+            raise ValueError(f"--track {cfg.track!r}: {e}") from None
+        if "solve_time" in cfg.sections and cfg.segment not in ids:
+            raise ValueError(f"--segment {cfg.segment}: {cfg.track} has segments {ids}")
+        bad = [g for g in cfg.jax_duel_segments if g not in ids]
+        if "fidelity" in cfg.sections and bad:
+            raise ValueError(
+                f"--jax_duel_segments {list(cfg.jax_duel_segments)}: {cfg.track} has no segment {bad}"
+            )
+    if "fidelity" in cfg.sections:
+        from jaxrace import policy as policy_lib
+
+        try:
+            policy_lib.load(cfg.policy)
+        except policy_lib.PolicyFileError as e:
+            raise ValueError(f"--policy: {e}") from None

@@ -146,6 +146,19 @@ def finish(handle: dict) -> dict:
     }
 
 
+def stop(handle: dict) -> None:
+    """Terminate the training child of :func:`start` (the benchmark is being stopped) and remove its
+    folder."""
+    proc = handle["proc"]
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=2)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    handle["tmp"].cleanup()
+
+
 def run(cfg) -> dict:
     """:func:`start` then :func:`finish`."""
     return finish(start(cfg))

@@ -230,13 +230,25 @@ def unfinished_laps(summary: dict) -> list[str]:
     return [name for name in ("ipopt", "jax") if name in times and not _is_finite_number(times[name])]
 
 
+def _one_line(text, limit: int = 300) -> str:
+    text = " ".join(str(text).split()).replace("|", "/")
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def table(summary: dict) -> str:
-    """table.md: the figures, their targets (issue 5) and the machine."""
+    """table.md: the sections that failed (at the top, with their errors), the figures, their targets and
+    the machine."""
     m = summary.get("machine", {})
     run = summary.get("run", {})
-    lines = [
-        "# Benchmarks (`python -m benchmarks`)",
-        "",
+    lines = ["# Benchmarks (`python -m benchmarks`)", ""]
+    failed = summary.get("failed_sections") or {}
+    if failed:
+        lines += [
+            f"**FAILED SECTIONS ({len(failed)}): their figures are missing below.** "
+            + "; ".join(f"`{name}`: {_one_line(why)}" for name, why in failed.items()),
+            "",
+        ]
+    lines += [
         f"Mode **{run.get('mode')}**, {run.get('wall_s')} s wall; {m.get('cpu')}, {m.get('cores')} cores "
         f"({m.get('cores_usable')} usable), {m.get('device')}, Python {m.get('python')}, "
         + ", ".join(f"{k} {v}" for k, v in (m.get("versions") or {}).items() if v)

@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import casadi as ca
 import jax
@@ -16,7 +21,9 @@ import pytest
 from benchmarks import __main__ as bench_main
 from benchmarks import config, fidelity, opti_mpc, report
 from eval import ocp
-from jaxrace import mpc, vehicle
+from jaxrace import cli, mpc, vehicle
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # --------------------------------------------------------------------------------------------------------
 # CLI
@@ -57,11 +64,117 @@ def test_modes_and_overrides():
         (["--mode", "full", "--quick"], "--mode"),
         (["--solve_limit_ms", "0"], "--solve_limit_ms"),
         (["--jax_duel_world", "eval"], "--jax_duel_world"),
+        (["--track", "nope"], "--track 'nope': no such shipped track; expected one of"),
+        (["--segment", "99"], "--segment 99: thunderhill_west has segments [1,"),
+        (["--jax_duel_segments", "1", "42"], "has no segment [42]"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--num_envs", "x"], "argument --num_envs: invalid int value: 'x'"),
     ],
 )
-def test_bad_input_names_the_flag(argv, flag, capsys):
-    assert bench_main.main(argv) == bench_main.EXIT_BAD_INPUT
-    assert flag in capsys.readouterr().err
+def test_bad_input_names_the_flag(argv, flag, capsys, tmp_path):
+    out = tmp_path / "out"
+    assert bench_main.main(["--smoke", "--out", str(out), *argv]) == bench_main.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith("python -m benchmarks: error: ") and flag in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_out_folder_is_checked_before_the_work(tmp_path):
+    """``--out`` by jaxrace.cli's rules, in a fraction of the run's first second: no JAX loaded."""
+    (tmp_path / "a_file").write_text("x")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("precious")
+    other = tmp_path / "eval_out"
+    other.mkdir()
+    cli.write_marker(other, "eval")
+    for out, message in (
+        (tmp_path / "a_file", "is an existing file, not a folder"),
+        (mine, "is not a jaxrace output folder"),
+        (other, "holds the output of 'python -m eval'"),
+    ):
+        code = (
+            "import sys\nfrom benchmarks import __main__ as m\n"
+            f"rc = m.main(['--smoke', '--out', {str(out)!r}])\n"
+            "print(rc, 'jax' in sys.modules)\n"
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+        )
+        assert proc.stdout.split() == ["2", "False"], proc.stderr
+        assert (
+            proc.stderr.startswith(f"python -m benchmarks: error: --out {str(out)!r}")
+            and message in proc.stderr
+        )
+    assert (mine / "thesis.tex").read_text() == "precious"
+    # The benchmark's own folders, marked or written before folders were marked, are accepted.
+    ours = tmp_path / "ours"
+    config.prepare_out(ours)
+    assert cli.read_marker(ours)["tool"] == "bench" and config.check_out(ours) == ours
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "summary.json").write_text('{"run": {"mode": "full"}}')
+    (older / "table.md").write_text("# Benchmarks")
+    assert config.check_out(older) == older
+    (older / "notes.txt").write_text("mine")
+    with pytest.raises(cli.UsageError, match="is not a jaxrace output folder"):
+        config.check_out(older)
+
+
+def test_a_failed_section_is_named_and_fails_the_run(tmp_path, monkeypatch, capsys):
+    from benchmarks import memory
+
+    def broken(_handle):
+        raise RuntimeError("the training child exited with 1")
+
+    monkeypatch.setattr(memory, "start", lambda cfg: {"proc": None, "tmp": None})
+    monkeypatch.setattr(memory, "finish", broken)
+    out = tmp_path / "bench"
+    assert bench_main.main(["--smoke", "--sections", "memory", "--out", str(out)]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failed_sections"] == {"memory": "RuntimeError: the training child exited with 1"}
+    assert summary["run"]["errors"] == ["memory"] and summary["memory"]["error"].startswith("RuntimeError")
+    md = (out / "table.md").read_text().splitlines()
+    assert md[2].startswith("**FAILED SECTIONS (1)") and "`memory`: RuntimeError: the training child" in md[2]
+    assert "sections failed: {'memory':" in capsys.readouterr().err
+    assert cli.read_marker(out)["tool"] == "bench"
+
+
+def test_interrupt_note_says_what_the_folder_holds():
+    assert bench_main.interrupt_note({}) == "nothing was written"
+    assert "holds no results yet" in bench_main.interrupt_note({"out": "o"})
+    note = bench_main.interrupt_note({"out": "o", "saved": ["throughput", "solve_time"]})
+    assert (
+        note
+        == "o/summary.json and table.md hold the sections finished before the stop (throughput, solve_time)"
+    )
+
+
+def test_sigterm_stops_the_benchmark_at_once(tmp_path):
+    out = tmp_path / "bench"
+    logs = tmp_path / "stderr"
+    with open(logs, "w") as se:
+        cmd = [sys.executable, "-m", "benchmarks", "--smoke", "--sections", "throughput", "--out", str(out)]
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=se)
+        try:
+            deadline = time.time() + 120
+            while "== throughput" not in logs.read_text():
+                assert proc.poll() is None and time.time() < deadline, logs.read_text()[-2000:]
+                time.sleep(0.2)
+            sent = time.time()
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+            stopped_s = time.time() - sent
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    err = logs.read_text()
+    assert proc.returncode == 143 and stopped_s < 10, err[-2000:]
+    assert err.strip().splitlines()[-1] == (
+        f"python -m benchmarks: interrupted (SIGTERM); {out} holds no results yet (no section had finished)"
+    )
+    assert cli.read_marker(out)["tool"] == "bench"
 
 
 # --------------------------------------------------------------------------------------------------------
