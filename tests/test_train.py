@@ -237,6 +237,7 @@ def test_out_dir_refusals_name_the_way_on(tmp_path, capsys):
     fresh.mkdir()
     cli.write_marker(fresh, "train")  # a run stopped before its first checkpoint
     assert "wrote no checkpoint yet" in err(["--out_dir", str(fresh), "--resume"])
+    assert "stopped before its first checkpoint: start it over with --force" in err(["--out_dir", str(fresh)])
     # Resumed with other flags: refused, naming the flag, before JAX loads.
     text = err(["--out_dir", str(run), "--resume", "--learning_rate", "0.001"])
     assert "--learning_rate 0.0003 vs 0.001" in text

@@ -119,14 +119,6 @@ def holds_run(out_dir) -> bool:
     return (marker is not None and marker["tool"] == TOOL) or (path / RECORD).is_file()
 
 
-def _describe(out_dir) -> str:
-    try:
-        record = read_record(out_dir)
-    except cli.UsageError:
-        record = None
-    return f"a training run (checkpoint at step {record['step']:,})" if record else "a training run"
-
-
 def check(out_dir, resume: bool = False, force: bool = False) -> Plan:
     """Check, without writing anything, that training may start (``resume=False``), start over
     (``force``) or resume in ``out_dir`` (rules: module docstring).
@@ -155,9 +147,15 @@ def check(out_dir, resume: bool = False, force: bool = False) -> Plan:
         if force:
             _check_writable(d)
             return Plan(d, "restart")
+        record = read_record(d)
+        if record is None:
+            raise cli.UsageError(
+                f"--out_dir {d!r} holds a training run stopped before its first checkpoint: start it over "
+                "with --force, or choose another --out_dir"
+            )
         raise cli.UsageError(
-            f"--out_dir {d!r} holds {_describe(d)}: continue it with --resume, start it over with --force, "
-            "or choose another --out_dir"
+            f"--out_dir {d!r} holds a training run (checkpoint at step {int(record['step']):,}): continue it "
+            "with --resume, start it over with --force, or choose another --out_dir"
         )
     if resume:
         raise cli.UsageError(f"--resume: nothing to resume, --out_dir {d!r} holds no training run")
