@@ -104,12 +104,18 @@ def check_out_dir(path, tool: str, flag: str = "--out", force: bool = False) -> 
         if not _can_create_in(out.parent.absolute()):
             raise UsageError(f"{flag} {str(path)!r}: its parent folder is not writable")
         return out
-    anc = _writable_ancestor(out)
+    _check_creatable(out, path, flag)
+    return out
+
+
+def _check_creatable(folder: Path, path, flag: str) -> None:
+    """Raise :class:`UsageError` unless ``folder`` exists or can be created (its nearest existing ancestor is
+    a writable folder); ``path`` and ``flag`` name what the user gave."""
+    anc = _writable_ancestor(folder)
     if not anc.is_dir():
         raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
     if not _can_create_in(anc):
-        raise UsageError(f"{flag} {str(path)!r}: cannot create it, {str(anc)!r} is not writable")
-    return out
+        raise UsageError(f"{flag} {str(path)!r}: cannot write there, {str(anc)!r} is not writable")
 
 
 def _can_create_in(folder: Path) -> bool:
@@ -131,11 +137,7 @@ def check_out_file(path, flag: str) -> Path:
         raise UsageError(f"{flag} {str(path)!r} is a folder, not a file; choose another {flag}")
     if out.exists() and not os.access(out, os.W_OK):
         raise UsageError(f"{flag} {str(path)!r}: the file is not writable")
-    anc = _writable_ancestor(out.absolute().parent)
-    if not anc.is_dir():
-        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
-    if not _can_create_in(anc):
-        raise UsageError(f"{flag} {str(path)!r}: cannot write there, {str(anc)!r} is not writable")
+    _check_creatable(out.absolute().parent, path, flag)
     return out
 
 
@@ -145,11 +147,7 @@ def check_writable_folder(path, flag: str) -> Path:
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{flag} {str(path)!r} is an existing file, not a folder; choose another {flag}")
-    anc = _writable_ancestor(out)
-    if not anc.is_dir():
-        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is a file, so the folder cannot be created")
-    if not _can_create_in(anc):
-        raise UsageError(f"{flag} {str(path)!r}: {str(anc)!r} is not writable")
+    _check_creatable(out, path, flag)
     return out
 
 
