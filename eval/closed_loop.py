@@ -39,7 +39,7 @@ from jaxrace import track as track_lib
 
 @dataclasses.dataclass(frozen=True)
 class StartConfig:
-    """Initial conditions of every run (seed Sec. IV leaves them open; these are the documented choice).
+    """Initial conditions of every run (the paper's Sec. IV leaves them open; these are the documented choice).
 
     Attributes:
       speed: initial speed of both cars [m/s].
@@ -74,8 +74,8 @@ class SimConfig:
     """Closed-loop timing.
 
     Attributes:
-      duration_s: simulated time per run [s] (seed: 200 steps = 20 s).
-      dt: control interval [s] (seed Table I: 0.1).
+      duration_s: simulated time per run [s] (the paper: 200 steps = 20 s).
+      dt: control interval [s] (the paper's Table I: 0.1).
       sim_substeps: RK4 sub-steps of the plant per interval (10: 0.01 s).
     """
 

@@ -1,6 +1,6 @@
 """The ego's controllers: what reference points (if any) each gives the one shared ego MPC.
 
-* ``benchmark`` — Spatial Envelope MPC without J_ref (``lambda_ref = 0``): the seed's ablation (Sec. III-F).
+* ``benchmark`` — Spatial Envelope MPC without J_ref (``lambda_ref = 0``): the paper's ablation (Sec. III-F).
 * ``proposed`` — J_ref from the trained policy: ``obs -> action -> reference points`` through
   :func:`jaxrace.observation.build` and :func:`jaxrace.references.action_to_references`, the very mapping
   training uses. Available only when :mod:`jaxrace.policy` and a policy file exist.

@@ -1,4 +1,4 @@
-"""The exact Spatial Envelope MPC as a CasADi NLP solved by IPOPT — seed eq. (15)–(16).
+"""The exact Spatial Envelope MPC as a CasADi NLP solved by IPOPT — the paper's eq. (15)–(16).
 
 Built from :mod:`jaxrace.mpc`'s backend-agnostic terms evaluated on CasADi ``SX`` symbols, so the exact solver
 and the JAX solver optimise the identical problem.
@@ -23,7 +23,7 @@ that soften the path constraints (friction, track edges) of the first ``SolverOp
 the stage-ordered block). ``lambda_ref`` is a parameter, so the
 benchmark (0) and the proposed controller share one compiled solver.
 
-Real-time rules (seed Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and
+Real-time rules (the paper's Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and
 dual) and bounded to ``SolverOptions.max_wall_time_s``; when IPOPT fails, times out or returns a non-finite
 point, the shifted previous plan is kept and its next input applied (a *fallback*); with no plan at all the
 neutral input of :func:`neutral_input` (hold the wheel, release the pedals) is applied.
@@ -62,7 +62,7 @@ class SolverOptions:
     """IPOPT settings of one MPC.
 
     Attributes:
-      max_wall_time_s: time limit of one solve [s] (the seed's 0.1 s control interval), on ``limit_clock``.
+      max_wall_time_s: time limit of one solve [s] (the paper's 0.1 s control interval), on ``limit_clock``.
       limit_clock: ``"cpu"`` bounds each solve by its process CPU time (IPOPT ``max_cpu_time``), ``"wall"``
         by wall-clock time (``max_wall_time``). On a dedicated core the two agree; on a shared machine CPU
         time keeps the closed loop independent of what else runs there, so ``"cpu"`` is the default. Both
@@ -118,14 +118,8 @@ class SolverOptions:
         of :func:`jaxrace.mpc.path_constraints` for the path rows, which the slacks relax). Such a step is
         not converged and not a fallback: :attr:`Solution.partial` marks it and eval counts it apart.
         ``None`` disables it (every out-of-budget solve falls back). Why: an interior-point iterate after
-        15-30 iterations is usually much closer to the converged solution than the plan of 0.1 s ago. On
-        the 14 timed-out ego solves of a 200-step segment-1 duel that converged when re-solved with a 5 s
-        limit (a development script, session 19), the iterate's first steering rate was within 0.01 rad/s
-        of the converged one in 12, the shifted plan's in 3; the shifted plan's was off by 0.12-0.30 rad/s
-        in 5, the iterate's by 0.3 in 2. Median first-jerk error: 0.22 against 7.4 m/s^3.
-        In ``python -m eval --controllers benchmark,proposed`` with and without it, side by side, the egos'
-        fallbacks fell from 9.7 % and 6.7 % of the steps to 1.0 % and 0.7 %, with no more collision or
-        off-track steps (README, "Out-of-budget solves").
+        15-30 iterations is usually much closer to the converged solution than the plan of 0.1 s ago
+        (measurements: docs/notes.md, "Out-of-budget solves").
     """
 
     max_wall_time_s: float = 0.1
@@ -451,7 +445,7 @@ class Ocp:
 def neutral_input(x0, vp: vehicle.VehicleParams, dt: float, n: int) -> np.ndarray:
     """The input sequence (n, 2) applied when no plan exists: hold the wheel (``delta_dot = 0``) and release
     the pedals (the jerk that brings the acceleration command ``ax`` to 0 as fast as ``|jx| <= jerk_max``
-    allows, then 0). The seed's "neutral control input"; with inputs that are rates, ``u = 0`` would instead
+    allows, then 0). The paper's "neutral control input"; with inputs that are rates, ``u = 0`` would instead
     hold whatever braking the last plan commanded, down to a standstill."""
     U = np.zeros((n, NU))
     ax = float(x0[7])

@@ -1,4 +1,4 @@
-"""The attacking car's MPC (seed Sec. IV-A, last paragraphs).
+"""The attacking car's MPC (the paper's Sec. IV-A, last paragraphs).
 
 The same Spatial Envelope MPC (same model, :func:`jaxrace.vehicle.opponent_params` friction mu_f 1.27,
 mu_r 1.34, :func:`jaxrace.mpc.opponent_config`) with the ego's predicted motion in its avoidance term: the
@@ -37,7 +37,7 @@ class OpponentConfig:
     """Prediction of the ego and the attack heuristic of the opponent.
 
     Attributes:
-      preview_s: how much of the ego's latest plan the opponent sees [s] (seed: 1.0 s).
+      preview_s: how much of the ego's latest plan the opponent sees [s] (the paper: 1.0 s).
       multi_start: solve the passing-side candidates when attacking.
       passing: the attack window and the bias points (:class:`jaxrace.references.PassingConfig`, shared
         with the training env's opponent).

@@ -134,7 +134,7 @@ def table_md(summary: dict) -> str:
     runs = summary["runs"]
     ctrls = summary["controllers"]
     limit = summary.get("solve_limit_ms", 100.0)
-    limit_note = "" if limit == 100.0 else " (not the seed's 100 ms: --solve-limit-ms)"
+    limit_note = "" if limit == 100.0 else " (not the paper's 100 ms: --solve-limit-ms)"
     lines = [
         f"# Closed-loop duel on {summary['track']} ({summary['duration_s']:g} s per run)",
         "",
@@ -265,7 +265,7 @@ def table_md(summary: dict) -> str:
     if "benchmark_overtaken_segments" in cal:
         lines.append(
             f"- Benchmark overtaken in segments {cal['benchmark_overtaken_segments']} "
-            f"({len(cal['benchmark_overtaken_segments'])} of {len(summary['segments'])}; the seed: 5 of 9)."
+            f"({len(cal['benchmark_overtaken_segments'])} of {len(summary['segments'])}; the paper: 5 of 9)."
         )
     for note in cal.get("notes", []):
         lines.append(f"- {note}")

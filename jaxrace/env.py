@@ -1,4 +1,4 @@
-"""The two-car defence environment (seed Sec. III-C, IV-A) as a brax ``Env``, and the per-step wiring
+"""The two-car defence environment (the paper's Sec. III-C, IV-A) as a brax ``Env``, and the per-step wiring
 policy action -> reference points -> MPC problems that training and ``eval`` share.
 
 One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
@@ -49,7 +49,7 @@ from jaxrace import trackgen as trackgen_lib
 
 @dataclasses.dataclass(frozen=True)
 class InitConfig:
-    """Random initial conditions of an episode (seed Sec. IV-A: "arc-length positions of both vehicles are
+    """Random initial conditions of an episode (the paper's Sec. IV-A: "arc-length positions of both vehicles are
     randomly sampled while maintaining a bounded relative distance"). All draws are uniform.
 
     Attributes:
@@ -97,9 +97,9 @@ class EnvConfig:
     """The duel environment (frozen; one nested config per concern).
 
     Attributes:
-      episode_steps: control steps per episode (seed Table I: 200 steps = 20 s).
+      episode_steps: control steps per episode (the paper's Table I: 200 steps = 20 s).
       sim_dt: integration step of the simulator [s] (0.01: ten RK4 sub-steps per 0.1 s control step).
-      opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (seed: 1.0 s).
+      opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (the paper: 1.0 s).
       opp_attack: while within the attack window, the opponent's MPC gets the passing-side bias of
         :func:`jaxrace.references.passing_references` on the side :func:`jaxrace.references.passing_side`
         picks. Without it a warm-started gradient MPC behind the ego mostly follows it, and the policy
@@ -126,7 +126,7 @@ class EnvConfig:
       ego_solver, opp_solver: the JAX MPC's method, iteration budget and numerics per control step
         (warm-started; :func:`jaxrace.jmpc.training_config`: the SQP real-time iteration of
         :mod:`jaxrace.sqp`, its QP duals carried in :attr:`CarState.lam_warm`).
-      ego_vehicle, opp_vehicle: the two cars (seed Table I).
+      ego_vehicle, opp_vehicle: the two cars (the paper's Table I).
     """
 
     episode_steps: int = 200
@@ -258,7 +258,7 @@ class RaceState:
       track: the episode's track (pytree of (n,) arrays).
       ego, opp: the two cars.
       t: control steps since the reset (int32).
-      s_origin: the ego's arc length at the reset [m] (origin of the seed layout's s_e, s_o).
+      s_origin: the ego's arc length at the reset [m] (origin of the paper's layout's s_e, s_o).
       behind_steps: consecutive steps the opponent has been ahead by more than ds_pass (int32).
     """
 
@@ -487,7 +487,7 @@ class RaceEnv(brax_base.Env):
         return ic.corner_speed_factor * jnp.sqrt(vp.mu_f * vehicle.GRAVITY / jnp.maximum(kappa_max, 1e-4))
 
     def _car(self, track, x, mpc_cfg: mpc.MPCConfig, solver: jmpc.SolverConfig):
-        """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (seed Sec.
+        """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (the paper's Sec.
         IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
         fr = track_lib.frenet_state(track, x)
         U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
@@ -496,7 +496,7 @@ class RaceEnv(brax_base.Env):
         return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0, lam_warm=lam0), fr
 
     def reset(self, rng: jax.Array) -> brax_base.State:
-        """Draw a new track and initial conditions (seed Sec. IV-A; :class:`InitConfig`)."""
+        """Draw a new track and initial conditions (the paper's Sec. IV-A; :class:`InitConfig`)."""
         cfg, ic = self.cfg, self.cfg.init
         k_track, k_s, k_gap, k_v, k_r, k_pe, k_po = jax.random.split(rng, 7)
         track = self._track_fn(k_track)

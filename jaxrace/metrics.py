@@ -19,7 +19,7 @@ class MetricConfig:
     Attributes:
       ds_pass: the opponent counts as ahead once its arc-length progress exceeds the ego's by this much [m];
         one body length (4.77 m): its rear has cleared the ego's nose, a completed pass.
-      t_hold: ... and it must stay ahead for at least this long [s] (seed Sec. III-A), so a momentary
+      t_hold: ... and it must stay ahead for at least this long [s] (the paper's Sec. III-A), so a momentary
         nose-in that the defender repels is not an overtake.
       collision_inflation: both bodies are enlarged by this much on every side for the contact test [m].
     """
@@ -132,7 +132,7 @@ def duel_summary(
     window_s: float,
     cfg: MetricConfig = MetricConfig(),
 ) -> dict:
-    """The seed's Table II metrics of one duel, plus safety and real-time counts (NumPy).
+    """The paper's Table II metrics of one duel, plus safety and real-time counts (NumPy).
 
     Args:
       s_ego, s_opp: (T+1,) unwrapped Frenet progress [m] at t = 0, dt, ..., T dt.

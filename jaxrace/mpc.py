@@ -1,5 +1,5 @@
 """The Spatial Envelope MPC problem — one definition for the exact CasADi/IPOPT solver (``eval``) and the
-fixed-iteration JAX solver (training) — seed eq. (15)–(16).
+fixed-iteration JAX solver (training) — the paper's eq. (15)–(16).
 
 The optimal control problem over ``N`` intervals of ``dt`` seconds, states ``x_0..x_N`` and inputs
 ``u_0..u_{N-1}``::
@@ -176,7 +176,7 @@ def ego_config(**overrides) -> MPCConfig:
 
 def opponent_config(**overrides) -> MPCConfig:
     """The attacker's MPC: same model and weights, no J_ref; the avoidance term sees the ego's plan for the
-    1.0 s preview (10 nodes) the seed gives it and a constant-speed extrapolation beyond."""
+    1.0 s preview (10 nodes) the paper gives it and a constant-speed extrapolation beyond."""
     return MPCConfig(**{"lambda_ref": 0.0, **overrides})
 
 
@@ -408,7 +408,7 @@ def predict_constant_speed(track: track_lib.Track, fr: dict, horizon: int, dt: f
 
 def preview_prediction(track: track_lib.Track, plan_X, horizon: int, dt: float, preview_steps: int):
     """Pose prediction (horizon+1, 3) from another car's latest plan: its first ``preview_steps`` intervals
-    (the seed's 1.0 s preview), then constant Frenet speed from the last previewed node."""
+    (the paper's 1.0 s preview), then constant Frenet speed from the last previewed node."""
     plan_X = plan_X[: horizon + 1]
     k = min(preview_steps, horizon)
     last = track_lib.frenet_state(track, plan_X[k], None, None)

@@ -1,24 +1,24 @@
-"""The policy's observation ξ_t — seed Sec. III-C, eq. (8) — one builder for training and evaluation.
+"""The policy's observation ξ_t — the paper's Sec. III-C, eq. (8) — one builder for training and evaluation.
 
 Two layouts (:attr:`ObsConfig.layout`):
 
-``"seed"`` — exactly the seed's 12 entries, in its order (for the ablation)::
+``"seed"`` — exactly the paper's 12 entries, in its order (for the ablation)::
 
     ξ = [s_e, d_e, Δψ_e, v_s^e, v_d^e, s_o, d_o, Δψ_o, v_s^o, v_d^o, Δs, Δd]            (12,)
 
-``"preview"`` (default) — the seed's entries less the two absolute arc lengths, plus the road ahead::
+``"preview"`` (default) — the paper's entries less the two absolute arc lengths, plus the road ahead::
 
     ξ = [d_e, Δψ_e, v_s^e, v_d^e, d_o, Δψ_o, v_s^o, v_d^o, Δs, Δd,                    (10,)
          w_l(s_e), w_r(s_e),                                                           (2,)
          κ(s_e + p_j), w_l(s_e + p_j), w_r(s_e + p_j)  for j = 1..K]                   (3 K,)
 
-with ``Δs = wrap(s_e - s_o)`` (ego ahead > 0, the seed's Δs_rel of eq. (13)), ``Δd = d_e - d_o``, and
+with ``Δs = wrap(s_e - s_o)`` (ego ahead > 0, the paper's Δs_rel of eq. (13)), ``Δd = d_e - d_o``, and
 ``p_j`` the :attr:`ObsConfig.preview_distances`. ξ alone cannot see a hairpin coming; the preview can.
 
 **Normalisation.** Every entry is divided by a fixed, documented scale (``ObsConfig.*_scale``) so that it
 is O(1) on any track; the trainer's running mean/std normaliser comes on top. Absolute arc length means
 nothing across tracks (a car at s = 900 m on one track is in no way like one at s = 900 m on another), so
-the seed layout measures ``s_e`` and ``s_o`` from a per-episode origin ``s_origin`` (the ego's arc length at
+the paper's layout measures ``s_e`` and ``s_o`` from a per-episode origin ``s_origin`` (the ego's arc length at
 the start of the episode / evaluation segment: "distance covered since the start"), over ``s_scale``. The
 default layout drops them: Δs carries all the longitudinal interaction the policy can use.
 
@@ -44,12 +44,12 @@ class ObsConfig:
     """Layout and scales of the observation (frozen, hashable).
 
     Attributes:
-      layout: ``"preview"`` (default: ξ without s_e, s_o, plus the road preview) or ``"seed"`` (the seed's
+      layout: ``"preview"`` (default: ξ without s_e, s_o, plus the road preview) or ``"seed"`` (the paper's
         exact 12 entries).
       preview_distances: arc-length offsets ahead of the ego at which curvature and half-widths are
         sampled [m] ("preview" layout only). The default reaches 160 m, beyond the farthest reference point
         (3 s at 35 m/s plus the 25 m shift) so the policy sees what its references land on.
-      s_scale: scale of ``s - s_origin`` in the seed layout [m].
+      s_scale: scale of ``s - s_origin`` in the paper's layout [m].
       d_scale: scale of lateral offsets ``d`` and of ``Δd`` [m] (about a half-width).
       dpsi_scale: scale of heading errors [rad].
       vs_scale: scale of arc-length speeds ``v_s`` [m/s] (the speed limit, 35 m/s).
@@ -112,7 +112,7 @@ def build(track: track_lib.Track, ego_frenet: dict, opp_frenet: dict, cfg: ObsCo
       ego_frenet, opp_frenet: :func:`jaxrace.track.frenet_state` of the ego and the opponent (scalars
         ``s, d, dpsi, v_s, v_d, w_left, w_right``).
       cfg: layout and scales.
-      s_origin: arc length [m] the seed layout measures ``s_e`` and ``s_o`` from (the ego's arc length at
+      s_origin: arc length [m] the paper's layout measures ``s_e`` and ``s_o`` from (the ego's arc length at
         the start of the episode or evaluation segment); unused by the preview layout.
     Returns:
       ξ (cfg.size,), float dtype of the inputs.

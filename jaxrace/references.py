@@ -1,4 +1,4 @@
-"""The strategic layer's output: policy action -> spatial reference points (seed eq. (7) and Sec. III-C).
+"""The strategic layer's output: policy action -> spatial reference points (the paper's eq. (7) and Sec. III-C).
 
 One mapping, used by the training env and by ``eval``'s ``proposed`` controller alike::
 
@@ -98,7 +98,7 @@ def action_to_references(
 
 @dataclasses.dataclass(frozen=True)
 class PassingConfig:
-    """The attacking car's passing-side bias (seed Sec. IV-A: the opponent "actively attempts an overtake
+    """The attacking car's passing-side bias (the paper's Sec. IV-A: the opponent "actively attempts an overtake
     whenever one is feasible"), shared by ``eval``'s opponent and the training env's.
 
     A gradient-based MPC behind the ego finds the local optimum of its warm start, usually "follow it". While

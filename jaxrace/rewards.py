@@ -1,4 +1,4 @@
-"""The strategic layer's reward — seed Sec. III-C, eq. (12)–(14) — pure functions of the duel's state.
+"""The strategic layer's reward — the paper's Sec. III-C, eq. (12)–(14) — pure functions of the duel's state.
 
 ::
 
@@ -71,7 +71,7 @@ class RewardConfig:
         for name in ("lambda_prog", "lambda_def", "lambda_coll", "lambda_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(
-                    f"RewardConfig.{name} must be > 0 (seed: λ_i > 0), got {getattr(self, name)}"
+                    f"RewardConfig.{name} must be > 0 (the paper: λ_i > 0), got {getattr(self, name)}"
                 )
         if not self.d_margin > 0:
             raise ValueError(f"RewardConfig.d_margin must be > 0 m, got {self.d_margin}")

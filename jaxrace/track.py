@@ -1,11 +1,11 @@
-"""Race tracks as pytrees, and the Frenet frame of their centre line — seed eq. (5)–(6).
+"""Race tracks as pytrees, and the Frenet frame of their centre line — the paper's eq. (5)–(6).
 
 Conventions (fixed project-wide):
 
 * ``s`` is arc length along the centre line [m], ``s in [0, length)`` on a closed track (wrapped) and
   ``[0, length]`` on an open one (clipped).
 * ``n(s) = [-sin psi_c, cos psi_c]`` is the unit normal to the **left** of the direction of travel, and
-  ``d`` is the signed lateral offset along it, **positive to the left**. (The seed defines ``n`` to the left
+  ``d`` is the signed lateral offset along it, **positive to the left**. (The paper defines ``n`` to the left
   but calls ``d`` "positive to the right"; we keep its ``n`` and make ``d`` consistent with it.)
 * ``kappa > 0`` is a left-hand (counter-clockwise) bend, ``w_left``/``w_right`` are the distances from the
   centre line to the left and right track edges [m], both positive.
@@ -83,7 +83,7 @@ def wrap_s(track: Track, s):
 
 
 def delta_s(track: Track, s_a, s_b):
-    """Signed arc-length difference ``s_a - s_b`` [m]; on a closed track wrapped to [-L/2, L/2) — the seed's
+    """Signed arc-length difference ``s_a - s_b`` [m]; on a closed track wrapped to [-L/2, L/2) — the paper's
     ``wrap(.)`` in eq. (13)–(14)."""
     diff = s_a - s_b
     if track.closed:

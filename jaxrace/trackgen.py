@@ -1,6 +1,6 @@
-"""Procedural training tracks — seed Sec. IV-A, Fig. 4.
+"""Procedural training tracks — the paper's Sec. IV-A, Fig. 4.
 
-The seed trains on "procedurally generated racing tracks with diverse geometric characteristics": straight-
+The paper trains on "procedurally generated racing tracks with diverse geometric characteristics": straight-
 dominant segments, U-turns, single and consecutive hairpins, large-radius curves and mixed straight-turn
 transitions, with curvature profiles and compositions randomised per episode. This module draws such tracks
 as open :class:`jaxrace.track.Track` pytrees, jit-able and vmappable over PRNG keys, with fixed shapes.
@@ -763,7 +763,7 @@ def track_edges(track: track_lib.Track):
 
 
 def plot_sheet(tracks, info, out: str, rows: int = 3, cols: int = 4):
-    """Draw ``rows * cols`` tracks of a batch (leaves (B, n)) with their edges, like seed Fig. 4."""
+    """Draw ``rows * cols`` tracks of a batch (leaves (B, n)) with their edges, like the paper's Fig. 4."""
     import os
 
     import matplotlib
@@ -844,7 +844,7 @@ def _config_from_args(args) -> TrackGenConfig:
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m jaxrace.trackgen", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    p_sheet = sub.add_parser("sheet", help="draw a 3x4 sheet of sample tracks (seed Fig. 4)")
+    p_sheet = sub.add_parser("sheet", help="draw a 3x4 sheet of sample tracks (the paper's Fig. 4)")
     p_sheet.add_argument("--out", default="results/trackgen/sheet.png")
     p_sheet.add_argument("--seed", type=int, default=0)
     p_bench = sub.add_parser("bench", help="generation throughput (tracks/s) after compilation")

@@ -183,7 +183,7 @@ def test_help_lists_every_option():
 
 
 def test_solve_limit_option_sets_the_solver_bound():
-    assert closed_loop.solver_options().max_wall_time_s == pytest.approx(0.1)  # the seed's interval
+    assert closed_loop.solver_options().max_wall_time_s == pytest.approx(0.1)  # the paper's interval
     opts = closed_loop.solver_options(250.0)
     assert opts.max_wall_time_s == pytest.approx(0.25) and opts.limit_clock == "cpu"
 

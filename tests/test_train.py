@@ -375,7 +375,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
         assert np.isfinite(last[f"episode/{key}"]), key
     assert last["training/gradient_steps"] > 0 and np.isfinite(last["training/critic_loss"])
 
-    # The checkpoint reads back with the signature of a fresh state, weak types included: the resumed session
+    # The checkpoint reads back with the signature of a fresh state, weak types included: the resumed run
     # traces the same chunk program, so it is read from the compilation cache instead of compiled again.
     _, env = sac_lib.make_env(cfg, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
     template = jax.eval_shape(sac_lib.Trainer(env, run_lib.settings(cfg)).init, jax.random.PRNGKey(cfg.seed))
@@ -398,7 +398,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     # The full state was restored: SGD continued from the interrupted run's count.
     assert rows[-1]["training/gradient_steps"] > rows[1]["training/gradient_steps"]
     assert len(os.listdir(os.path.join(out, "checkpoints"))) <= layout.KEEP_CHECKPOINTS
-    # Each session's first chunk is flagged as compiling and left out of the steady rate.
+    # Each call's first chunk is flagged as compiling and left out of the steady rate.
     assert [r["compiling"] for r in rows] == [True, False, True]
     # Like with like: the summary's figures are the rows' (rounded) chunk times, rounded the summary's way.
     assert summary["compile_s"] == round(rows[0]["chunk_s"], 1)
@@ -415,7 +415,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
 
     # A resume that finds the run complete trains nothing but still reports the run's figures.
     again = run_lib.run(cfg, resume=True, command="pytest smoke", **kw)
-    assert again["steps"] == 768 and again["session_compile_s"] is None
+    assert again["steps"] == 768 and again["call_compile_s"] is None
     assert again["compile_s"] == summary["compile_s"]
     assert again["steady_env_steps_per_s"] == summary["steady_env_steps_per_s"]
     assert [r["step"] for r in plot_lib.read_jsonl(os.path.join(out, layout.METRICS))] == [256, 512, 768]

@@ -34,9 +34,9 @@ class TrainConfig:
     Attributes:
       num_timesteps: environment steps to train for (paper: 10,000 episodes x 200 steps = 2M).
       num_envs: parallel environments (lanes of one vmapped env).
-      learning_rate: Adam learning rate of actor and critic (seed Table I: 3e-4).
-      batch_size: SGD minibatch (seed Table I: 256).
-      replay_size: replay buffer capacity in transitions (seed Table I: 1e6).
+      learning_rate: Adam learning rate of actor and critic (the paper's Table I: 3e-4).
+      batch_size: SGD minibatch (the paper's Table I: 256).
+      replay_size: replay buffer capacity in transitions (the paper's Table I: 1e6).
       min_replay_size: transitions collected before the first gradient step (by the initial random policy).
       grad_updates_per_step: SGD steps per vectorised env step (of num_envs transitions); the update-to-data
         ratio is grad_updates_per_step / num_envs.
@@ -96,7 +96,7 @@ PRESETS = flags.PRESETS
 def preset(name: str) -> TrainConfig:
     """The named preset.
 
-    * ``paper`` — the seed's settings (lr 3e-4, batch 256, replay 1e6, 2M steps = 10,000 x 200-step
+    * ``paper`` — the paper's settings (lr 3e-4, batch 256, replay 1e6, 2M steps = 10,000 x 200-step
       episodes) on the default environment.
     * ``quick`` — the same environment and algorithm, cut to finish in <= 10 minutes on 2 CPU cores
       (compilation included): 16,384 steps (~80 episodes), 64 envs, (64, 64) networks, the default

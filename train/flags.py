@@ -48,7 +48,7 @@ MAIN_FIELDS = (
     "compilation_cache",
 )
 DESCRIPTION = (
-    "Train the strategic SAC policy of the RL-guided MPC defender (seed Sec. III-C, IV-A) with brax's SAC on "
+    "Train the strategic SAC policy of the RL-guided MPC defender (the paper's Sec. III-C, IV-A) with brax's SAC on "
     "procedurally generated tracks, both cars driven by the JAX MPC."
 )
 USAGE = (

@@ -86,7 +86,7 @@ def run(
     Returns:
       ``{"policy", "steps", "wall_s", "compile_s", "steady_env_steps_per_s", "final_metrics",
       "resumed_from", ...}``: ``compile_s`` and ``steady_env_steps_per_s`` describe the whole run
-      (:func:`run_throughput`), the ``session_*`` figures this call alone (None where it ran no chunk).
+      (:func:`run_throughput`), the ``call_*`` figures this call alone (None where it ran no chunk).
     """
     from tqdm import tqdm
 
@@ -136,7 +136,7 @@ def run(
         carry, stats = trainer.chunk(carry)
         row = sac_lib.summarize(stats)  # blocks until the chunk is done
         dt = time.time() - tc
-        compiling = compile_s is None  # the first chunk of a session includes compiling it
+        compiling = compile_s is None  # the first chunk of a call (a start or a resume) includes compiling it
         if compiling:
             compile_s = dt
         step += chunk_steps
@@ -172,9 +172,9 @@ def run(
     summary = {
         "steps": int(step),
         "wall_s": round(wall_before + wall, 1),
-        "session_wall_s": round(wall, 1),
-        "session_compile_s": round(compile_s, 1) if compile_s is not None else None,
-        "session_env_steps_per_s": round((step - start) / wall, 1) if wall > 0 and step > start else None,
+        "call_wall_s": round(wall, 1),
+        "call_compile_s": round(compile_s, 1) if compile_s is not None else None,
+        "call_env_steps_per_s": round((step - start) / wall, 1) if wall > 0 and step > start else None,
         **run_rates,
         "resumed_from": start if record is not None else None,
         "final_metrics": plot_lib.final_metrics(rows),
@@ -196,11 +196,11 @@ def run(
 
 
 def run_throughput(rows: list[dict], chunk_steps: int) -> dict:
-    """The whole run's compile time and steady throughput from its metrics rows (every session's, so a
+    """The whole run's compile time and steady throughput from its metrics rows (every call's, so a
     ``--resume`` that finds the run already complete still reports them).
 
     ``compile_s`` is the run's first chunk (it includes compiling); ``steady_env_steps_per_s`` the env steps
-    per second of the chunks that compiled nothing (each session's first chunk is flagged ``compiling``; rows
+    per second of the chunks that compiled nothing (each call's first chunk is flagged ``compiling``; rows
     written before that flag existed count only the run's first chunk as compiling). None without rows.
     """
     if not rows:

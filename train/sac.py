@@ -210,7 +210,7 @@ class Trainer:
         # The chunk donates its input: give every leaf its own buffer (target_q_params starts as q_params).
         # The explicit dtype also makes every leaf strongly typed (brax's normaliser holds ``std_eps`` as a
         # Python float, weakly typed): a state read back from a checkpoint is strongly typed, and any difference
-        # of signature would make a resumed session recompile the chunk instead of loading it from the cache.
+        # of signature would make a resumed run recompile the chunk instead of loading it from the cache.
         return jax.tree_util.tree_map(lambda x: jnp.array(x, dtype=jnp.asarray(x).dtype, copy=True), carry)
 
     # -- one SGD step (brax's sgd_step) ---------------------------------------------------------------------
