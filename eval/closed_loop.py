@@ -7,8 +7,10 @@ Per control interval ``dt = 0.1 s`` (zero-order hold), in this order:
    constant-speed prediction (:func:`jaxrace.mpc.predict_constant_speed`) in its avoidance term.
 3. The opponent MPC solves with the ego's **latest** plan (the one just computed) as its 1.0 s preview
    (:func:`jaxrace.mpc.preview_prediction`): the attacker reacts to the defender's current intent.
-4. Both inputs are applied for ``dt`` and the plant — :func:`jaxrace.vehicle.rk4_step` on NumPy float64 with
-   ``sim_substeps`` = 10 RK4 sub-steps, i.e. integrated at 0.01 s, 5x finer than the MPC's model — advances.
+4. Both inputs are applied for ``dt`` and the plant — :func:`jaxrace.vehicle.plant_step` on NumPy float64
+   with ``sim_substeps`` = 10 RK4 sub-steps, i.e. integrated at 0.01 s, 5x finer than the MPC's model — advances.
+   The plant is the simulator model :func:`jaxrace.vehicle.plant_dynamics`: the MPC's equations with each
+   axle's longitudinal force capped by the grip its lateral force leaves, and a kinematic blend below 3 m/s.
 
 Start states (:class:`StartConfig`, identical for every controller): the ego at the segment's ``start_s`` on
 the centre line, the opponent ``gap_m`` = 15 m of arc length behind it at lateral offset ``opp_offset_m``,
@@ -163,7 +165,8 @@ def start_speed(track, start_s: float, cfg: StartConfig = StartConfig()) -> floa
 
 def plant_step(x, u, vp, sim: SimConfig):
     """The plant: one control interval of :func:`jaxrace.vehicle.plant_step` (NumPy float64; the training env's
-    simulator too): the input clipped to its bounds (Table I), RK4 at ``dt / sim_substeps``, and after every
+    simulator too): the input clipped to its bounds (Table I), RK4 of :func:`jaxrace.vehicle.plant_dynamics`
+    (grip-limited axle forces, the low-speed kinematic blend) at ``dt / sim_substeps``, and after every
     sub-step the actuator and standstill limits of :func:`jaxrace.vehicle.saturate` (the MPC keeps inside
     them itself; they matter only for the inputs of an exhausted fallback plan)."""
     x_next, _ = vehicle.plant_step(

@@ -85,8 +85,9 @@ def gap(x_a, x_b):
 
 
 def front_tire_utilization(x, vp: vehicle.VehicleParams):
-    """Front-axle friction utilisation ``sqrt(Fx^2 + Fy^2) / (mu_f Fz_f)`` [-] (Table II's "Tire")."""
-    return vehicle.friction_utilization(x, vp)[0]
+    """Front-axle friction utilisation ``sqrt(Fx^2 + Fy^2) / (mu_f Fz_f)`` [-] (Table II's "Tire") of the
+    simulated tyre (:func:`jaxrace.vehicle.plant_tire_state`: the force it delivered, within its grip)."""
+    return vehicle.friction_utilization(x, vp, plant=True)[0]
 
 
 def off_track(d, w_left, w_right):

@@ -1,6 +1,6 @@
-"""Nonlinear dynamic single-track ("bicycle") model with Fiala brush tyres — seed eq. (1)–(3).
+"""Nonlinear dynamic single-track ("bicycle") model with Fiala brush tyres — the paper's eq. (1)–(3).
 
-State ``x`` (8,) — seed eq. (1):
+State ``x`` (8,) — the paper's eq. (1):
 
 ====  ======  ==============================================  =======
 idx   symbol  meaning                                         unit
@@ -15,7 +15,7 @@ idx   symbol  meaning                                         unit
 7     ax      longitudinal acceleration command               m/s^2
 ====  ======  ==============================================  =======
 
-Input ``u`` (2,) — seed eq. (2): ``[delta_dot (rad/s), jx (m/s^3)]``.
+Input ``u`` (2,) — the paper's eq. (2): ``[delta_dot (rad/s), jx (m/s^3)]``.
 
 Every function here is written once against :mod:`jaxrace.backend` and evaluates on JAX arrays (any batch
 shape, ``jax.vmap``/``jax.grad`` friendly), NumPy arrays and CasADi symbols alike; the exact IPOPT MPC in
@@ -31,7 +31,7 @@ Two models share the tyre law and eq. (3):
   coincide wherever the MPC's plan is feasible: the longitudinal force is capped by the grip, and below
   ``v_blend`` the model blends into the kinematic single-track model.
 
-Modelling choices the seed leaves open (all documented on :class:`VehicleParams`):
+Modelling choices the paper leaves open (all documented on :class:`VehicleParams`):
 
 * The longitudinal tyre force is commanded as ``Fx = m * ax`` (aerodynamic drag and rolling resistance are
   neglected; ``ax`` is the net acceleration the powertrain/brakes are asked for). It is split between the
@@ -330,9 +330,9 @@ def _single_track_rates(x, u, t: TireState, a_long, p: VehicleParams, xp) -> lis
 
 
 def dynamics(x, u, p: VehicleParams, xp=None):
-    """Continuous-time state derivative ``x_dot = f(x, u)`` of the prediction model — seed eq. (3).
+    """Continuous-time state derivative ``x_dot = f(x, u)`` of the prediction model — the paper's eq. (3).
 
-    The seed prints ``v_x' = a_x - (F_yf sin(delta) + F_yr)/m + v_y r``; the ``F_yr`` there is a typo (the
+    The paper prints ``v_x' = a_x - (F_yf sin(delta) + F_yr)/m + v_y r``; the ``F_yr`` there is a typo (the
     rear force is aligned with the body's y axis and has no x component). We use the standard single-track
     form ``v_x' = a_x - F_yf sin(delta)/m + v_y r``.
 
