@@ -12,6 +12,9 @@ Every performance figure the README quotes comes from one command, as ratios mea
 * :mod:`benchmarks.fidelity` — the training MPC (:mod:`jaxrace.jmpc`) against IPOPT on states sampled from
   Thunderhill closed loops, and a solo lap with each as the controller.
 * :mod:`benchmarks.memory` — peak RSS of a short training run (:func:`train.run.run`) in a subprocess.
+* :mod:`benchmarks.reliability` — the exact closed loop with a share of both cars' IPOPT solves failed on
+  purpose (every failure must fall back and be counted, the ego stay on track), and a soak of the training
+  env with random actions (nothing non-finite may leave it).
 
 :mod:`benchmarks.report` writes ``summary.json`` and ``table.md`` atomically; :mod:`benchmarks.config` holds
 the typed configuration and its modes (``full``, ``quick``, ``smoke``).

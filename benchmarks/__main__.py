@@ -4,12 +4,13 @@
 Checks everything it can refuse before the work (:func:`benchmarks.config.check_inputs`: the flags, the
 ``--out`` folder by :func:`jaxrace.cli.check_out_dir`'s rules, the track and its segments, the policy file,
 the compilation cache), each refusal one line ``python -m benchmarks: error: ...`` with exit status 2. Then
-runs the sections in order (throughput, solve_time, fidelity, memory), rewriting ``OUT/summary.json`` and
-``OUT/table.md`` atomically after each one, so a long run shows its progress and a failed section leaves the
-others' figures: its block holds ``{"error": ...}``, ``summary.json``'s ``failed_sections`` maps its name to
-``"ExceptionType: message"``, ``table.md`` names it at the top, and the exit status is 1. Ctrl-C / SIGTERM
-stop the run at once (exit status 130 / 143; :func:`jaxrace.cli.run_main`), the training child of the memory
-section with it, and the files hold the sections finished before the stop.
+runs the sections in order (throughput, solve_time, fidelity, memory, reliability), rewriting
+``OUT/summary.json`` and ``OUT/table.md`` atomically after each one, so a long run shows its progress and a
+failed section leaves the others' figures: its block holds ``{"error": ...}``, ``summary.json``'s
+``failed_sections`` maps its name to ``"ExceptionType: message"``, ``table.md`` names it at the top, and the
+exit status is 1. Ctrl-C / SIGTERM stop the run at once (exit status 130 / 143;
+:func:`jaxrace.cli.run_main`), the training child of the memory section with it, and the files hold the
+sections finished before the stop.
 """
 
 from __future__ import annotations
@@ -117,6 +118,11 @@ def run(cfg, state: dict | None = None) -> dict:
 
         return mod.run(cfg, th())
 
+    def reliability():
+        from benchmarks import reliability as mod
+
+        return mod.run(cfg, th())
+
     def mem():
         handle = mem_handle or memory.start(cfg)
         state["memory"] = handle
@@ -126,6 +132,7 @@ def run(cfg, state: dict | None = None) -> dict:
     section("solve_time", solve_time)
     section("fidelity", fidelity)
     section("memory", mem)
+    section("reliability", reliability)
     # FATROP's status is a line of its own in table.md (benchmarks.report.table), not a note.
     spread = ((summary.get("fidelity") or {}).get("details") or {}).get("spread") or {}
     own = spread.get("jax_own_cost_vs_total_cost_rel_median")

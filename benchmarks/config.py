@@ -26,10 +26,12 @@ from pathlib import Path
 
 from jaxrace import cli
 
-SECTIONS = ("throughput", "solve_time", "fidelity", "memory")
+SECTIONS = ("throughput", "solve_time", "fidelity", "memory", "reliability")
 MODES = ("full", "quick", "smoke")
 JAX_SOLVERS = ("training", "ipm", "ilqr")
 JAX_DUEL_WORLDS = ("policy", "training")
+# [s] the closed loop's control interval, eval.closed_loop.SimConfig().dt (here without loading JAX)
+DUEL_DT_S = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +41,8 @@ class BenchConfig:
     Attributes:
       mode: full | quick | smoke (see the module docstring); the defaults of every other field.
       out: output folder of summary.json and table.md.
-      sections: which parts to run (throughput, solve_time, fidelity, memory); keys of the others are null.
+      sections: which parts to run (throughput, solve_time, fidelity, memory, reliability); keys of the others
+        are null.
       seed: PRNG seed of the generated tracks, the sampled states and the training run.
       standin: drive the JAX env and the training run with the stand-in MPC and track (smoke mode).
       num_envs: batch sizes of the JAX env throughput (the keys of jax_env_steps_per_s).
@@ -54,9 +57,9 @@ class BenchConfig:
       solve_limit_ms: the real-time bound of every tuned IPOPT solve (both cars; eval's ``--solve-limit-ms``)
         [ms of CPU time]. Keep the seed's 100 for figures to compare with the README's; on a machine k times
         slower, k x 100 poses the same closed loops.
-      track: the shipped track of the solve-time and fidelity closed loops.
+      track: the shipped track of the solve-time, fidelity and fault-injection closed loops.
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
-      controller: the ego controller of that duel (benchmark, hold_inside).
+      controller: the ego controller of that duel and of the fault-injection duels (benchmark, hold_inside).
       solve_steps: control steps of the solve-time duel (seed: 200).
       naive_every: the naive Opti baseline re-solves every n-th problem of that duel (8-10 s per solve on an AMD
         EPYC VM, so the default's 10 re-solves take one and a half minutes).
@@ -85,6 +88,17 @@ class BenchConfig:
       memory_num_envs: env lanes of the training run whose peak RSS is measured.
       memory_replay_size: its replay buffer capacity [transitions].
       memory_vector_steps: vectorised env steps of that run (one compiled chunk).
+      fault_rates: fractions of both cars' real-time IPOPT solves reported as failed in the fault-injection
+        duels (:mod:`benchmarks.reliability`), one duel per rate; each in [0, 1).
+      fault_segment: the evaluation segment those duels start at (0: ``segment``).
+      fault_duration_s: simulated time of each of them [s] (seed: 20 s).
+      soak_steps: env steps of the training-env soak (random actions, fresh generated tracks at every reset),
+        rounded up to whole vectorised steps of ``soak_envs``. The soak is meant for 10^6 steps; at the
+        env's rate on a 2-core CPU that takes hours, so the full mode's count is the one that fits the
+        benchmark's time budget: 100 vectorised steps of 256 lanes, enough for the lanes' early
+        terminations and their fresh-track resets to run through the bank many times. Pass 1000000 on a
+        machine that steps the env fast enough.
+      soak_envs: env lanes of the soak.
       compilation_cache: JAX persistent compilation cache folder for this process and the training child ("" =
         off); with a warm cache the reported compile times are cache loads.
       progress: show tqdm progress bars.
@@ -124,6 +138,11 @@ class BenchConfig:
     memory_num_envs: int = 256
     memory_replay_size: int = 1_000_000
     memory_vector_steps: int = 4
+    fault_rates: tuple[float, ...] = (0.0, 0.1, 0.3, 0.5)
+    fault_segment: int = 0
+    fault_duration_s: float = 20.0
+    soak_steps: int = 25_600
+    soak_envs: int = 256
     compilation_cache: str = ""
     progress: bool = True
 
@@ -150,6 +169,8 @@ def preset(mode: str) -> BenchConfig:
             memory_num_envs=32,
             memory_replay_size=100_000,
             memory_vector_steps=2,
+            fault_duration_s=5.0,
+            soak_steps=2_048,
             compilation_cache=os.path.join("build", "jax_cache"),
         )
     if mode == "smoke":
@@ -176,6 +197,10 @@ def preset(mode: str) -> BenchConfig:
             memory_num_envs=4,
             memory_replay_size=1_000,
             memory_vector_steps=1,
+            fault_rates=(0.0, 0.5),
+            fault_duration_s=0.5,
+            soak_steps=256,
+            soak_envs=8,
             progress=False,
         )
     raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
@@ -206,6 +231,8 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         "fidelity_states",
         "memory_num_envs",
         "memory_vector_steps",
+        "soak_steps",
+        "soak_envs",
     )
     for name in positive:
         if getattr(cfg, name) < 1:
@@ -237,6 +264,15 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         )
     if cfg.memory_replay_size < 256:
         raise ValueError(f"--memory_replay_size must be >= 256 (one batch), got {cfg.memory_replay_size}")
+    if not cfg.fault_rates or not all(0.0 <= r < 1.0 for r in cfg.fault_rates):
+        raise ValueError(f"--fault_rates {list(cfg.fault_rates)}: expected one or more fractions in [0, 1)")
+    if cfg.fault_segment < 0:
+        raise ValueError(f"--fault_segment must be >= 0 (0: --segment), got {cfg.fault_segment}")
+    if not cfg.fault_duration_s >= 2 * DUEL_DT_S:
+        raise ValueError(
+            f"--fault_duration_s must be >= {2 * DUEL_DT_S:g} s (two control steps; the first is the "
+            f"initialisation), got {cfg.fault_duration_s}"
+        )
     if cfg.controller not in ("benchmark", "hold_inside"):
         raise ValueError(f"--controller {cfg.controller!r}: expected benchmark or hold_inside")
     return cfg
@@ -275,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m benchmarks",
         description="Speed and fidelity benchmarks of issue 5 -> OUT/summary.json and OUT/table.md: JAX env "
         "throughput vs the CasADi/IPOPT loop, exact MPC solve time vs a naive Opti formulation and FATROP, "
-        "JAX MPC fidelity vs IPOPT, peak RSS of training.",
+        "JAX MPC fidelity vs IPOPT, peak RSS of training, the exact closed loop under injected solver failures "
+        "and a soak of the training env.",
     )
     docs = _attribute_docs()
     hints = typing.get_type_hints(BenchConfig)
@@ -364,7 +401,8 @@ def _shipped_tracks() -> list[str]:
 
 def check_inputs(cfg: BenchConfig) -> None:
     """Everything the run could fail on for its input, checked before the work: the output folder, the track
-    and its segments (solve_time, fidelity), the policy file (fidelity) and the compilation cache.
+    and its segments (solve_time, fidelity, reliability: the closed loops on that track), the policy file
+    (fidelity) and the compilation cache.
 
     Raises:
       jaxrace.cli.UsageError: for the folders.
@@ -373,7 +411,7 @@ def check_inputs(cfg: BenchConfig) -> None:
     check_out(cfg.out)
     if cfg.compilation_cache:
         cli.check_writable_folder(cfg.compilation_cache, "--compilation_cache")
-    if {"solve_time", "fidelity"} & set(cfg.sections):
+    if {"solve_time", "fidelity", "reliability"} & set(cfg.sections):
         names = _shipped_tracks()
         if cfg.track not in names:
             raise ValueError(
@@ -385,8 +423,11 @@ def check_inputs(cfg: BenchConfig) -> None:
             ids = [g.id for g in trackio.load_segments(cfg.track)]
         except trackio.TrackFileError as e:
             raise ValueError(f"--track {cfg.track!r}: {e}") from None
-        if "solve_time" in cfg.sections and cfg.segment not in ids:
+        # benchmarks.solve_time.Thunderhill, the closed loops' shared setup, reads --segment
+        if cfg.segment not in ids:
             raise ValueError(f"--segment {cfg.segment}: {cfg.track} has segments {ids}")
+        if "reliability" in cfg.sections and cfg.fault_segment and cfg.fault_segment not in ids:
+            raise ValueError(f"--fault_segment {cfg.fault_segment}: {cfg.track} has segments {ids}")
         bad = [g for g in cfg.jax_duel_segments if g not in ids]
         if "fidelity" in cfg.sections and bad:
             raise ValueError(

@@ -35,8 +35,14 @@ REQUIRED = {
         "max_path_dev_m": None,
     },
     "memory": {"train_peak_rss_mb": None},
+    "reliability": {
+        "fault_injection": {"off_track_steps_max": None, "uncounted_failures": None},
+        "soak": dict.fromkeys(
+            ("steps", "envs", "episodes", "nonfinite_values", "fault_episodes", "steps_per_s")
+        ),
+    },
 }
-SECTION_KEYS = ("throughput", "solve_time", "fidelity", "memory")
+SECTION_KEYS = ("throughput", "solve_time", "fidelity", "memory", "reliability")
 
 
 def _is_finite_number(v) -> bool:
@@ -290,10 +296,66 @@ def table(summary: dict) -> str:
             "training": "the current training default JAX MPC (`EnvConfig().ego_solver`, `opp_solver`)",
         }.get(world, world)
         lines += ["", f"JAX-world duels: both cars on {which} (`--jax_duel_world {world}`)."]
+    lines += reliability_block(summary.get("reliability"))
     notes = run.get("notes") or []
     if notes:
         lines += ["", "Notes:", ""] + [f"* {n}" for n in notes]
     return "\n".join(lines) + "\n"
+
+
+def _yes_no(ok) -> str:
+    return "" if ok is None else ("yes" if ok else "no")
+
+
+def reliability_block(block) -> list[str]:
+    """table.md's lines of the reliability section (none without its figures): one row per fault rate, then
+    the soak, each with its targets."""
+    if not isinstance(block, dict) or "error" in block:
+        return []
+    lines = ["", "## Reliability"]
+    faults = block.get("fault_injection") or {}
+    rates = faults.get("rates") or {}
+    if rates:
+        where = _get(faults, "details.closed_loop") or "the exact closed loop"
+        lines += [
+            "",
+            f"Fault injection: {where}; at each rate a seeded share of both cars' real-time IPOPT solves is "
+            "reported as failed, and the car falls back to its shifted previous plan. Target at every rate: "
+            "the ego on track (0 off-track steps) and every injected failure counted as a fallback.",
+            "",
+            "| failed solves | steps | injected ego / opp | fallbacks ego / opp | off-track steps ego / opp "
+            "| collision steps | min gap [m] | overtaken | every failure counted | ego on track |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |",
+        ]
+        for pct, r in rates.items():
+            pair = lambda a, b, r=r: f"{_fmt(r.get(a))} / {_fmt(r.get(b))}"  # noqa: E731
+            lines.append(
+                f"| {pct} % | {_fmt(r.get('steps'))} | {pair('injected_ego', 'injected_opp')} "
+                f"| {pair('fallbacks_ego', 'fallbacks_opp')} | {pair('off_track_steps', 'opp_off_track_steps')} "
+                f"| {_fmt(r.get('collision_steps'))} | {_fmt(r.get('min_gap_m'))} | {_yes_no(r.get('overtaken'))} "
+                f"| {_yes_no(r.get('every_failure_counted'))} | {_yes_no(r.get('on_track'))} |"
+            )
+    soak = block.get("soak") or {}
+    if soak:
+        ends = _get(soak, "details.episode_ends") or {}
+        lines += [
+            "",
+            f"Soak of the training env: {_fmt(soak.get('steps'))} env steps at {_fmt(soak.get('envs'))} lanes, "
+            "uniform random actions, a fresh generated track at every reset; "
+            f"{_fmt(soak.get('episodes'))} episodes ("
+            + ", ".join(f"{k.replace('_', ' ')} {_fmt(v)}" for k, v in ends.items())
+            + f"), {_fmt(soak.get('steps_per_s'))} env steps/s.",
+            "",
+            "| figure | value | target | met |",
+            "| --- | ---: | --- | --- |",
+        ]
+        for label, key in (
+            ("non-finite values leaving the env (observations, rewards, done, metrics)", "nonfinite_values"),
+            ("episodes ended by a fault (a non-finite state)", "fault_episodes"),
+        ):
+            v = soak.get(key)
+            lines.append(f"| {label} | {_fmt(v)} | 0 | {_yes_no(v == 0 if _is_finite_number(v) else None)} |")
+    return lines
 
 
 def write(out_dir, summary: dict) -> tuple[Path, Path]:
