@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from benchmarks import __main__ as bench_main
-from benchmarks import config, fidelity, opti_mpc, report
+from benchmarks import config, fidelity, opti_mpc, reliability, report, standin
 from eval import ocp
 from jaxrace import cli, mpc, vehicle
 
@@ -52,6 +52,10 @@ def test_modes_and_overrides():
         full.solve_limit_ms == 100.0
         and config.parse_args(["--solve_limit_ms", "300"]).solve_limit_ms == 300.0
     )
+    assert full.fault_rates == quick.fault_rates == (0.0, 0.1, 0.3, 0.5)
+    assert full.fault_duration_s == 20.0 and quick.fault_duration_s < full.fault_duration_s
+    assert full.soak_envs == 256 and quick.soak_steps < full.soak_steps
+    assert config.parse_args(["--fault_rates", "0", "0.2"]).fault_rates == (0.0, 0.2)
 
 
 @pytest.mark.parametrize(
@@ -67,6 +71,11 @@ def test_modes_and_overrides():
         (["--track", "nope"], "--track 'nope': no such shipped track; expected one of"),
         (["--segment", "99"], "--segment 99: thunderhill_west has segments [1,"),
         (["--jax_duel_segments", "1", "42"], "has no segment [42]"),
+        (["--fault_rates", "0", "1"], "--fault_rates [0.0, 1.0]: expected one or more fractions in [0, 1)"),
+        (["--fault_duration_s", "0.1"], "--fault_duration_s must be >= 0.2 s"),
+        (["--fault_segment", "42"], "--fault_segment 42: thunderhill_west has segments [1,"),
+        (["--sections", "reliability", "--segment", "42"], "--segment 42: thunderhill_west has segments"),
+        (["--soak_envs", "0"], "--soak_envs must be >= 1"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--num_envs", "x"], "argument --num_envs: invalid int value: 'x'"),
     ],
@@ -206,6 +215,17 @@ def _complete_summary():
             "max_path_dev_m": 0.5,
         },
         "memory": {"train_peak_rss_mb": 100.0},
+        "reliability": {
+            "fault_injection": {"off_track_steps_max": 0, "uncounted_failures": 0},
+            "soak": {
+                "steps": 512,
+                "envs": 8,
+                "episodes": 30,
+                "nonfinite_values": 0,
+                "fault_episodes": 0,
+                "steps_per_s": 150.0,
+            },
+        },
     }
 
 
@@ -260,6 +280,99 @@ def test_sanitize_and_atomic_write(tmp_path):
     assert json.loads(js.read_text())["memory"]["train_peak_rss_mb"] == 100.0
     assert "| ratio JAX best / CasADi | 8 | x | >= 100 | no |" in md.read_text()
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_reliability_block_states_the_targets():
+    s = _complete_summary()
+    assert "## Reliability" not in report.table({**s, "reliability": {"error": "RuntimeError: x"}})
+    run = {
+        "steps": 200,
+        "injected_ego": 19,
+        "injected_opp": 12,
+        "fallbacks_ego": 21,
+        "fallbacks_opp": 12,
+        "off_track_steps": 0,
+        "opp_off_track_steps": 3,
+        "collision_steps": 0,
+        "min_gap_m": 4.25,
+        "overtaken": False,
+        "every_failure_counted": True,
+        "on_track": True,
+    }
+    s["reliability"]["fault_injection"]["rates"] = {"10": run}
+    s["reliability"]["soak"]["nonfinite_values"] = 2
+    md = report.table(s)
+    assert "Target at every rate: the ego on track (0 off-track steps) and every injected failure" in md
+    assert "| 10 % | 200 | 19 / 12 | 21 / 12 | 0 / 3 | 0 | 4.25 | no | yes | yes |" in md
+    assert "| non-finite values leaving the env (observations, rewards, done, metrics) | 2 | 0 | no |" in md
+    assert "| episodes ended by a fault (a non-finite state) | 0 | 0 | yes |" in md
+
+
+def test_fault_indices_are_nested_seeded_and_skip_the_initialisation():
+    n = 20_000
+    subsets = [set(reliability.fault_indices(r, n, 3, 1)) for r in (0.0, 0.1, 0.3, 0.5)]
+    assert subsets[0] == set() and subsets[1] <= subsets[2] <= subsets[3]
+    for rate, sub in zip((0.1, 0.3, 0.5), subsets[1:]):
+        assert min(sub) >= reliability.FIRST_INJECTABLE
+        assert len(sub) / n == pytest.approx(rate, abs=0.015)
+    assert reliability.fault_indices(0.3, n, 3, 1) == reliability.fault_indices(0.3, n, 3, 1)
+    assert set(reliability.fault_indices(0.3, n, 3, 0)) != subsets[2]  # the other car's own draw
+
+
+def test_injected_failures_are_counted_from_the_record():
+    import types
+
+    o = types.SimpleNamespace(opts=ocp.SolverOptions(codegen=False), num_solves=7)
+    with reliability.injected_failures(o, (2, 5)) as n:
+        assert o.opts.fail_solves == (2, 5) and o.num_solves == 0
+        o.num_solves = 4
+    assert n["solves"] == 4 and o.opts.fail_solves == () and o.num_solves == 11
+    rec = {
+        "status_opp": ["Solve_Succeeded", "injected_failure", "injected_failure/neutral", "injected_failure"],
+        "fallback_opp": [False, True, True, False],
+    }
+    assert reliability.failure_counts(rec, "opp") == {"injected": 3, "uncounted": 1}
+
+
+class _FaultyToyEnv(standin.ToyEnv):
+    """The stand-in env with a fault: where ``p[0] > 0.4`` the step's reward is NaN and the episode ends
+    with ``metrics["nan"] = 1``."""
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        fault = state.info["race"]["p"][0] > 0.4
+        metrics = {**state.metrics, "nan": fault.astype(jax.numpy.float32)}
+        return state.replace(
+            reward=jax.numpy.where(fault, jax.numpy.nan, state.reward),
+            done=jax.numpy.maximum(state.done, fault.astype(jax.numpy.float32)),
+            metrics=metrics,
+        )
+
+
+def test_soak_counts_match_a_python_loop():
+    """The scan's counts against the same steps taken one at a time in Python and counted in NumPy."""
+    from jaxrace import env as env_lib
+
+    n, steps, seed = 4, 30, 0
+    base = _FaultyToyEnv(standin.env_config())
+    wrapped = env_lib.wrap_for_training(base, 20, num_envs=n)
+    got = reliability.soak_env(wrapped, base.action_size, n, steps, seed)
+
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(seed), n))
+    step = jax.jit(wrapped.step)
+    episodes = faults = nonfinite = 0
+    for k in jax.random.split(jax.random.PRNGKey(seed + 1), steps):
+        state = step(state, jax.random.uniform(k, (n, base.action_size), minval=-1.0, maxval=1.0))
+        done = np.asarray(state.done) > 0
+        episodes += int(done.sum())
+        faults += int(np.sum(done & (np.asarray(state.metrics["nan"]) > 0)))
+        leaves = jax.tree_util.tree_leaves((state.obs, state.reward, state.done, state.metrics))
+        leaves += jax.tree_util.tree_leaves(state.info["episode_metrics"])
+        nonfinite += sum(int(np.sum(~np.isfinite(np.asarray(v)))) for v in leaves)
+    assert faults > 0 and nonfinite >= faults  # the stand-in's fault shows in the counts
+    assert (got["steps"], got["envs"]) == (n * steps, n)
+    assert (got["episodes"], got["fault_episodes"], got["nonfinite_values"]) == (episodes, faults, nonfinite)
+    assert got["details"]["episode_ends"]["fault"] == faults and got["steps_per_s"] > 0
 
 
 def test_hausdorff_of_parallel_and_offset_paths():
@@ -368,7 +481,13 @@ def _check_run(out_dir, mode):
     assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
-    assert set(summary["run"]["section_wall_s"]) == {"throughput", "solve_time", "fidelity", "memory"}
+    assert set(summary["run"]["section_wall_s"]) == {
+        "throughput",
+        "solve_time",
+        "fidelity",
+        "memory",
+        "reliability",
+    }
     assert "Sections (wall): throughput " in (out_dir / "table.md").read_text()
     duels = summary["fidelity"]["details"]["jax_duels"]
     assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
@@ -397,6 +516,26 @@ def _check_run(out_dir, mode):
     assert set(summary["fidelity"]["details"]["jax_lap_qp_residual"]) == {"median", "p95", "max"}
     assert runs["distance_ratio_jax_over_ipopt"] > 0
     assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
+    faults = summary["reliability"]["fault_injection"]
+    cfg = summary["run"]["config"]
+    assert list(faults["rates"]) == [f"{100 * r:g}" for r in cfg["fault_rates"]]
+    for r in faults["rates"].values():
+        assert r["steps"] == round(cfg["fault_duration_s"] / 0.1) and math.isfinite(r["min_gap_m"])
+        assert r["solves_ego"] >= r["steps"] and r["solves_opp"] >= r["steps"]
+        for car in ("ego", "opp"):
+            assert r[f"uncounted_{car}"] == 0 and r[f"fallbacks_{car}"] >= r[f"injected_{car}"]
+            assert r[f"injected_{car}"] <= r[f"injected_solves_{car}"]
+            if r["rate"] == 0:
+                assert r[f"injected_solves_{car}"] == r[f"injected_{car}"] == 0
+        if r["rate"] > 0:
+            assert r["injected_ego"] > 0 and r["injected_solves_opp"] > 0
+        assert r["every_failure_counted"] is True
+    assert faults["uncounted_failures"] == 0
+    soak = summary["reliability"]["soak"]
+    assert soak["steps"] == soak["envs"] * soak["details"]["vector_steps"] >= cfg["soak_steps"]
+    assert soak["nonfinite_values"] == 0 and soak["episodes"] >= soak["fault_episodes"] >= 0
+    md = (out_dir / "table.md").read_text()
+    assert "## Reliability" in md and "| failed solves |" in md and "| episodes ended by a fault" in md
     return summary
 
 
