@@ -93,12 +93,12 @@ class BenchConfig:
       fault_segment: the evaluation segment those duels start at (0: ``segment``).
       fault_duration_s: simulated time of each of them [s] (seed: 20 s).
       soak_steps: env steps of the training-env soak (random actions, fresh generated tracks at every reset),
-        rounded up to whole vectorised steps of ``soak_envs``. The soak is meant for 10^6 steps; at the
-        env's rate on a 2-core CPU that takes hours, so the full mode's count is the one that fits the
-        benchmark's time budget: 100 vectorised steps of 256 lanes, enough for the lanes' early
-        terminations and their fresh-track resets to run through the bank many times. Pass 1000000 on a
-        machine that steps the env fast enough.
-      soak_envs: env lanes of the soak.
+        rounded up to whole vectorised steps of ``soak_envs``. A soak is meant for 10^6 steps; on a 2-core
+        CPU that takes hours, so the full mode runs what fits the benchmark's time budget: 400 vectorised
+        steps of 64 lanes, two whole 200-step episodes per lane, so that every lane ends episodes and
+        restarts on fresh tracks (all of them at once at the truncation: the reset bank's burst). Pass
+        1000000 on a machine that steps the env fast enough.
+      soak_envs: env lanes of the soak (fewer than training's 256, so that its steps cover whole episodes).
       compilation_cache: JAX persistent compilation cache folder for this process and the training child ("" =
         off); with a warm cache the reported compile times are cache loads.
       progress: show tqdm progress bars.
@@ -142,7 +142,7 @@ class BenchConfig:
     fault_segment: int = 0
     fault_duration_s: float = 20.0
     soak_steps: int = 25_600
-    soak_envs: int = 256
+    soak_envs: int = 64
     compilation_cache: str = ""
     progress: bool = True
 
@@ -170,7 +170,8 @@ def preset(mode: str) -> BenchConfig:
             memory_replay_size=100_000,
             memory_vector_steps=2,
             fault_duration_s=5.0,
-            soak_steps=2_048,
+            soak_steps=3_360,
+            soak_envs=16,
             compilation_cache=os.path.join("build", "jax_cache"),
         )
     if mode == "smoke":

@@ -323,14 +323,20 @@ def reliability_block(block) -> list[str]:
             "reported as failed, and the car falls back to its shifted previous plan. Target at every rate: "
             "the ego on track (0 off-track steps) and every injected failure counted as a fallback.",
             "",
-            "| failed solves | steps | injected ego / opp | fallbacks ego / opp | off-track steps ego / opp "
-            "| collision steps | min gap [m] | overtaken | every failure counted | ego on track |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |",
+            "The opponent solves up to three problems a step while it attacks (its follow chain and two passing "
+            "candidates) and applies the best that succeeded, so a failed candidate is applied only when no "
+            "other succeeded: *applied* counts the steps whose applied solve was a failed one.",
+            "",
+            "| failed solves | steps | solves failed ego / opp | applied ego / opp | fallbacks ego / opp "
+            "| off-track steps ego / opp | collision steps | min gap [m] | overtaken | every failure counted "
+            "| ego on track |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |",
         ]
         for pct, r in rates.items():
             pair = lambda a, b, r=r: f"{_fmt(r.get(a))} / {_fmt(r.get(b))}"  # noqa: E731
             lines.append(
-                f"| {pct} % | {_fmt(r.get('steps'))} | {pair('injected_ego', 'injected_opp')} "
+                f"| {pct} % | {_fmt(r.get('steps'))} | {pair('injected_solves_ego', 'injected_solves_opp')} "
+                f"| {pair('injected_ego', 'injected_opp')} "
                 f"| {pair('fallbacks_ego', 'fallbacks_opp')} | {pair('off_track_steps', 'opp_off_track_steps')} "
                 f"| {_fmt(r.get('collision_steps'))} | {_fmt(r.get('min_gap_m'))} | {_yes_no(r.get('overtaken'))} "
                 f"| {_yes_no(r.get('every_failure_counted'))} | {_yes_no(r.get('on_track'))} |"

@@ -54,7 +54,11 @@ def test_modes_and_overrides():
     )
     assert full.fault_rates == quick.fault_rates == (0.0, 0.1, 0.3, 0.5)
     assert full.fault_duration_s == 20.0 and quick.fault_duration_s < full.fault_duration_s
-    assert full.soak_envs == 256 and quick.soak_steps < full.soak_steps
+    from jaxrace import env as env_lib
+
+    episode = env_lib.EnvConfig().episode_steps  # every soak lane ends at least one episode
+    assert full.soak_steps >= episode * full.soak_envs and quick.soak_steps >= episode * quick.soak_envs
+    assert quick.soak_steps < full.soak_steps
     assert config.parse_args(["--fault_rates", "0", "0.2"]).fault_rates == (0.0, 0.2)
 
 
@@ -287,6 +291,8 @@ def test_reliability_block_states_the_targets():
     assert "## Reliability" not in report.table({**s, "reliability": {"error": "RuntimeError: x"}})
     run = {
         "steps": 200,
+        "injected_solves_ego": 19,
+        "injected_solves_opp": 58,
         "injected_ego": 19,
         "injected_opp": 12,
         "fallbacks_ego": 21,
@@ -303,7 +309,7 @@ def test_reliability_block_states_the_targets():
     s["reliability"]["soak"]["nonfinite_values"] = 2
     md = report.table(s)
     assert "Target at every rate: the ego on track (0 off-track steps) and every injected failure" in md
-    assert "| 10 % | 200 | 19 / 12 | 21 / 12 | 0 / 3 | 0 | 4.25 | no | yes | yes |" in md
+    assert "| 10 % | 200 | 19 / 58 | 19 / 12 | 21 / 12 | 0 / 3 | 0 | 4.25 | no | yes | yes |" in md
     assert "| non-finite values leaving the env (observations, rewards, done, metrics) | 2 | 0 | no |" in md
     assert "| episodes ended by a fault (a non-finite state) | 0 | 0 | yes |" in md
 
