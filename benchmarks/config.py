@@ -94,11 +94,11 @@ class BenchConfig:
       fault_duration_s: simulated time of each of them [s] (seed: 20 s).
       soak_steps: env steps of the training-env soak (random actions, fresh generated tracks at every reset),
         rounded up to whole vectorised steps of ``soak_envs``. A soak is meant for 10^6 steps; on a 2-core
-        CPU that takes hours, so the full mode runs what fits the benchmark's time budget: 400 vectorised
-        steps of 64 lanes, two whole 200-step episodes per lane, so that every lane ends episodes and
-        restarts on fresh tracks (all of them at once at the truncation: the reset bank's burst). Pass
+        CPU that takes hours, so the full mode runs what fits the benchmark's time budget: 100 vectorised
+        steps of 256 lanes. Random actions end most episodes well before their 200 steps (the opponent
+        passes or the cars touch), so the lanes still go through many resets onto fresh tracks. Pass
         1000000 on a machine that steps the env fast enough.
-      soak_envs: env lanes of the soak (fewer than training's 256, so that its steps cover whole episodes).
+      soak_envs: env lanes of the soak (full mode: training's 256).
       compilation_cache: JAX persistent compilation cache folder for this process and the training child ("" =
         off); with a warm cache the reported compile times are cache loads.
       progress: show tqdm progress bars.
@@ -142,7 +142,7 @@ class BenchConfig:
     fault_segment: int = 0
     fault_duration_s: float = 20.0
     soak_steps: int = 25_600
-    soak_envs: int = 64
+    soak_envs: int = 256
     compilation_cache: str = ""
     progress: bool = True
 

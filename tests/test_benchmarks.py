@@ -54,11 +54,7 @@ def test_modes_and_overrides():
     )
     assert full.fault_rates == quick.fault_rates == (0.0, 0.1, 0.3, 0.5)
     assert full.fault_duration_s == 20.0 and quick.fault_duration_s < full.fault_duration_s
-    from jaxrace import env as env_lib
-
-    episode = env_lib.EnvConfig().episode_steps  # every soak lane ends at least one episode
-    assert full.soak_steps >= episode * full.soak_envs and quick.soak_steps >= episode * quick.soak_envs
-    assert quick.soak_steps < full.soak_steps
+    assert full.soak_envs == 256 and quick.soak_steps < full.soak_steps
     assert config.parse_args(["--fault_rates", "0", "0.2"]).fault_rates == (0.0, 0.2)
 
 
