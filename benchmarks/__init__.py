@@ -1,4 +1,4 @@
-"""``python -m benchmarks`` (``make bench``): measured speed and fidelity — issue 5.
+"""``python -m benchmarks`` (``make bench``): measured speed, fidelity, memory and reliability.
 
 Every performance figure the README quotes comes from one command, as ratios measured side by side in one run
 (the machines are shared and noisy; absolute times are informational only):

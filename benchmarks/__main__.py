@@ -49,7 +49,7 @@ def run(cfg, state: dict | None = None) -> dict:
     if cfg.solve_limit_ms != 100.0:
         notes.append(
             f"Every tuned IPOPT solve was bounded to {cfg.solve_limit_ms:g} ms of CPU time (--solve_limit_ms), "
-            "not the seed's 100 ms: its solve times do not compare with the 100 ms targets."
+            "not the paper's 100 ms: its solve times do not compare with the 100 ms targets."
         )
     if cfg.compilation_cache:
         notes.append(f"JAX compilation cache {cfg.compilation_cache}: compile times may be cache loads.")

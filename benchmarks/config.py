@@ -1,12 +1,10 @@
 """Typed configuration of ``python -m benchmarks``, its three modes, and the command line generated from it.
 
-* ``full`` (default, ``make bench``) — the sizes issue 5 asks for. Measured on idle 2-core AMD EPYC VMs: 969 s
-  and 1,473 s before the naive baseline's re-solves and the env repeats were halved, 966 s after (a fast day).
-  XLA compiling the MPC-carrying env step once per ``num_envs`` (56-101 s each) is most of it.
+* ``full`` (default, ``make bench``) — the full sizes of every measurement. XLA compiling the MPC-carrying
+  env step once per ``num_envs`` is most of its time (docs/results.md gives measured durations).
 * ``quick`` — the same measurements with fewer steps, states and solves, every key filled, with JAX's
-  persistent compilation cache in ``build/jax_cache``: 830 s with a cold cache on an AMD EPYC VM (the four
-  env compiles 484 s of it). With a warm cache the compiles are cache loads, and tracing the env step, 10-20 s
-  per batch size, is most of what is left.
+  persistent compilation cache in ``build/jax_cache``. With a cold cache the four env compiles are most of it;
+  with a warm cache they are cache loads, and tracing the env step is most of what is left.
 * ``smoke`` — seconds of each code path for the tests: the JAX env and the training run use the cheap
   stand-in MPC and track of :mod:`benchmarks.standin`, the IPOPT/FATROP parts a handful of solves. Its figures
   measure nothing; it exists so that the benchmark cannot rot.
@@ -55,7 +53,7 @@ class BenchConfig:
       codegen: compile the IPOPT MPCs' functions to C as eval does (cached in build/casadi; about 40 s per car
         when the cache is cold); off: CasADi's SX virtual machine.
       solve_limit_ms: the real-time bound of every tuned IPOPT solve (both cars; eval's ``--solve-limit-ms``)
-        [ms of CPU time]. Keep the seed's 100 for figures to compare with the README's; on a machine k times
+        [ms of CPU time]. Keep the paper's 100 for figures to compare with the README's; on a machine k times
         slower, k x 100 poses the same closed loops.
       track: the shipped track of the solve-time, fidelity and fault-injection closed loops.
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.
@@ -310,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     docstring; ``None`` defaults mean "the mode's")."""
     p = _Parser(
         prog="python -m benchmarks",
-        description="Speed and fidelity benchmarks of issue 5 -> OUT/summary.json and OUT/table.md: JAX env "
+        description="Speed, fidelity, memory and reliability benchmarks -> OUT/summary.json and OUT/table.md: JAX env "
         "throughput vs the CasADi/IPOPT loop, exact MPC solve time vs a naive Opti formulation and FATROP, "
         "JAX MPC fidelity vs IPOPT, peak RSS of training, the exact closed loop under injected solver failures "
         "and a soak of the training env.",

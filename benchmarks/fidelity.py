@@ -1,4 +1,4 @@
-"""Fidelity of the training MPC — issue 5, item 3: how far the policy's training world (the fixed-iteration JAX
+"""Fidelity of the training MPC: how far the policy's training world (the fixed-iteration JAX
 MPC of :mod:`jaxrace.jmpc` / :mod:`jaxrace.sqp`, float32) is from its evaluation world (IPOPT in float64,
 :mod:`eval.ocp`).
 
@@ -326,7 +326,7 @@ def jax_solver_config(cfg: BenchConfig) -> jmpc.SolverConfig:
 
 
 def run(cfg: BenchConfig, th: Thunderhill) -> dict:
-    """The ``fidelity`` block of summary.json (issue 5 layout, plus ``details``)."""
+    """The ``fidelity`` block of summary.json (the layout of :mod:`benchmarks.report`, plus ``details``)."""
     cars, track = th.cars, th.track
     duel_records = [r for r in th.duel()["records"] if r.sol.success]
     distance = cfg.lap_distance_m or float(track.length)

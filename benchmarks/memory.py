@@ -1,4 +1,4 @@
-"""Peak memory of training — issue 5, item 4.
+"""Peak memory of training.
 
 A short training run through the train package's API (:func:`train.run.run` on the ``paper`` preset: the
 default env with both JAX MPCs, brax SAC, the full driver with its checkpoint and export) at ``num_envs`` lanes

@@ -1,5 +1,5 @@
 """The ego MPC's NLP written the straightforward way, with CasADi's ``Opti`` — the baselines of the solve-time
-benchmark (issue 5, item 2).
+benchmark.
 
 The problem is the one :func:`eval.ocp.build_ocp` builds — the same :mod:`jaxrace.mpc` cost terms (including
 the soft terminal speed limit ``J_term`` with its parameter ``v_term``) and path constraints, the same :func:`jaxrace.vehicle.rk4_step` gaps, the same bounds and the same soft friction

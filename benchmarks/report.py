@@ -1,4 +1,4 @@
-"""summary.json and table.md: the required key layout of issue 5, JSON sanitising, atomic writes, the table."""
+"""summary.json and table.md: the required key layout, JSON sanitising, atomic writes, the table."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 
 from jaxrace import trackio
 
-# The layout of issue 5: every leaf a finite number (the FATROP block may instead be {"status": "..."} where
+# The required layout: every leaf a finite number (the FATROP block may instead be {"status": "..."} where
 # FATROP does not reach the tuned optimum). Blocks may carry extra keys (``details``, ``status``, ...).
 TIME_KEYS = ("mean_ms", "std_ms", "max_ms", "p99_ms", "mean_iters")
 REQUIRED = {
@@ -114,7 +114,7 @@ def _fmt(v, digits=3) -> str:
     return str(v)
 
 
-# (label, dotted key, unit, target text, check) — the targets of issue 5, informational.
+# (label, dotted key, unit, target text, check) — the project's targets, informational.
 ROWS = [
     ("JAX env steps/s, 1 env", "throughput.jax_env_steps_per_s.1", "1/s", "", None),
     ("JAX env steps/s, 64 envs", "throughput.jax_env_steps_per_s.64", "1/s", "", None),
@@ -268,7 +268,7 @@ def table(summary: dict) -> str:
         "",
         "Ratios are measured side by side in this one run; absolute times depend on the machine and its load.",
         "",
-        "| figure | value | unit | target (issue 5) | met |",
+        "| figure | value | unit | target | met |",
         "| --- | ---: | --- | --- | --- |",
     ]
     unfinished = unfinished_laps(summary)

@@ -1,4 +1,4 @@
-"""Exact MPC solve time — issue 5, item 2.
+"""Exact MPC solve time.
 
 One fixed closed loop: the duel of :func:`eval.closed_loop.run_duel` on Thunderhill West from the start of
 evaluation segment ``segment``, ``solve_steps`` control steps, the ego on the project's tuned IPOPT MPC
@@ -78,7 +78,7 @@ def _same(result_success: bool, cost: float, ref: ocp_lib.Solution, rtol: float)
 
 
 def run(cfg: BenchConfig, th: Thunderhill) -> dict:
-    """The ``solve_time`` block of summary.json (issue 5 layout, plus ``details``)."""
+    """The ``solve_time`` block of summary.json (the layout of :mod:`benchmarks.report`, plus ``details``)."""
     duel = th.duel()
     records = duel["records"]
     cars = th.cars

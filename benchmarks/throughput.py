@@ -1,10 +1,10 @@
-"""Training throughput — issue 5, item 1.
+"""Training throughput.
 
 * **JAX.** Env steps per second of the training env (vmap, brax's ``EpisodeWrapper``,
   :class:`jaxrace.env.FreshResetWrapper`; both JAX MPCs in every step, episodes ending and resetting on fresh
   generated tracks) for every ``num_envs``, after compilation, by :func:`train.bench.measure` — the fastest of
   ``jax_repeats`` timed runs; its compile time is reported apart.
-* **CasADi.** The seed's "custom Python/CasADi closed-loop racing simulator": :func:`eval.closed_loop.run_duel`
+* **CasADi.** The paper's "custom Python/CasADi closed-loop racing simulator": :func:`eval.closed_loop.run_duel`
   — the ego's IPOPT MPC with J_ref from the ``hold_inside`` reference points (the policy-shaped controller
   that needs no trained file), the opponent's IPOPT MPC with its multi-start attack, the float64 plant —
   on a procedurally generated track (:func:`jaxrace.trackgen.generate`, the env's generator), one control
@@ -16,7 +16,7 @@
 
 ``ratio_jax_best_over_casadi`` is the best JAX rate over ``num_envs`` divided by the CasADi rate, both
 measured in the same process minutes apart. ``details.env_only_minutes_for_2M_steps`` is the time the best
-JAX rate needs for the seed's 2M training steps without any SGD (a lower bound on the training time).
+JAX rate needs for the paper's 2M training steps without any SGD (a lower bound on the training time).
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def casadi_loop(cfg: BenchConfig) -> dict:
 
 
 def run(cfg: BenchConfig) -> dict:
-    """The ``throughput`` block of summary.json (issue 5 layout, plus ``details``)."""
+    """The ``throughput`` block of summary.json (the layout of :mod:`benchmarks.report`, plus ``details``)."""
     jx = jax_env(cfg)
     ca_loop = casadi_loop(cfg)
     best_n = max(jx["steps_per_s"], key=lambda k: jx["steps_per_s"][k])

@@ -1,4 +1,4 @@
-"""Test-session setup: one JAX persistent compilation cache for every test process.
+"""Test setup: one JAX persistent compilation cache for every test process.
 
 Most of the default tier's time is XLA compiling the MPCs and the env. Programs that several processes
 compile alike (the ``make test`` workers of ``pytest -n``, the CLI tests' subprocesses) are compiled once
