@@ -243,3 +243,18 @@ def test_schema_documented_keys_are_written(tmp_path):
     proc = _eval(*args[:4], "--duration", "0.5", "--no-laps", "--no-plots", "--out", str(out), timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert json.loads((out / "summary.json").read_text())["duration_s"] == 0.5
+
+
+def test_a_malformed_circuit_gets_the_validators_one_line_error(tmp_path, capsys):
+    from eval import __main__ as eval_main
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n0,0,5,5\n1,0,5,abc\n")
+    x64 = jax.config.jax_enable_x64
+    try:
+        rc = eval_main.main(["--track", str(bad), "--out", str(tmp_path / "out"), "--no-laps"])
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+    err = capsys.readouterr().err
+    assert rc == 2 and "line 3: column w_tr_left_m is 'abc', not a number" in err, err
+    assert err.count("\n") == 1 and not (tmp_path / "out").exists()
