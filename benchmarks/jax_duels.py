@@ -14,7 +14,7 @@ Each duel that ends in a collision also records how the cars stood at the step b
 (:func:`contact_geometry`): the ego's lead along the track and its lateral offset, both speeds and both
 longitudinal accelerations, and which kind of contact it was (:func:`contact_kind`). The counts per kind
 say whether the training world's contacts are the opponent running into a braking ego's tail
-(benchmarks/NOTES.md, "Why the training world's duels end in contact").
+(docs/notes.md, "Why the training world's duels end in contact").
 """
 
 from __future__ import annotations
