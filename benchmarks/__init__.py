@@ -1,6 +1,6 @@
 """``python -m benchmarks`` (``make bench``): measured speed, fidelity, memory and reliability.
 
-Every performance figure the README quotes comes from one command, as ratios measured side by side in one run
+Every performance figure of docs/results.md comes from one command, as ratios measured side by side in one run
 (the machines are shared and noisy; absolute times are informational only):
 
 * :mod:`benchmarks.throughput` — env steps/s of the batched JAX env with both MPCs in the loop

@@ -142,7 +142,7 @@ def run(cfg, state: dict | None = None) -> dict:
             "it does not optimise a term these problems carry (such as J_term with MPCParams.v_term), so the "
             "cost gap mixes model and solver; see fidelity.details.spread.cost_gap_pct_without_terminal_term."
         )
-    notes.append("GPU figures come only from a machine with a GPU; see the README for such figures.")
+    notes.append("GPU figures come only from a machine with a GPU (docs/results.md lists any such run).")
     summary["run"]["errors"] = errors
     bad = [k for k in report.missing_or_bad(summary) if k.split(".")[0] in ("machine", *cfg.sections)]
     summary["run"]["missing_or_non_finite"] = bad

@@ -53,7 +53,7 @@ class BenchConfig:
       codegen: compile the IPOPT MPCs' functions to C as eval does (cached in build/casadi; about 40 s per car
         when the cache is cold); off: CasADi's SX virtual machine.
       solve_limit_ms: the real-time bound of every tuned IPOPT solve (both cars; eval's ``--solve-limit-ms``)
-        [ms of CPU time]. Keep the paper's 100 for figures to compare with the README's; on a machine k times
+        [ms of CPU time]. Keep the paper's 100 for figures to compare with docs/results.md; on a machine k times
         slower, k x 100 poses the same closed loops.
       track: the shipped track of the solve-time, fidelity and fault-injection closed loops.
       segment: the evaluation segment (tracks/<track>_segments.csv) whose start the solve-time duel starts at.

@@ -52,8 +52,8 @@ class EvalArgs:
       seed: selects the perturbed starts (and the bootstrap's resampling); every run is deterministic up to
         the solvers' time limits.
       solve_limit_ms: the real-time bound of every MPC solve of both cars, in ms of process CPU time (the
-        the paper's 100 ms control interval). Keep the default for figures to compare with the paper's or the
-        README's; on a machine k times slower than the one they came from, k x 100 poses the same closed
+        the paper's 100 ms control interval). Keep the default for figures to compare with the paper's or
+        docs/results.md; on a machine k times slower than the one they came from, k x 100 poses the same closed
         loop (side-by-side comparisons only).
       no_plots: skip the PNG figures.
       no_laps: skip the solo calibration laps.

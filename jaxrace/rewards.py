@@ -34,10 +34,8 @@ class RewardConfig:
     collision (-150) or an overtake (-20 plus the lost defence reward) clearly outweighs a few metres of
     progress.
 
-    ``lambda_coll`` is 150, not 50: with 50 a collision cost only 30 more than being overtaken, and the policy
-    learned to block into contact (training collision rate rising to 0.40 over 409,600 steps; 13 collision
-    steps in one of eval's nine duels). With 150, the same run ended at 0.30 in training and no collision in
-    eval, but it was overtaken more (README, Training).
+    ``lambda_coll`` is 150, not 50: with 50 a collision costs only 30 more than being overtaken, and a policy
+    can learn to block into contact (docs/notes.md, "The collision weight").
 
     Attributes:
       lambda_prog: λ1, weight of arc-length progress [1/m].
