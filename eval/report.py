@@ -463,7 +463,7 @@ def plot_overtake_scatter(path: Path, runs: list[dict], controllers: list[str], 
     ax.set_ylabel("overtake time [s]")
     ax.set_ylim(0.0, window_s * 1.08)
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
