@@ -27,6 +27,11 @@ from jaxrace import cli
 PROG = "python -m eval"
 EXIT_BAD_INPUT = cli.EXIT_USAGE
 BadInput = cli.UsageError
+#: Why one worker is the default: the solves of parallel workers contend for the two cores' caches.
+WORKERS_NOTE = (
+    "with several workers the solvers contend, so solve times, timed-out iterates and fallbacks grow and the "
+    "scores move (docs/results.md, 'One worker or two'): use one worker for figures to compare"
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +53,8 @@ class EvalArgs:
         write).
       starts: starts per segment: the nominal one and starts - 1 seeded perturbations of it (eval.starts),
         the same for every controller.
-      workers: independent runs in parallel processes.
+      workers: independent runs in parallel processes. One (the default) keeps the solvers as on an idle
+        machine; with two, each solve takes more CPU and wall time and the figures are not comparable.
       seed: selects the perturbed starts (and the bootstrap's resampling); every run is deterministic up to
         the solvers' time limits.
       solve_limit_ms: the real-time bound of every MPC solve of both cars, in ms of process CPU time (the
@@ -239,6 +245,8 @@ def _main(args: EvalArgs, ctrls: list[str], unavailable: dict) -> int:
         _check_policy_file(args.policy)
     for why in unavailable.values():
         print(f"note: {why}", file=sys.stderr)
+    if args.workers > 1:
+        print(f"note: {WORKERS_NOTE}", file=sys.stderr)
 
     steps = int(round(args.duration / 0.1))
     seg_by_id = {g.id: g for g in segs}

@@ -169,6 +169,12 @@ def table_md(summary: dict) -> str:
             f"{summary.get('seed', 0)}; every controller from the same starts): each segment row is the mean "
             "over its starts, OT with its standard deviation.",
         ]
+    if summary.get("workers", 1) > 1:
+        lines += [
+            "",
+            f"**{summary['workers']} worker processes**: the solves contended, so these figures do not "
+            "compare with one-worker runs (`python -m eval --help`, --workers).",
+        ]
     ratios = summary.get("ratio_vs_benchmark") or {}
     if ratios:
         lines += [
