@@ -181,6 +181,8 @@ def interrupt_note(state: dict) -> str:
         memory.stop(handle)
     if "out" not in state:
         return "nothing was written"
+    if "saved" not in state:  # the work ran in a child: what it saved is in the output folder
+        state["saved"] = _saved_sections(state["out"])
     if not state.get("saved"):
         return f"{state['out']} holds no results yet (no section had finished)"
     done = ", ".join(state["saved"])
@@ -190,9 +192,34 @@ def interrupt_note(state: dict) -> str:
     )
 
 
+def _saved_sections(out: str) -> list[str]:
+    import json
+
+    try:
+        with open(os.path.join(out, "summary.json")) as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return []
+    run = summary.get("run") or {}
+    failed = summary.get("failed_sections") or {}
+    return [n for n in run.get("section_wall_s") or {} if n not in failed]
+
+
 def main(argv=None) -> int:
+    """The command (``argv`` None: the work supervised in a child process, :func:`jaxrace.cli.run_main`) or a
+    call from Python with ``argv`` (the work runs in this process)."""
+    command = None if argv is not None else [sys.executable, "-m", "benchmarks", *sys.argv[1:]]
     state: dict = {}
-    return cli.run_main(PROG, lambda: _body(argv, state), on_interrupt=lambda: interrupt_note(state))
+    if command is not None:
+        from benchmarks import config
+
+        try:  # the supervising process reads what the child saved from the output folder
+            state["out"] = config.parse_args(sys.argv[1:]).out
+        except (cli.UsageError, SystemExit, ValueError):
+            pass  # the child reports the error
+    return cli.run_main(
+        PROG, lambda: _body(argv, state), on_interrupt=lambda: interrupt_note(state), command=command
+    )
 
 
 if __name__ == "__main__":

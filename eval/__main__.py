@@ -206,6 +206,9 @@ def _check_policy_file(path: str) -> None:
 
 
 def main(argv=None) -> int:
+    """The command (``argv`` None: ``sys.argv``, the work supervised in a child process so that Ctrl-C stops it
+    at once, :func:`jaxrace.cli.run_main`) or a call from Python with ``argv`` (the work runs in this process)."""
+    command = None if argv is not None else [sys.executable, "-m", "eval", *sys.argv[1:]]
     argv = sys.argv[1:] if argv is None else list(argv)
     ns = parser().parse_args(argv)
     args = EvalArgs(**vars(ns))
@@ -217,11 +220,28 @@ def main(argv=None) -> int:
 
     def on_interrupt():
         report = sys.modules.get("eval.report")
-        if report is not None:
+        if report is not None:  # the work ran in this process
             report.discard_pending()
+        if cli.CHILD_PID is not None:  # the work ran in a child: its temporary folders are named by its pid
+            _discard_child_output(Path(args.out), cli.CHILD_PID)
         return f"nothing was written to {args.out} (an earlier result there is untouched)"
 
-    return cli.run_main(PROG, lambda: _main(args, ctrls, unavailable), on_interrupt=on_interrupt)
+    return cli.run_main(
+        PROG, lambda: _main(args, ctrls, unavailable), on_interrupt=on_interrupt, command=command
+    )
+
+
+def _discard_child_output(out: Path, pid: int) -> None:
+    """After a stopped child: remove its temporary output folders and, if it was stopped between moving the
+    old result aside and moving the new one in, put the old result back (names: :func:`eval.report.write_atomically`)."""
+    import shutil
+
+    parent = out.absolute().parent
+    for tmp in parent.glob(f".{out.name}.tmp-{pid}-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    old = parent / f".{out.name}.old-{pid}"
+    if old.is_dir() and not out.exists():
+        os.replace(old, out)
 
 
 def _main(args: EvalArgs, ctrls: list[str], unavailable: dict) -> int:

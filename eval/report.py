@@ -493,7 +493,7 @@ def write_atomically(out: Path):
     replaces whatever folder is there."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     PENDING.add(tmp)
     try:
         yield tmp

@@ -16,10 +16,10 @@ anything else (a user's folder, a file)       refused, ``--force`` or not: nothi
 
 Each refusal is a :class:`UsageError` whose message names the path, the flag and the way out.
 
-**Stops.** :func:`run_main` runs a command's body in a worker thread while the main thread waits for it, so
-SIGINT and SIGTERM are seen at once even while XLA compiles or IPOPT solves: the command prints one line
-(``PROG: interrupted (SIGINT) ...``), child processes are terminated and the process exits with status 130
-(SIGINT) or 143 (SIGTERM). Writers of the project are atomic (temporary file or folder, then
+**Stops.** :func:`run_main` runs a command's work in a child process that the command's own process only
+supervises, so SIGINT and SIGTERM are seen at once even while XLA compiles or IPOPT solves: the command prints
+one line (``PROG: interrupted (SIGINT) ...``), the child and its workers are terminated and the command exits
+with status 130 (SIGINT) or 143 (SIGTERM). Writers of the project are atomic (temporary file or folder, then
 ``os.replace``), so a stop at any moment leaves either the previous result or nothing, never half of one.
 """
 
@@ -187,22 +187,101 @@ def _terminate_children():
         pass
 
 
-def run_main(prog: str, body, on_interrupt=None) -> int:
+#: Set in the environment of a command's supervised child process (:func:`run_main`).
+SUPERVISED_ENV = "JAXRACE_SUPERVISED"
+#: The process id of the supervised child while :func:`run_main`'s ``on_interrupt`` runs (None otherwise).
+CHILD_PID: int | None = None
+
+
+def run_main(prog: str, body, on_interrupt=None, command: list[str] | None = None) -> int:
     """Run ``body()`` (returns an exit status) so that Ctrl-C and SIGTERM stop it within a fraction of a second.
 
-    ``body`` runs in a worker thread; the main thread waits for it with signal handlers installed. A
-    :class:`UsageError` raised by ``body`` becomes ``PROG: error: ...`` and status 2. On SIGINT/SIGTERM,
-    ``on_interrupt()`` (if given) is called for its one-line explanation (what was kept or discarded), child
-    processes are terminated, and the process exits at once with 130 / 143 (``os._exit``: nothing of the
-    body's state is flushed, so every writer must be atomic, as the project's are).
+    Two ways, both ending a stop with one line, ``PROG: interrupted (SIGINT); <what on_interrupt() says>``, and
+    status 130 (SIGINT) or 143 (SIGTERM); a :class:`UsageError` from ``body`` becomes ``PROG: error: ...`` and
+    status 2:
 
-    Outside the main thread (a test calling ``main`` from a thread) ``body`` simply runs in place.
+    * ``command`` given (a command run from the shell: ``[sys.executable, "-m", module, *args]``): this process
+      only supervises. It starts ``command`` as a child in a process group of its own, with
+      :data:`SUPERVISED_ENV` set (the child then runs ``body`` directly), waits for it and passes on its exit
+      status. On a signal it terminates the child's whole group (the child's own workers with it; SIGKILL after
+      2 s), calls ``on_interrupt()`` (with :data:`CHILD_PID` set, so it can remove the child's temporary files)
+      and returns. The stop does not wait for anything the child is doing, whatever C code holds its GIL
+      (XLA compiling, CasADi building an NLP, IPOPT solving). Every writer of the project is atomic
+      (temporary file or folder, then ``os.replace``), so a stop leaves the previous result or nothing.
+    * no ``command`` (a call from Python): ``body`` runs in a worker thread while the main thread waits with
+      signal handlers installed, so a signal is seen as soon as the body's thread lets go of the GIL; outside
+      the main thread (a test calling ``main`` from a thread) ``body`` simply runs in place.
     """
+    if os.environ.get(SUPERVISED_ENV) == "1":
+        return _run_in_place(prog, body)
+    if command is not None and threading.current_thread() is threading.main_thread():
+        return _supervise(prog, command, on_interrupt)
     if threading.current_thread() is not threading.main_thread():
+        return _run_in_place(prog, body)
+    return _run_in_thread(prog, body, on_interrupt)
+
+
+def _run_in_place(prog: str, body) -> int:
+    try:
+        return int(body() or 0)
+    except UsageError as e:
+        return fail(prog, str(e))
+
+
+def _interrupted(prog: str, signum: int, on_interrupt) -> int:
+    name = signal.Signals(signum).name
+    what = ""
+    if on_interrupt is not None:
         try:
-            return body()
-        except UsageError as e:
-            return fail(prog, str(e))
+            what = on_interrupt() or ""
+        except Exception:  # noqa: BLE001 - the stop must not fail
+            what = ""
+    print(f"\n{prog}: interrupted ({name}){'; ' + what if what else ''}", file=sys.stderr, flush=True)
+    return EXIT_SIGNAL[signum]
+
+
+def _supervise(prog: str, command: list[str], on_interrupt) -> int:
+    import subprocess
+
+    global CHILD_PID
+    got: list[int] = []
+
+    def handler(signum, _frame):
+        got.append(signum)
+
+    old = {s: signal.signal(s, handler) for s in EXIT_SIGNAL}
+    try:
+        env = {**os.environ, SUPERVISED_ENV: "1"}
+        group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
+        child = subprocess.Popen(command, env=env, **group)
+        while child.poll() is None and not got:
+            try:
+                child.wait(0.05)
+            except subprocess.TimeoutExpired:
+                pass
+        if not got:
+            return child.returncode if child.returncode >= 0 else 128 - child.returncode
+        for sig, wait_s in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
+            try:
+                os.killpg(child.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                child.wait(wait_s)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        CHILD_PID = child.pid
+        try:
+            return _interrupted(prog, got[0], on_interrupt)
+        finally:
+            CHILD_PID = None
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _run_in_thread(prog: str, body, on_interrupt) -> int:
     box: dict = {}
 
     def target():
@@ -226,18 +305,10 @@ def run_main(prog: str, body, on_interrupt=None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     if got:
-        signum = got[0]
-        name = signal.Signals(signum).name
-        what = ""
-        if on_interrupt is not None:
-            try:
-                what = on_interrupt() or ""
-            except Exception:  # noqa: BLE001 - the stop must not fail
-                what = ""
-        print(f"\n{prog}: interrupted ({name}){'; ' + what if what else ''}", file=sys.stderr, flush=True)
+        rc = _interrupted(prog, got[0], on_interrupt)
         _terminate_children()
         sys.stdout.flush()
-        os._exit(EXIT_SIGNAL[signum])
+        os._exit(rc)
     if "exc" in box:
         exc = box["exc"]
         if isinstance(exc, UsageError):

@@ -47,13 +47,21 @@ def _body(argv: list[str], state: dict) -> int:
 
 
 def main(argv=None) -> int:
+    """The command (``argv`` None: the work supervised in a child process, :func:`jaxrace.cli.run_main`) or a
+    call from Python with ``argv`` (the work runs in this process)."""
+    command = None if argv is not None else [sys.executable, "-m", "train", *sys.argv[1:]]
     argv = list(sys.argv[1:] if argv is None else argv)
     state: dict = {}
+    if command is not None:
+        try:  # the supervising process needs the run folder for its stop message
+            state["out_dir"] = flags.parse(argv).values["out_dir"]
+        except (cli.UsageError, SystemExit, ValueError):
+            pass  # the child reports the error
 
     def note():
         return layout.interrupt_note(state["out_dir"], argv) if "out_dir" in state else "nothing was written"
 
-    return cli.run_main(flags.PROG, lambda: _body(argv, state), on_interrupt=note)
+    return cli.run_main(flags.PROG, lambda: _body(argv, state), on_interrupt=note, command=command)
 
 
 if __name__ == "__main__":
