@@ -9,7 +9,7 @@ Every performance figure the README quotes comes from one command, as ratios mea
 * :mod:`benchmarks.solve_time` — the tuned exact ego MPC (:func:`eval.ocp.build_ocp`) on one fixed closed
   loop on Thunderhill West, and the same problems replayed through a straightforward ``Opti`` formulation
   with IPOPT (:mod:`benchmarks.opti_mpc`) and through FATROP.
-* :mod:`benchmarks.fidelity` — the training MPC (:mod:`jaxrace.jmpc`) against IPOPT on states sampled from
+* :mod:`benchmarks.fidelity` — the training MPC (:mod:`jaxrace.solvers`) against IPOPT on states sampled from
   Thunderhill closed loops, and a solo lap with each as the controller.
 * :mod:`benchmarks.memory` — peak RSS of a short training run (:func:`train.run.run`) in a subprocess.
 

@@ -69,7 +69,7 @@ class BenchConfig:
       jax_solver: the JAX MPC measured by the fidelity section's per-state comparison, solo lap and solo runs:
         ``training`` (the training env's solver, ``EnvConfig().ego_solver``: the SQP real-time iteration),
         ``ipm`` (the same with ``qp_solver="ipm"``: its QPs solved by the interior point method) or ``ilqr``
-        (:func:`jaxrace.jmpc.ilqr_training_config`, the training solver before it). The JAX-world
+        (:func:`jaxrace.solvers.core.ilqr_training_config`, the training solver before it). The JAX-world
         duels always run in the policy's own training world.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].

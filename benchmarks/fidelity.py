@@ -1,12 +1,12 @@
 """Fidelity of the training MPC — issue 5, item 3: how far the policy's training world (the fixed-iteration JAX
-MPC of :mod:`jaxrace.jmpc` / :mod:`jaxrace.sqp`, float32) is from its evaluation world (IPOPT in float64,
+MPC of :mod:`jaxrace.solvers`, float32) is from its evaluation world (IPOPT in float64,
 :mod:`eval.ocp`).
 
 **Per state.** States are sampled (``fidelity_states``, fixed seed) from the timed ego solves of the
 Thunderhill closed loops — the solve-time duel and the IPOPT solo lap below. For each, the JAX MPC solves the
 very problem IPOPT solved (its parameters: state, previous input, track frames, the other car's prediction,
-references) with the **training env's solver** (``EnvConfig().ego_solver``, :func:`jaxrace.jmpc.
-training_config`: the SQP real-time iteration of :mod:`jaxrace.sqp`; ``--jax_solver ilqr`` measures the
+references) with the **training env's solver** (``EnvConfig().ego_solver``, :func:`jaxrace.solvers.core.
+training_config`: the SQP real-time iteration of :mod:`jaxrace.solvers.sqp`; ``--jax_solver ilqr`` measures the
 earlier 3-iteration iLQR instead) **warm-started as in training**: from the shifted
 previous plan — here IPOPT's, the one IPOPT itself was warm-started from — with zero multipliers (a single
 state has no multiplier history; the solo lap below carries them as the env does). Reported (means over the states; spreads in ``details``):
@@ -38,7 +38,7 @@ For the JAX MPC also ``stalled_steps_pct``, the share of control steps whose sol
 step length of the line search raised the merit, so the shifted warm start was kept and its first input
 applied; ``details.jax_lap_stalled_steps`` counts them on the lap). That is the real-time iteration's silent
 fallback: the plan did not improve on that step. And ``qp_residual``, the median, 95th percentile and maximum
-of :attr:`jaxrace.jmpc.JSolution.qp_residual` over its finite solves: how far the fixed QP budget stopped
+of :attr:`jaxrace.solvers.core.JSolution.qp_residual` over its finite solves: how far the fixed QP budget stopped
 from the QPs' solutions (``details.jax_lap_qp_residual`` on the lap).
 """
 
@@ -59,7 +59,7 @@ from benchmarks.config import BenchConfig
 from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
 from eval import ocp as ocp_lib
-from jaxrace import backend, jmpc, mpc, references, vehicle
+from jaxrace import backend, mpc, references, solvers, vehicle
 from jaxrace import env as env_lib
 from jaxrace import track as track_lib
 
@@ -73,9 +73,9 @@ class JaxController:
     """The JAX MPC (float32) as a controller ``(x (8,), u_prev (2,)) -> U (N, 2)``, keeping its warm start as
     the training env does (:class:`jaxrace.env.CarState`); also :meth:`solve` for one given problem."""
 
-    def __init__(self, track64, vp, cfg: mpc.MPCConfig, solver: jmpc.SolverConfig, solve_fn=None):
+    def __init__(self, track64, vp, cfg: mpc.MPCConfig, solver: solvers.core.SolverConfig, solve_fn=None):
         self.vp, self.cfg, self.solver = vp, cfg, solver
-        fn = solve_fn or jmpc.solve
+        fn = solve_fn or solvers.solve
         with common.x32():
             self.track = common.track_as(track64, np.float32)
         self._solve = jax.jit(lambda p, U, lam: fn(p, U, vp, cfg, solver, lam))
@@ -89,19 +89,21 @@ class JaxController:
     def reset(self):
         self.U_warm = self.X_warm = self.s_warm = None
         with common.x32():
-            self.lam_warm = jnp.zeros((self.cfg.horizon, jmpc.num_multipliers(self.solver)), jnp.float32)
+            self.lam_warm = jnp.zeros(
+                (self.cfg.horizon, solvers.core.num_multipliers(self.solver)), jnp.float32
+            )
         self.fallbacks = 0
         self.stalls = 0  # control steps whose solve accepted no iteration (the shifted warm start kept)
         self.steps = 0
         self.qp_residuals = []  # JSolution.qp_residual of the finite solves
 
-    def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> jmpc.JSolution:
+    def solve(self, params: mpc.MPCParams, U_warm, lam=None) -> solvers.core.JSolution:
         """One solve in float32 (``params``, ``U_warm`` and the multipliers ``lam`` are cast; None: zeros);
         the first call compiles."""
         with common.x32():
             p = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v, np.float32)), params)
             t0 = time.perf_counter()
-            width = jmpc.num_multipliers(self.solver)
+            width = solvers.core.num_multipliers(self.solver)
             lam = jnp.zeros((self.cfg.horizon, width), jnp.float32) if lam is None else lam
             lam = jnp.asarray(np.asarray(lam, np.float32))
             sol = jax.block_until_ready(self._solve(p, jnp.asarray(np.asarray(U_warm, np.float32)), lam))
@@ -206,7 +208,7 @@ def solo_runs(track, vp, controllers: dict, cfg: BenchConfig, progress=None) -> 
 
 
 def residual_stats(values) -> dict:
-    """``{"median", "p95", "max"}`` of :attr:`jaxrace.jmpc.JSolution.qp_residual` over solves (None when
+    """``{"median", "p95", "max"}`` of :attr:`jaxrace.solvers.core.JSolution.qp_residual` over solves (None when
     there were none)."""
     if not values:
         return {"median": None, "p95": None, "max": None}
@@ -236,7 +238,7 @@ def _rollout64(x0, U, vp, cfg):
         return np.asarray(_rollout(jnp.asarray(x0), jnp.asarray(U), vp, cfg))
 
 
-_rollout = jax.jit(jmpc.rollout, static_argnames=("cfg",))
+_rollout = jax.jit(solvers.core.rollout, static_argnames=("cfg",))
 _cost = jax.jit(
     lambda X, U, params, vp, cfg: mpc.total_cost(X, U, params, vp, cfg),
     static_argnames=("cfg",),
@@ -315,11 +317,11 @@ def compare_states(ctrl: JaxController, records, cfg: BenchConfig) -> dict:
     }
 
 
-def jax_solver_config(cfg: BenchConfig) -> jmpc.SolverConfig:
+def jax_solver_config(cfg: BenchConfig) -> solvers.core.SolverConfig:
     """The JAX MPC solver that ``--jax_solver`` names: the training env's, the same with the interior point
     QP, or the earlier iLQR."""
     if cfg.jax_solver == "ilqr":
-        return jmpc.ilqr_training_config()
+        return solvers.core.ilqr_training_config()
     if cfg.jax_solver == "ipm":
         return dataclasses.replace(env_lib.EnvConfig().ego_solver, qp_solver="ipm")
     return env_lib.EnvConfig().ego_solver

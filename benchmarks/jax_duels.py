@@ -82,7 +82,7 @@ def run(
     Args:
       track_name: a shipped track with segments (eval's default: thunderhill_west).
       policy_path: the policy file whose env config (and network, for ``proposed``) is used.
-      solve_fn: the env's MPC solver (None: :func:`jaxrace.jmpc.solve`; the smoke mode passes the stand-in).
+      solve_fn: the env's MPC solver (None: :func:`jaxrace.solvers.solve`; the smoke mode passes the stand-in).
       segments: segment ids (None: all).
       max_steps: steps per duel (None: the policy's ``episode_steps``).
       world: ``"policy"``: both cars on the JAX MPC the policy file records (the world it was trained in);

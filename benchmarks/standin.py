@@ -1,7 +1,7 @@
 """Cheap stand-ins for the smoke mode, so that the tests can run every code path of the benchmark in about a
 minute; the figures of such a run measure nothing. ``tests/test_env.py`` drives the env with the same ones.
 
-* :func:`solve` — an MPC "solver" with the :class:`jaxrace.jmpc.JSolution` contract (a lane-keeping feedback
+* :func:`solve` — an MPC "solver" with the :class:`jaxrace.solvers.core.JSolution` contract (a lane-keeping feedback
   law), for the fidelity section's JAX controller and the env tests.
 * :class:`ToyEnv` — a brax env with :class:`jaxrace.env.RaceEnv`'s interface (observation and action sizes,
   metric names, ``info["race"]`` for :class:`jaxrace.env.FreshResetWrapper`) but a two-line point-mass step:
@@ -22,18 +22,23 @@ import jax
 import jax.numpy as jnp
 from brax.envs import base as brax_base
 
-from jaxrace import backend, jmpc, mpc, observation, trackgen
+from jaxrace import backend, mpc, observation, solvers, trackgen
 from jaxrace import env as env_lib
 from jaxrace import track as track_lib
 
 TRACK_SAMPLES = 500
-_SOLVER = jmpc.SolverConfig()
+_SOLVER = solvers.core.SolverConfig()
 
 
 def solve(
-    params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: jmpc.SolverConfig = _SOLVER, lam=None
+    params: mpc.MPCParams,
+    U_warm,
+    vp,
+    cfg: mpc.MPCConfig,
+    solver: solvers.core.SolverConfig = _SOLVER,
+    lam=None,
 ):
-    """Stand-in for :func:`jaxrace.jmpc.solve`: steer toward the centre line of the first node's frame
+    """Stand-in for :func:`jaxrace.solvers.solve`: steer toward the centre line of the first node's frame
     (heading and offset feedback plus curvature feed-forward) at constant acceleration; U constant over the
     horizon, X its RK4 rollout."""
     x = params.x0
@@ -45,10 +50,10 @@ def solve(
         [jnp.clip((delta_target - x[6]) / cfg.dt, -vp.steer_rate_max, vp.steer_rate_max), 0.0 * x[7]]
     )
     U = jnp.broadcast_to(u, U_warm.shape)
-    X = jmpc.rollout(x, U, vp, cfg)
+    X = solvers.core.rollout(x, U, vp, cfg)
     finite = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
     zero = jnp.zeros((), x.dtype)
-    return jmpc.JSolution(
+    return solvers.core.JSolution(
         U=U,
         X=X,
         cost=zero,
@@ -58,7 +63,7 @@ def solve(
         converged=finite,
         finite=finite,
         merit_history=jnp.zeros(solver.iterations + 1, x.dtype),
-        multipliers=jnp.zeros((cfg.horizon, jmpc.num_multipliers(solver)), x.dtype),
+        multipliers=jnp.zeros((cfg.horizon, solvers.core.num_multipliers(solver)), x.dtype),
         qp_residual=zero,
     )
 
@@ -83,8 +88,8 @@ def env_config() -> env_lib.EnvConfig:
         obs=observation.ObsConfig(preview_distances=(10.0, 40.0, 80.0)),
         ego_mpc=mpc.ego_config(**mcfg),
         opp_mpc=mpc.opponent_config(**mcfg),
-        ego_solver=jmpc.SolverConfig(iterations=1),
-        opp_solver=jmpc.SolverConfig(iterations=1),
+        ego_solver=solvers.core.SolverConfig(iterations=1),
+        opp_solver=solvers.core.SolverConfig(iterations=1),
         trackgen=trackgen.TrackGenConfig(n_samples=384, n_candidates=2, n_slots=4),
     )
 

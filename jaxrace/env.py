@@ -38,7 +38,7 @@ from brax.envs import base as brax_base
 from brax.envs.wrappers import training as brax_training
 from flax import struct
 
-from jaxrace import backend, jmpc, metrics, mpc, observation, references, rewards, sqp, vehicle
+from jaxrace import backend, metrics, mpc, observation, references, rewards, solvers, vehicle
 from jaxrace import track as track_lib
 from jaxrace import trackgen as trackgen_lib
 
@@ -106,7 +106,7 @@ class EnvConfig:
         learns that a slow ego is never passed.
       opp_choose: with ``opp_attack``, the opponent solves twice per step, once without the bias (follow)
         and once with it (attack), and applies the plan whose **unbiased** cost ``J + P``
-        (:func:`jaxrace.jmpc.merit_terms`, J_ref inactive) is lower: ``eval``'s rule (:mod:`eval.opponent`,
+        (:func:`jaxrace.solvers.merit_terms`, J_ref inactive) is lower: ``eval``'s rule (:mod:`eval.opponent`,
         which solves follow, left and right), with the heuristic side only. It passes when passing is better
         for its own progress, never because of the bias: with the bias alone it is pulled into an ego that
         blocks the chosen side (the JAX duels on Thunderhill ended in collisions that way). One more solve
@@ -124,8 +124,8 @@ class EnvConfig:
       trackgen: the procedural track generator.
       ego_mpc, opp_mpc: the two cars' MPC problems (the opponent's has ``lambda_ref = 0``).
       ego_solver, opp_solver: the JAX MPC's method, iteration budget and numerics per control step
-        (warm-started; :func:`jaxrace.jmpc.training_config`: the SQP real-time iteration of
-        :mod:`jaxrace.sqp`, its QP duals carried in :attr:`CarState.lam_warm`).
+        (warm-started; :func:`jaxrace.solvers.core.training_config`: the SQP real-time iteration of
+        :mod:`jaxrace.solvers.sqp`, its QP duals carried in :attr:`CarState.lam_warm`).
       ego_vehicle, opp_vehicle: the two cars (the paper's Table I).
     """
 
@@ -145,8 +145,8 @@ class EnvConfig:
     trackgen: trackgen_lib.TrackGenConfig = trackgen_lib.TrackGenConfig()
     ego_mpc: mpc.MPCConfig = mpc.ego_config()
     opp_mpc: mpc.MPCConfig = mpc.opponent_config()
-    ego_solver: jmpc.SolverConfig = jmpc.training_config()
-    opp_solver: jmpc.SolverConfig = jmpc.training_config()
+    ego_solver: solvers.core.SolverConfig = solvers.core.training_config()
+    opp_solver: solvers.core.SolverConfig = solvers.core.training_config()
     ego_vehicle: vehicle.VehicleParams = vehicle.ego_params()
     opp_vehicle: vehicle.VehicleParams = vehicle.opponent_params()
 
@@ -231,9 +231,9 @@ class CarState:
       U_warm: shifted previous MPC inputs (N, 2), the next solve's warm start.
       X_warm: shifted previous MPC prediction (N+1, 8), where the next solve's track frames are taken.
       s_warm: arc lengths of ``X_warm`` (N+1,) [m], seeds of its projection.
-      lam_warm: shifted multipliers of the previous solve (N, :func:`jaxrace.jmpc.num_multipliers`): the
+      lam_warm: shifted multipliers of the previous solve (N, :func:`jaxrace.solvers.core.num_multipliers`): the
         SQP's QP duals, or the iLQR's augmented-Lagrangian multipliers (zeros unless the solver has
-        :attr:`jaxrace.jmpc.SolverConfig.multipliers`).
+        :attr:`jaxrace.solvers.core.SolverConfig.multipliers`).
     """
 
     x: jax.Array
@@ -245,7 +245,7 @@ class CarState:
     lam_warm: jax.Array
 
 
-def next_multipliers(sol: jmpc.JSolution):
+def next_multipliers(sol: solvers.core.JSolution):
     """The next solve's multipliers: the solution's, shifted with the plan; zeros after a failed solve."""
     return mpc.shift(jnp.where(sol.finite, sol.multipliers, 0.0))
 
@@ -299,7 +299,7 @@ they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_
 finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the fraction of steps whose solve was
 finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
 its first input applied, the real-time iteration's silent fallback), ``mpc_qp_residual_*`` the mean
-:attr:`jaxrace.jmpc.JSolution.qp_residual` of the finite solves (0 for a failed one): how far the SQP's
+:attr:`jaxrace.solvers.core.JSolution.qp_residual` of the finite solves (0 for a failed one): how far the SQP's
 fixed QP budget stopped from its QPs' solutions (the ADMM's primal residual in weighted constraint units, or
 the interior point method's duality gap in units of the QP's objective)."""
 
@@ -441,13 +441,13 @@ class RaceEnv(brax_base.Env):
     Args:
       cfg: the environment configuration.
       solve_fn: the MPC solver ``(params, U_warm, vp, mpc_cfg, solver_cfg) -> JSolution``; default
-        :func:`jaxrace.jmpc.solve`. Tests pass a cheap stand-in with the same contract.
+        :func:`jaxrace.solvers.solve`. Tests pass a cheap stand-in with the same contract.
       track_fn: ``key -> Track``; default :func:`jaxrace.trackgen.generate` with ``cfg.trackgen``.
     """
 
     def __init__(self, cfg: EnvConfig = EnvConfig(), solve_fn=None, track_fn=None):
         self.cfg = cfg
-        self._solve = solve_fn or jmpc.solve
+        self._solve = solve_fn or solvers.solve
         self._track_fn = track_fn or (lambda key: trackgen_lib.generate(key, cfg.trackgen))
 
     # -- brax Env properties ------------------------------------------------------------------------------
@@ -486,13 +486,13 @@ class RaceEnv(brax_base.Env):
         kappa_max = jnp.max(jnp.abs(track_lib.interp(track, ahead)["kappa"]))
         return ic.corner_speed_factor * jnp.sqrt(vp.mu_f * vehicle.GRAVITY / jnp.maximum(kappa_max, 1e-4))
 
-    def _car(self, track, x, mpc_cfg: mpc.MPCConfig, solver: jmpc.SolverConfig):
+    def _car(self, track, x, mpc_cfg: mpc.MPCConfig, solver: solvers.core.SolverConfig):
         """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (the paper's Sec.
         IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
         fr = track_lib.frenet_state(track, x)
         U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
         u_prev = jnp.zeros(vehicle.INPUT_DIM, x.dtype)
-        lam0 = jnp.zeros((mpc_cfg.horizon, jmpc.num_multipliers(solver)), x.dtype)
+        lam0 = jnp.zeros((mpc_cfg.horizon, solvers.core.num_multipliers(solver)), x.dtype)
         return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0, lam_warm=lam0), fr
 
     def reset(self, rng: jax.Array) -> brax_base.State:
@@ -637,20 +637,17 @@ class RaceEnv(brax_base.Env):
 
     def _choose(self, cands, vp, mpc_cfg, solver_cfg, lam=None):
         """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has
-        the lower unbiased cost ``J + P`` (J_ref switched off; a non-finite candidate never wins; P with the
-        multipliers ``lam`` both candidates were solved with)."""
+        the lower unbiased cost ``J + P`` by the merit of its solver's method (:func:`jaxrace.solvers.merit_terms`;
+        J_ref switched off; a non-finite candidate never wins; P with the multipliers ``lam`` both candidates
+        were solved with)."""
         if len(cands) == 1:
             return cands[0]
-        scale = jmpc.input_scale(vp)
+        scale = solvers.core.input_scale(vp)
 
         def unbiased(c):
             params, sol, U, X = c
             unbiased_params = params.replace(ref=params.ref.at[:, 4].set(0.0))
-            if solver_cfg.method == "sqp":
-                J, P = sqp.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg)
-            else:
-                J, P = jmpc.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg,
-                                        lam if solver_cfg.multipliers else None)  # fmt: skip
+            J, P = solvers.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg, lam)
             m = J + P
             return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
 
@@ -777,11 +774,11 @@ class RaceEnv(brax_base.Env):
         )
 
 
-def solver_metrics(sol_e: jmpc.JSolution, sol_o: jmpc.JSolution) -> dict:
+def solver_metrics(sol_e: solvers.core.JSolution, sol_o: solvers.core.JSolution) -> dict:
     """The step's solver metrics of both cars' solves (``ego``, ``opp``), float32 scalars: ``mpc_fail_*`` 1
     for a non-finite solve (the env applies the shifted previous plan), ``mpc_stall_*`` 1 for a finite solve
-    that accepted no iteration (:attr:`jaxrace.jmpc.JSolution.stalled`; a failure is never a stall), and
-    ``mpc_qp_residual_*`` the solve's :attr:`~jaxrace.jmpc.JSolution.qp_residual`, 0 on a failed solve
+    that accepted no iteration (:attr:`jaxrace.solvers.core.JSolution.stalled`; a failure is never a stall), and
+    ``mpc_qp_residual_*`` the solve's :attr:`~jaxrace.solvers.core.JSolution.qp_residual`, 0 on a failed solve
     (whose residual means nothing)."""
     out = {}
     for car, sol in (("ego", sol_e), ("opp", sol_o)):

@@ -4,7 +4,7 @@ The default tier drives the env with cheap stand-ins for the two expensive piece
 (:func:`standin_solve`: a lane-keeping feedback law with the JSolution contract) and, except where the
 generator itself is under test, the track generator (:func:`standin_track`: an analytic S-curve) — so that
 the whole module compiles in seconds; both are :mod:`benchmarks.standin`'s, which the benchmark's smoke mode
-uses too. The real jmpc/trackgen wiring runs in the ``slow`` tier.
+uses too. The real solver/trackgen wiring runs in the ``slow`` tier.
 """
 
 from __future__ import annotations
@@ -20,14 +20,14 @@ from brax.training import types as brax_types
 
 from benchmarks import standin
 from jaxrace import env as env_lib
-from jaxrace import jmpc, metrics, mpc, observation, references, rewards, vehicle
+from jaxrace import metrics, mpc, observation, references, rewards, solvers, vehicle
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
 # Stand-ins: the benchmark smoke mode's (benchmarks/standin.py), one definition
 # --------------------------------------------------------------------------------------------------------
 
-standin_solve = standin.solve  # jmpc.solve's contract, a lane-keeping feedback law; cheap to compile
+standin_solve = standin.solve  # solvers.solve's contract, a lane-keeping feedback law; cheap to compile
 standin_track = standin.track  # an open S-curve of TRACK_SAMPLES m
 TRACK_SAMPLES = standin.TRACK_SAMPLES
 
@@ -72,7 +72,7 @@ def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
         x = jnp.array([s, d, 0.0, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
         fr = track_lib.frenet_state(track, x)
         U, X, sw = env_lib.initial_guess(track, x, fr, mcfg.horizon, mcfg.dt)
-        lam = jnp.zeros((mcfg.horizon, jmpc.NUM_CONSTRAINTS))
+        lam = jnp.zeros((mcfg.horizon, solvers.core.NUM_CONSTRAINTS))
         return env_lib.CarState(
             x=x, u_prev=jnp.zeros(2), s=fr["s"], U_warm=U, X_warm=X, s_warm=sw, lam_warm=lam
         )
@@ -112,7 +112,7 @@ def _solution(iters, finite, qp_residual):
     """A JSolution of the training horizon with the given ``iters``, ``finite`` and ``qp_residual``."""
     n = small_config().ego_mpc.horizon
     zero = jnp.zeros((), jnp.float32)
-    return jmpc.JSolution(
+    return solvers.core.JSolution(
         U=jnp.zeros((n, 2)), X=jnp.zeros((n + 1, 8)), cost=zero, penalty=zero, max_violation=zero,
         iters=jnp.asarray(iters, jnp.int32), converged=jnp.asarray(True), finite=jnp.asarray(finite),
         merit_history=jnp.zeros(iters + 1), multipliers=jnp.zeros((n, 1)),
@@ -620,11 +620,11 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack
     vp, mcfg = cfg.opp_vehicle, env._opp_solve_cfg()
     # A worse follow plan: the same problem, the opponent braking hard instead.
     U_bad = jnp.broadcast_to(jnp.array([0.0, -vp.jerk_max]), attack[2].shape)
-    X_bad = jmpc.rollout(attack[0].x0, U_bad, vp, mcfg)
+    X_bad = solvers.core.rollout(attack[0].x0, U_bad, vp, mcfg)
     follow = (attack[0].replace(ref=attack[0].ref.at[:, 4].set(0.0)), attack[1], U_bad, X_bad)
 
     def unbiased(c):
-        J, P = jmpc.merit_terms(c[3], c[2] / jmpc.input_scale(vp), c[0].replace(ref=c[0].ref.at[:, 4].set(0.0)),
+        J, P = solvers.merit_terms(c[3], c[2] / solvers.core.input_scale(vp), c[0].replace(ref=c[0].ref.at[:, 4].set(0.0)),
                                 vp, mcfg, cfg.opp_solver)  # fmt: skip
         return float(J + P)
 
@@ -711,7 +711,7 @@ def probe():
     def solve(params, U_warm, vp, mcfg, solver_cfg, lam=None):
         sol = standin_solve(params, U_warm, vp, mcfg, solver_cfg)
         seen.append(lam is not None)
-        bump = jnp.arange(1.0, N + 1.0)[:, None] * jnp.ones((1, jmpc.NUM_CONSTRAINTS))
+        bump = jnp.arange(1.0, N + 1.0)[:, None] * jnp.ones((1, solvers.core.NUM_CONSTRAINTS))
         return sol.replace(multipliers=lam + bump, qp_residual=jnp.sum(params.ref[:, 4]))
 
     env = env_lib.RaceEnv(cfg, solve_fn=solve, track_fn=standin_track)
@@ -728,7 +728,8 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan(p
     s = reset(jax.random.PRNGKey(3))
     for car in (s.info["race"].ego, s.info["race"].opp):
         assert (
-            car.lam_warm.shape == (N, jmpc.NUM_CONSTRAINTS) and float(jnp.max(jnp.abs(car.lam_warm))) == 0.0
+            car.lam_warm.shape == (N, solvers.core.NUM_CONSTRAINTS)
+            and float(jnp.max(jnp.abs(car.lam_warm))) == 0.0
         )
     a = jnp.zeros(env.action_size)
     s1 = step(s, a)
@@ -741,10 +742,10 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan(p
         np.testing.assert_allclose(np.asarray(car.lam_warm[:, 0]), np.asarray(twice), rtol=1e-6)
     # A failed solve hands on zeros.
     z = jnp.zeros(())
-    bad = jmpc.JSolution(
+    bad = solvers.core.JSolution(
         U=jnp.zeros((N, 2)), X=jnp.zeros((N + 1, 8)), cost=z, penalty=z, max_violation=z, iters=z,
         converged=jnp.asarray(False), finite=jnp.asarray(False), merit_history=jnp.zeros(2),
-        multipliers=jnp.ones((N, jmpc.NUM_CONSTRAINTS)), qp_residual=z,
+        multipliers=jnp.ones((N, solvers.core.NUM_CONSTRAINTS)), qp_residual=z,
     )  # fmt: skip
     assert float(jnp.max(jnp.abs(env_lib.next_multipliers(bad)))) == 0.0
 

@@ -22,7 +22,7 @@ import sys
 import types
 import typing
 
-from jaxrace import cli, config_io, jmpc
+from jaxrace import cli, config_io, solvers
 from jaxrace import env as env_lib
 from train import flags
 
@@ -132,8 +132,8 @@ def preset(name: str) -> TrainConfig:
             out_dir="results/train/smoke",
             env=dataclasses.replace(
                 base.env,
-                ego_solver=jmpc.SolverConfig(iterations=1),
-                opp_solver=jmpc.SolverConfig(iterations=1),
+                ego_solver=solvers.core.SolverConfig(iterations=1),
+                opp_solver=solvers.core.SolverConfig(iterations=1),
             ),
         )
     raise ValueError(f"unknown preset {name!r}; expected one of {PRESETS}")

@@ -1,9 +1,10 @@
-"""Fixed-iteration JAX MPC (jaxrace.jmpc): the problem it solves, its invariants and closed-loop behaviour.
+"""iLQR (jaxrace.solvers.ilqr): its penalty, its invariants and closed-loop behaviour.
 
-Every test compares against a reference with a tolerance: mpc.total_cost, jax.jacfwd of vehicle.rk4_step,
-the bounds of the problem, the friction-limited speed sqrt(mu g R).
+Every test compares against a reference with a tolerance: the quadratic penalty written out, the merit of
+the returned plan, the bounds of the problem, the friction-limited speed sqrt(mu g R).
 All solves share one compiled real-time configuration (3 iterations); a cold start is that solver called
-repeatedly. The training configuration (SQP), batched and unbatched, is tests/test_sqp.py's.
+repeatedly. The training configuration (SQP), batched and unbatched, is tests/test_solvers_sqp.py's; the problem both solve,
+tests/test_solvers_core.py's.
 """
 
 import math
@@ -13,12 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrace import jmpc, mpc, vehicle
+from jaxrace import mpc, solvers, vehicle
 from jaxrace import track as track_lib
 
 VP = vehicle.ego_params()
 CFG = mpc.ego_config()
-SOLVER = jmpc.realtime_config()
+SOLVER = solvers.core.realtime_config()
 N = CFG.horizon
 HALF_WIDTH = 6.0
 R_CIRCLE = 80.0
@@ -54,13 +55,13 @@ def state(x, y, psi, v):
 def cold_start(track, x0, ref=NO_REF):
     """Zero inputs, then COLD_CALLS solver calls, each with frames re-projected from the last plan."""
     U = jnp.zeros((N, 2), jnp.float32)
-    X = jmpc.rollout(x0, U, VP, CFG)
+    X = solvers.core.rollout(x0, U, VP, CFG)
     s0, _ = track_lib.cartesian_to_frenet(track, x0[0], x0[1], None, None)
     s_guess = s0 + jnp.arange(N + 1) * CFG.dt * x0[3]
     sols = []
     for _ in range(COLD_CALLS):
         p = make_params(track, x0, jnp.zeros(2, jnp.float32), X, s_guess, ref)
-        sol = jmpc.solve_jit(p, U, VP, CFG, SOLVER)
+        sol = solvers.solve_jit(p, U, VP, CFG, SOLVER)
         U, X, s_guess = sol.U, sol.X, p.lin[:, 4]
         sols.append(sol)
     return p, sols
@@ -76,7 +77,7 @@ def closed_loop(track, x0, steps):
         if t > 0:
             X_guess, s_guess = mpc.shift(sol.X), mpc.shift(p.lin[:, 4])
             p = make_params(track, x, u_applied, X_guess, s_guess, NO_REF)
-            sol = jmpc.solve_jit(p, mpc.shift(sol.U), VP, CFG, SOLVER)
+            sol = solvers.solve_jit(p, mpc.shift(sol.U), VP, CFG, SOLVER)
         u_applied = sol.U[0]
         x = plant(x, u_applied, VP, CFG.dt, CFG.substeps)
         xs.append(x)
@@ -97,57 +98,6 @@ def straight_run():
     track = straight_track()
     xs, sols, params = closed_loop(track, state(10.0, 0.0, 0.0, 20.0), 60)
     return track, xs, sols, params
-
-
-# --- the problem ------------------------------------------------------------------------------------------
-
-
-def test_merit_equals_total_cost_with_every_term_active():
-    cfg = mpc.ego_config(avoid_nodes=12)
-    track = circle_track()
-    rng = np.random.default_rng(0)
-    x0 = state(R_CIRCLE - 1.0, 2.0, math.pi / 2, 24.0)
-    U = jnp.asarray(rng.uniform(-1, 1, (N, 2)) * [0.15, 30.0], jnp.float32)
-    X = jmpc.rollout(x0, U, VP, cfg)
-    lin = mpc.track_frames(track, X, jnp.linspace(0.0, 70.0, N + 1))
-    # The other car sits on the plan (avoidance active at early and late nodes; only <= 12 count).
-    other = jnp.concatenate([X[:, :3] + jnp.array([1.0, 0.5, 0.0]), jnp.ones((N + 1, 1))], axis=1)
-    ref = jnp.stack([jnp.array([X[k, 0] + 2.0, X[k, 1] - 1.0, 1.0, 1.0, 1.0]) for k in cfg.ref_nodes])
-    # v_term below the terminal speed: the terminal speed penalty J_term is active too.
-    v_term = jnp.asarray(float(X[N, 3]) - 3.0, jnp.float32)
-    p = mpc.MPCParams(x0=x0, u_prev=jnp.array([0.05, -3.0]), lin=lin, other=other, ref=ref, v_term=v_term)
-    J, P = jax.jit(jmpc.merit_terms, static_argnums=(4, 5))(X, U / jmpc.input_scale(VP), p, VP, cfg, SOLVER)
-    expected = jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p, VP, cfg)
-    assert float(J) == pytest.approx(float(expected), rel=1e-5, abs=1e-3)
-    # ... and the avoidance, reference and terminal terms really contributed.
-    p_off = p.replace(other=other.at[:, 3].set(0.0), ref=ref.at[:, 4].set(0.0), v_term=None)
-    assert (
-        abs(float(expected) - float(jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p_off, VP, cfg))) > 1.0
-    )
-    assert float(P) >= 0.0
-
-
-def test_rk4_jacobian_matches_finite_differences_of_rk4_step():
-    """Chain-rule Jacobian (float32 JAX) against central differences of vehicle.rk4_step in float64 NumPy."""
-    rng = np.random.default_rng(1)
-    jac = jax.jit(lambda x, u: jmpc.rk4_jacobian(x, u, VP, CFG))
-    stages = jax.jit(lambda x, u: jmpc._rk4_stages(x, u, VP, CFG)[0])
-    h = 1e-6
-    for _ in range(4):
-        x = np.array([0.0, 0.0, 0.3, rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.4, 0.4),
-                      rng.uniform(-0.1, 0.1), rng.uniform(-8, 3)])  # fmt: skip
-        u = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-30, 30)])
-        w = np.concatenate([x, u])
-
-        def step(w):
-            return vehicle.rk4_step(w[:8], w[8:], VP, CFG.dt, CFG.substeps)
-
-        fd = np.stack([(step(w + h * e) - step(w - h * e)) / (2 * h) for e in np.eye(10)], axis=1)
-        A, B = jac(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32))
-        np.testing.assert_allclose(np.concatenate([A, B], axis=1), fd, rtol=2e-3, atol=2e-4)
-        # The stage-point integrator is vehicle.rk4_step.
-        np.testing.assert_allclose(stages(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)),
-                                   step(w), rtol=1e-5, atol=1e-4)  # fmt: skip
 
 
 # --- solver invariants ------------------------------------------------------------------------------------
@@ -174,12 +124,12 @@ def test_cold_start_lowers_merit_monotonically_and_respects_input_bounds():
 def test_non_finite_inputs_are_contained():
     track = straight_track()
     x0 = state(10.0, 0.0, 0.0, 20.0)
-    X = jmpc.rollout(x0, jnp.zeros((N, 2)), VP, CFG)
+    X = solvers.core.rollout(x0, jnp.zeros((N, 2)), VP, CFG)
     p = make_params(track, x0, jnp.zeros(2), X, 10.0 + 2.0 * jnp.arange(N + 1), NO_REF)
     U_bad = jnp.zeros((N, 2)).at[3, 0].set(jnp.nan).at[7, 1].set(jnp.inf)
-    sol = jmpc.solve_jit(p, U_bad, VP, CFG, SOLVER)
+    sol = solvers.solve_jit(p, U_bad, VP, CFG, SOLVER)
     assert bool(sol.finite) and np.all(np.isfinite(sol.U))
-    sol = jmpc.solve_jit(p.replace(x0=x0.at[4].set(jnp.nan)), jnp.zeros((N, 2)), VP, CFG, SOLVER)
+    sol = solvers.solve_jit(p.replace(x0=x0.at[4].set(jnp.nan)), jnp.zeros((N, 2)), VP, CFG, SOLVER)
     assert not bool(sol.finite)
     assert np.all(np.isfinite(sol.U)) and np.all(
         np.abs(np.asarray(sol.U)) <= [VP.steer_rate_max, VP.jerk_max]
@@ -188,12 +138,12 @@ def test_non_finite_inputs_are_contained():
 
 def test_compiles_once_for_different_params(straight_run):
     track, xs, sols, params = straight_run
-    jmpc.solve_jit(params[0], sols[0].U, VP, CFG, SOLVER)
-    size = jmpc.solve_jit._cache_size()
+    solvers.solve_jit(params[0], sols[0].U, VP, CFG, SOLVER)
+    size = solvers.solve_jit._cache_size()
     for p, s in zip(params[1:4], sols[1:4]):
         p2 = p.replace(x0=p.x0 + 0.1, ref=p.ref.at[:, 4].set(1.0))
-        jmpc.solve_jit(p2, s.U, vehicle.ego_params(mu_f=1.2), CFG, SOLVER)
-    assert jmpc.solve_jit._cache_size() == size
+        solvers.solve_jit(p2, s.U, vehicle.ego_params(mu_f=1.2), CFG, SOLVER)
+    assert solvers.solve_jit._cache_size() == size
 
 
 # --- closed loop -------------------------------------------------------------------------------------------
@@ -258,12 +208,12 @@ def test_multipliers_drive_a_violated_constraint_towards_zero_where_the_penalty_
         lambda s: jnp.concatenate([jnp.stack(track_lib.frenet_to_cartesian(track, s, 0.0)), x0[2:]])
     )(s_guess)
     params = make_params(track, x0, jnp.zeros(2, jnp.float32), X_guess, s_guess, NO_REF)
-    weak = jmpc.SolverConfig(w_penalty=10.0)
-    al = jmpc.SolverConfig(w_penalty=10.0, multipliers=True)
-    solve_weak = jax.jit(lambda U: jmpc.solve(params, U, VP, CFG, weak))
-    solve_al = jax.jit(lambda U, lam: jmpc.solve(params, U, VP, CFG, al, lam))
+    weak = solvers.core.SolverConfig(w_penalty=10.0)
+    al = solvers.core.SolverConfig(w_penalty=10.0, multipliers=True)
+    solve_weak = jax.jit(lambda U: solvers.solve(params, U, VP, CFG, weak))
+    solve_al = jax.jit(lambda U, lam: solvers.solve(params, U, VP, CFG, al, lam))
     U_w = U_a = jnp.zeros((N, 2), jnp.float32)
-    lam = jnp.zeros((N, jmpc.NUM_CONSTRAINTS), jnp.float32)
+    lam = jnp.zeros((N, solvers.core.NUM_CONSTRAINTS), jnp.float32)
     for i in range(16):
         sw, sa = solve_weak(U_w), solve_al(U_a, lam)
         if i == 0:
@@ -285,12 +235,18 @@ def test_multipliers_drive_a_violated_constraint_towards_zero_where_the_penalty_
 def test_friction_weight_scales_only_the_friction_rows_of_the_penalty():
     x = state(0.0, 0.0, 0.0, 30.0).at[4].set(6.0)  # a sideslip: slip-angle rows violated
     lin = jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5], jnp.float32)  # edges 0.5 m away: edge rows violated
-    g = jmpc.constraint_values(x, lin, VP, CFG)
-    assert float(jnp.max(g[: jmpc.NUM_FRICTION])) > 0 and float(jnp.max(g[jmpc.NUM_FRICTION :])) > 0
-    p1 = jmpc.constraint_penalty(x, lin, VP, CFG, jmpc.SolverConfig())
-    p10 = jmpc.constraint_penalty(x, lin, VP, CFG, jmpc.SolverConfig(friction_weight=10.0))
+    g = solvers.core.constraint_values(x, lin, VP, CFG)
+    assert (
+        float(jnp.max(g[: solvers.core.NUM_FRICTION])) > 0
+        and float(jnp.max(g[solvers.core.NUM_FRICTION :])) > 0
+    )
+    p1 = solvers.ilqr.constraint_penalty(x, lin, VP, CFG, solvers.core.SolverConfig())
+    p10 = solvers.ilqr.constraint_penalty(x, lin, VP, CFG, solvers.core.SolverConfig(friction_weight=10.0))
     viol = np.maximum(np.asarray(g), 0.0)
-    fric, rest = np.sum(viol[: jmpc.NUM_FRICTION] ** 2), np.sum(viol[jmpc.NUM_FRICTION :] ** 2)
-    w = jmpc.SolverConfig().w_penalty
+    fric, rest = (
+        np.sum(viol[: solvers.core.NUM_FRICTION] ** 2),
+        np.sum(viol[solvers.core.NUM_FRICTION :] ** 2),
+    )
+    w = solvers.core.SolverConfig().w_penalty
     np.testing.assert_allclose(float(p1), w * (fric + rest), rtol=1e-5)
     np.testing.assert_allclose(float(p10), w * (100.0 * fric + rest), rtol=1e-5)

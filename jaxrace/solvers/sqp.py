@@ -1,21 +1,20 @@
-"""SQP real-time iteration for the Spatial Envelope MPC: condensed QP, solved by ADMM (training's MPC option).
+"""SQP real-time iteration for the Spatial Envelope MPC: condensed QP, solved by ADMM or an interior point
+method; ``SolverConfig(method="sqp")`` of :func:`jaxrace.solvers.solve`, the training env's solver.
 
-The same problem as :mod:`jaxrace.jmpc` (:func:`jaxrace.mpc.total_cost`, the RK4 single-track model, the
-constraints of :func:`jaxrace.jmpc.constraint_values`, the input bounds), the same entry point and
-:class:`jaxrace.jmpc.JSolution`; chosen by ``SolverConfig(method="sqp")``. Where the iLQR prices the
-constraints by a penalty, each SQP iteration here solves a QP that holds their linearisation:
+The problem and its pieces are :mod:`jaxrace.solvers.core`'s. Where the iLQR (:mod:`jaxrace.solvers.ilqr`)
+prices the constraints by a penalty, each SQP iteration here solves a QP that holds their linearisation:
 
-* **Linearise** along the rollout ``X̄`` of the warm start ``V̄`` (scaled inputs ``v = u / u_max``): the
-  augmented dynamics ``z_{k+1} = A_k z_k + B_k v_k`` (``z = [x, v_prev]``, :func:`jaxrace.jmpc.rk4_jacobian`),
-  the stage costs' gradients and Hessians (``jax.hessian``), the constraints ``c_k + G_k dx_k <= 0`` at nodes
-  1..N (rows weighted as in :func:`jaxrace.jmpc.row_weights`).
+* **Linearise** along the rollout ``X̄`` of the warm start ``V̄`` (scaled inputs ``v = u / u_max``,
+  :func:`jaxrace.solvers.core.local_model`): the augmented dynamics ``z_{k+1} = A_k z_k + B_k v_k``
+  (``z = [x, v_prev]``), the stage costs' gradients and Hessians (``jax.hessian``), the constraints
+  ``c_k + G_k dx_k <= 0`` at nodes 1..N (rows weighted as in :func:`jaxrace.solvers.core.row_weights`).
 * **Convexify.** Every cost term depends on the position ``(px, py)`` (tube, avoidance, progress, J_ref),
   on ``vx`` (terminal speed, a ``max(0, .)^2``) or on the inputs (quadratic). The position block of each
   node's Hessian is projected onto the PSD cone in closed form (eigenvalues clipped at 0), the ``vx`` entry
   clipped at 0: the rest of the Hessian is already convex. A Levenberg-Marquardt term
   ``sqp_reg I + sqp_reg_rel diag(H)`` on the condensed Hessian keeps the step inside the region where the
   linearisation holds (the relative part scales with each input's own curvature: with the absolute term
-  alone the late inputs, whose curvature is small, barely moved and the plan's tail stayed infeasible).
+  alone the late inputs, whose curvature is small, barely move and the plan's tail stays infeasible).
 * **Condense** onto the ``2N`` input increments: ``dz_k = S_k dv`` with ``S_0 = 0``,
   ``S_{k+1} = A_k S_k + B_k E_k`` (``E_k`` selects ``dv_k``); the condensed Hessian is assembled from the
   stage Hessians' structure (:func:`condensed_hessian`: curvature in the positions and the inputs only), so
@@ -29,19 +28,20 @@ constraints by a penalty, each SQP iteration here solves a QP that holds their l
   matrix ``H + sigma I + rho A^T A`` is factored once per SQP iteration and ``qp_iterations`` cheap
   iterations follow (over-relaxation ``admm_alpha``); the ``z``-update is the proximal map of ``phi`` on a
   constraint row and the projection onto the box on an input row. The dual variables of the constraint rows
-  are returned in :attr:`JSolution.multipliers` (per unit of the weighted constraint) and, shifted with the
-  plan as the env does for the iLQR's multipliers, warm-start the next solve.
+  are returned in :attr:`~jaxrace.solvers.core.JSolution.multipliers` (per unit of the weighted constraint)
+  and, shifted with the plan as the env does, warm-start the next solve.
 * **or an interior point method** (``SolverConfig(qp_solver="ipm")``, :func:`qp_ipm`): Mehrotra's
   predictor-corrector on the QP with one elastic variable per row, ``ipm_iterations`` Newton steps with one
   ``2N x 2N`` Cholesky factor each. Dearer per QP than the ADMM's budget, but at its optimum on the problems
   where 50 ADMM iterations stop far from it (README, Benchmarks); it takes no warm start.
 * **Step.** The QP's ``dv`` is applied as ``v̄ + alpha dv`` for every ``alpha`` of
-  :attr:`SolverConfig.line_search` and rolled out through the nonlinear RK4 model (inputs clipped to
-  :func:`jaxrace.jmpc.input_box`, as the iLQR's forward pass); the candidate with the lowest merit
-  ``J + sum phi(c)`` wins if it lowers the merit, otherwise the iterate stays. With several
-  :attr:`jaxrace.jmpc.SolverConfig.trust_scales` the QP is solved once per scale of the Levenberg-Marquardt
-  term (``vmap``) and the candidates of all of them compete. ``iterations`` SQP iterations
-  per call (1 is the classical real-time iteration).
+  :attr:`~jaxrace.solvers.core.SolverConfig.line_search` and rolled out through the nonlinear RK4 model
+  (inputs clipped to :func:`jaxrace.solvers.core.input_box`, :func:`jaxrace.solvers.core.clipped_rollout`);
+  the candidate with the lowest merit ``J + sum phi(c)`` wins if it lowers the merit
+  (:func:`jaxrace.solvers.core.choose`), otherwise the iterate stays. With several
+  :attr:`~jaxrace.solvers.core.SolverConfig.trust_scales` the QP is solved once per scale of the
+  Levenberg-Marquardt term (``vmap``) and the candidates of all of them compete. ``iterations`` SQP
+  iterations per call (1 is the classical real-time iteration).
 """
 
 from __future__ import annotations
@@ -49,28 +49,27 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxrace import jmpc, mpc, vehicle
+from jaxrace import mpc, vehicle
+from jaxrace.solvers import core
 
 NX, NU = vehicle.STATE_DIM, vehicle.INPUT_DIM
-NUM_DUALS = jmpc.NUM_CONSTRAINTS + NU  # per node: the constraint rows, then the two input-box rows
 
 
-def exact_penalty(c, solver):
+def exact_penalty(c, solver: core.SolverConfig):
     """``phi(c) = l1 max(0, c) + q/2 max(0, c)^2`` elementwise, the QP's and the merit's constraint price."""
     viol = jnp.maximum(c, 0.0)
     return solver.l1_weight * viol + 0.5 * solver.w_penalty * viol * viol
 
 
-def merit_terms(X, V, params, vp, cfg, solver):
-    """``(J, P)``: the objective of :func:`jaxrace.mpc.total_cost` (node by node, as
-    :func:`jaxrace.jmpc.merit_terms`) and the exact penalty ``sum phi(w_j g_j)`` over nodes 1..N."""
-    J, _ = jmpc.merit_terms(X, V, params, vp, cfg, solver, None)
-    w = jmpc.row_weights(solver, X.dtype)
-    c = w * jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
+def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig):
+    """``(J, P)``: :func:`jaxrace.solvers.core.objective` and the exact penalty ``sum phi(w_j g_j)`` over
+    nodes 1..N. ``X`` (N+1, 8), ``V`` (N, 2) scaled inputs."""
+    J = core.objective(X, V, params, vp, cfg)
+    c = core.row_weights(solver, X.dtype) * core.node_constraints(X, params, vp, cfg)
     return J, jnp.sum(exact_penalty(c, solver))
 
 
-def _psd2(h):
+def psd2(h):
     """Projection of a symmetric 2 x 2 matrix onto the PSD cone (eigenvalues clipped at 0), in closed form:
     with eigenvalues ``l1 >= l2``, ``h - l2 I = (l1 - l2) v1 v1^T``, so for ``l2 < 0 < l1`` the projection
     ``l1 v1 v1^T`` is ``l1 (h - l2 I) / (l1 - l2)``."""
@@ -87,7 +86,7 @@ def convexify(h):
     """The stage Hessian ``h`` (state first) with its position block ``[0:2, 0:2]`` projected onto the PSD cone
     and its ``vx`` entry clipped at 0 (module docstring)."""
     h = 0.5 * (h + h.T)
-    h = h.at[0:2, 0:2].set(_psd2(h[0:2, 0:2]))
+    h = h.at[0:2, 0:2].set(psd2(h[0:2, 0:2]))
     return h.at[3, 3].set(jnp.maximum(h[3, 3], 0.0))
 
 
@@ -97,8 +96,7 @@ STAGE_CURVED_STATES = 2  # the stage costs' state curvature sits in (px, py): mo
 def condensed_hessian(S, hs):
     """``sum_k T_k^T h_k T_k`` over the stages k = 0..N-1, ``T_k = d w_k / d dv = [S_k; E_k]``, from the
     sensitivities ``S`` (N+1, 10, 2N) and the stage Hessians ``hs`` (N, 12, 12) in ``w_k = [x_k, v_{k-1},
-    v_k]``, using their structure (the dense 12-row triple product took about 0.6 ms of the 1.45 ms
-    linearisation per problem, vmapped over 64 problems on a 2-core CPU):
+    v_k]``, using their structure (cheaper than the dense 12-row triple product):
 
     * every stage cost is a state cost plus :func:`jaxrace.mpc.input_cost`, so ``h_k`` has no state-input
       cross terms, and its state block is nonzero in ``(px, py)`` only (the tube, avoidance and J_ref terms;
@@ -107,7 +105,7 @@ def condensed_hessian(S, hs):
       so the input part is block-tridiagonal: diagonal block ``j`` is ``h_j[vv] + h_{j+1}[v_prev v_prev]``,
       the block right of it ``h_{j+1}[v_prev v]``.
 
-    ``tests/test_sqp.py`` checks it against the dense product on real problems."""
+    ``tests/test_solvers_sqp.py`` checks it against the dense product on real problems."""
     N = hs.shape[0]
     p = STAGE_CURVED_STATES
     Sp = S[:N, :p]  # (N, 2, 2N)
@@ -124,17 +122,13 @@ def condensed_hessian(S, hs):
     return H + Hin
 
 
-def _linearise(X, V, params, scale, vp, cfg, solver):
-    """The condensed QP at (X, V): ``H`` (2N, 2N), ``g`` (2N,), constraint rows ``Ca`` (N, 14, 2N) and values
-    ``c`` (N, 14) (weighted), for nodes 1..N."""
+def linearise(X, V, params: mpc.MPCParams, scale, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig):
+    """The condensed QP at (X, V) (module docstring): ``H`` (2N, 2N), ``g`` (2N,), constraint rows ``Ca``
+    (N, 14, 2N) and values ``c`` (N, 14) (weighted), for nodes 1..N."""
     N = cfg.horizon
-    d = jmpc.AUG_DIM
+    d = core.AUG_DIM
     dtype = X.dtype
-    node = jmpc._node_data(params, cfg)
-    Ax, Bx = jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, vp, cfg))(X[:N], V)
-    Bx = Bx * scale
-    A = jnp.zeros((N, d, d), dtype).at[:, :NX, :NX].set(Ax)
-    B = jnp.concatenate([Bx, jnp.broadcast_to(jnp.eye(NU, dtype=dtype), (N, NU, NU))], axis=1)
+    m = core.local_model(X, V, params, scale, vp, cfg, solver, curvature=convexify)
 
     # Sensitivities S_k = d z_k / d dv (N+1, 10, 2N).
     n = NU * N
@@ -145,39 +139,14 @@ def _linearise(X, V, params, scale, vp, cfg, solver):
         S_next = A_k @ S + B_k @ E_k
         return S_next, S_next
 
-    _, S_rest = jax.lax.scan(sens, jnp.zeros((d, n), dtype), (A, B, E))
+    _, S_rest = jax.lax.scan(sens, jnp.zeros((d, n), dtype), (m.A, m.B, E))
     S = jnp.concatenate([jnp.zeros((1, d, n), dtype), S_rest], axis=0)
 
-    W = jmpc._stage_inputs(X, V, params.u_prev / scale)
-
-    def stage(w, nd):
-        return jmpc._stage_cost(w, nd, params.ref, scale, vp, cfg)
-
-    nodes = jmpc._take(node, slice(0, N))
-    gs = jax.vmap(jax.grad(stage))(W, nodes)  # (N, 12)
-    hs = jax.vmap(lambda w, nd: convexify(jax.hessian(stage)(w, nd)))(W, nodes)  # (N, 12, 12)
-
-    def term(x):
-        return jmpc._terminal_cost(
-            x, jmpc._take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
-        )
-
-    gN = jax.grad(term)(X[N])
-    hN = convexify(jax.hessian(term)(X[N]))
-
     T = jnp.concatenate([S[:N], E], axis=1)  # (N, 12, 2N): d w_k / d dv
-    H = condensed_hessian(S, hs) + S[N, :NX].T @ hN @ S[N, :NX]
-    g = jnp.einsum("kai,ka->i", T, gs) + S[N, :NX].T @ gN
-
-    w = jmpc.row_weights(solver, dtype)
-
-    def cons(x, ln):
-        return w * jmpc.constraint_values(x, ln, vp, cfg)
-
-    c = jax.vmap(cons)(X[1:], params.lin[1:])  # (N, 14)
-    G = jax.vmap(jax.jacfwd(cons))(X[1:], params.lin[1:])  # (N, 14, 8)
-    Ca = jnp.einsum("kjx,kxi->kji", G, S[1:, :NX])  # (N, 14, 2N)
-    return 0.5 * (H + H.T), g, Ca, c
+    H = condensed_hessian(S, m.hs) + S[N, :NX].T @ m.hN @ S[N, :NX]
+    g = jnp.einsum("kai,ka->i", T, m.gs) + S[N, :NX].T @ m.gN
+    Ca = jnp.einsum("kjx,kxi->kji", m.G, S[1:, :NX])  # (N, 14, 2N)
+    return 0.5 * (H + H.T), g, Ca, m.c
 
 
 def qp_admm(H, g, Ca, c, lo, hi, y_rows, y_box, solver):
@@ -345,106 +314,83 @@ def qp_ipm(H, g, Ca, c, lo, hi, solver):
     return D * x, z, (zh - zl) / D, gap
 
 
-def solve(params, U_warm, vp, cfg: mpc.MPCConfig, solver, lam=None) -> jmpc.JSolution:
-    """:func:`jaxrace.jmpc.solve`'s contract with the SQP real-time iteration (module docstring). ``lam``:
-    (N, :data:`NUM_DUALS`) duals of the previous solve (shifted), or None for zeros."""
-    N = cfg.horizon
-    if U_warm.shape != (N, NU):
-        raise ValueError(f"U_warm has shape {U_warm.shape}, expected (horizon, 2) = ({N}, 2)")
-    dtype = params.x0.dtype
-    scale = jmpc.input_scale(vp).astype(dtype)
-    x0 = params.x0
-    v_prev = params.u_prev.astype(dtype) / scale
-    V_warm = jnp.where(jnp.isfinite(U_warm), U_warm, 0.0).astype(dtype) / scale
-    zeros_k = jnp.zeros((N, NU), dtype)
-    zeros_K = jnp.zeros((N, NU, jmpc.AUG_DIM), dtype)
-    X_nan = jnp.zeros((N + 1, NX), dtype)
-    X0, V0 = jmpc._forward(0.0, X_nan, V_warm, zeros_k, zeros_K, x0, v_prev, scale, vp, cfg)
-    J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver)
-    shape = (N, NUM_DUALS)
-    if lam is None:
-        lam = jnp.zeros(shape, dtype)
-    elif lam.shape != shape:
-        raise ValueError(f"lam has shape {lam.shape}, expected (horizon, NUM_DUALS) = {shape}")
-    lam = jnp.where(jnp.isfinite(lam), lam, 0.0).astype(dtype)
-    alphas = jnp.asarray(solver.line_search, dtype)
-    trust = jnp.asarray(solver.trust_scales, dtype)
-    inf = jnp.asarray(jnp.inf, dtype)
-    ncon = jmpc.NUM_CONSTRAINTS
+def solve(
+    params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig, lam=None
+) -> core.JSolution:
+    """:func:`jaxrace.solvers.solve` with ``solver.iterations`` SQP iterations (module docstring). ``lam``:
+    (N, ``NUM_DUALS``) QP duals of the previous solve (shifted), or None for zeros; non-finite entries are
+    taken as 0."""
+    with jax.named_scope("sqp_solve"):
+        N = cfg.horizon
+        scale, v_prev, X0, V0 = core.warm_start(params, U_warm, vp, cfg)
+        dtype = params.x0.dtype
+        x0 = params.x0
+        J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver)
+        shape = (N, core.NUM_DUALS)
+        if lam is None:
+            lam = jnp.zeros(shape, dtype)
+        elif lam.shape != shape:
+            raise ValueError(f"lam has shape {lam.shape}, expected (horizon, NUM_DUALS) = {shape}")
+        lam = jnp.where(jnp.isfinite(lam), lam, 0.0).astype(dtype)
+        alphas = jnp.asarray(solver.line_search, dtype)
+        trust = jnp.asarray(solver.trust_scales, dtype)
+        inf = jnp.asarray(jnp.inf, dtype)
+        ncon = core.NUM_CONSTRAINTS
 
-    def iteration(carry, _):
-        X, V, J, P, lam, n_acc, _, res = carry
-        H, g, Ca, c = _linearise(X, V, params, scale, vp, cfg, solver)
-        reg = solver.sqp_reg * jnp.eye(H.shape[0], dtype=dtype) + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
-        lo = (-1.0 - V).reshape(-1)
-        hi = (1.0 - V).reshape(-1)
-        y_rows = jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1)
-        y_box = lam[:, ncon:].reshape(-1)
+        def iteration(carry, _):
+            X, V, J, P, lam, n_acc, _, res = carry
+            H, g, Ca, c = linearise(X, V, params, scale, vp, cfg, solver)
+            eye = jnp.eye(H.shape[0], dtype=dtype)
+            reg = solver.sqp_reg * eye + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
+            lo = (-1.0 - V).reshape(-1)
+            hi = (1.0 - V).reshape(-1)
+            y_rows = jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1)
+            y_box = lam[:, ncon:].reshape(-1)
 
-        def qp(t):
-            args = (H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi)
-            if solver.qp_solver == "ipm":
-                return qp_ipm(*args, solver)
-            return qp_admm(*args, y_rows, y_box, solver)
+            def qp(t):
+                args = (H + t * reg, g, Ca.reshape(N * ncon, -1), c.reshape(-1), lo, hi)
+                if solver.qp_solver == "ipm":
+                    return qp_ipm(*args, solver)
+                return qp_admm(*args, y_rows, y_box, solver)
 
-        # One QP per trust scale. A single one is called directly: under an outer vmap (the env's lanes)
-        # a vmap over a size-1 axis made the ADMM's matrix-vector products about 2x slower on XLA:CPU.
-        if trust.shape[0] == 1:
-            dvs, yrs, ybs, ress = (a[None] for a in qp(trust[0]))
-        else:
-            dvs, yrs, ybs, ress = jax.vmap(qp)(trust)
-        zk, zK = zeros_k, zeros_K
+            # One QP per trust scale. A single one is called directly: under an outer vmap (the env's lanes)
+            # a vmap over a size-1 axis made the ADMM's matrix-vector products markedly slower on XLA:CPU.
+            if trust.shape[0] == 1:
+                dvs, yrs, ybs, ress = (a[None] for a in qp(trust[0]))
+            else:
+                dvs, yrs, ybs, ress = jax.vmap(qp)(trust)
 
-        def cand(dv, a):
-            return jmpc._forward(0.0, X, V + a * dv.reshape(N, NU), zk, zK, x0, v_prev, scale, vp, cfg)
+            def cand(dv, a):
+                return core.clipped_rollout(X, V + a * dv.reshape(N, NU), x0, v_prev, scale, vp, cfg)
 
-        # Candidates (trust scale, step length), flattened trust-major, in one vmap.
-        na = alphas.shape[0]
-        Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
-        Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
-        Mc = Jc + Pc
-        good = (
-            jnp.isfinite(Mc) & jnp.all(jnp.isfinite(Xc), axis=(1, 2)) & jnp.all(jnp.isfinite(Vc), axis=(1, 2))
+            # Candidates (trust scale, step length), flattened trust-major, in one vmap.
+            na = alphas.shape[0]
+            Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
+            Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+            best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
+            q = best // na  # the winning candidate's QP
+            dv, yr, yb = dvs[q], yrs[q], ybs[q]
+            lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
+            Hq = H + trust[q] * reg
+            pred = g @ dv + 0.5 * dv @ (Hq @ dv)
+            carry = (
+                jnp.where(accept, Xc[best], X),
+                jnp.where(accept, Vc[best], V),
+                jnp.where(accept, Jc[best], J),
+                jnp.where(accept, Pc[best], P),
+                jnp.where(jnp.isfinite(lam_new), lam_new, 0.0),
+                n_acc + accept.astype(jnp.int32),
+                jnp.where(jnp.isfinite(pred), -pred, inf),
+                jnp.maximum(res, jnp.where(jnp.isfinite(ress[q]), ress[q], inf)),
+            )
+            return carry, carry[2] + carry[3]
+
+        init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
+        (X, V, J, P, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
+            iteration, init, None, length=solver.iterations, unroll=solver.iterations == 1
         )
-        Mc = jnp.where(good, Mc, inf)
-        best = jnp.argmin(Mc)
-        accept = Mc[best] < J + P
-        q = best // alphas.shape[0]  # the winning candidate's QP
-        dv, yr, yb = dvs[q], yrs[q], ybs[q]
-        lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
-        Hq = H + trust[q] * reg
-        pred = g @ dv + 0.5 * dv @ (Hq @ dv)
-        carry = (
-            jnp.where(accept, Xc[best], X),
-            jnp.where(accept, Vc[best], V),
-            jnp.where(accept, Jc[best], J),
-            jnp.where(accept, Pc[best], P),
-            jnp.where(jnp.isfinite(lam_new), lam_new, 0.0),
-            n_acc + accept.astype(jnp.int32),
-            jnp.where(jnp.isfinite(pred), -pred, inf),
-            jnp.maximum(res, jnp.where(jnp.isfinite(ress[q]), ress[q], inf)),
+        g_sol = core.node_constraints(X, params, vp, cfg)
+        history = jnp.concatenate([(J0 + P0)[None], merits])
+        return core.package(
+            X, V, J, P, g_sol, scale, n_acc, jnp.abs(expected), history, lam_out, qp_res, solver
         )
-        return carry, carry[2] + carry[3]
-
-    init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
-    (X, V, J, P, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
-        iteration, init, None, length=solver.iterations, unroll=solver.iterations == 1
-    )
-    U = V * scale
-    g_sol = jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, vp, cfg))(X[1:], params.lin[1:])
-    viol = jnp.max(jnp.maximum(g_sol, 0.0))
-    finite = jnp.isfinite(J) & jnp.isfinite(P) & jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U))
-    converged = finite & (jnp.abs(expected) <= solver.tol * (1.0 + jnp.abs(J + P)))
-    return jmpc.JSolution(
-        U=U,
-        X=X,
-        cost=J,
-        penalty=P,
-        max_violation=viol,
-        iters=n_acc,
-        converged=converged,
-        finite=finite,
-        merit_history=jnp.concatenate([(J0 + P0)[None], merits]),
-        multipliers=lam_out,
-        qp_residual=qp_res,
-    )

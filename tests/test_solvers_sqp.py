@@ -1,4 +1,4 @@
-"""SQP real-time iteration (jaxrace.sqp): its convexification, its condensed model, its QP solver and the
+"""SQP real-time iteration (jaxrace.solvers.sqp): its convexification, its condensed model, its QP solver and the
 closed loop it drives.
 
 References: numpy's eigendecomposition, finite differences of the RK4 rollout, jax.grad of the objective, a
@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from jaxrace import env as env_lib
-from jaxrace import jmpc, mpc, sqp, vehicle
+from jaxrace import mpc, solvers, vehicle
 from jaxrace import track as track_lib
 
 VP = vehicle.ego_params()
 CFG = mpc.ego_config()
-SOLVER = jmpc.training_config()
+SOLVER = solvers.core.training_config()
 N = CFG.horizon
 HALF_WIDTH = 6.0
 R_CIRCLE = 80.0
@@ -54,12 +54,12 @@ def circle_loop():
     track = circle_track()
     x = circle_state(20.0)
     U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
-    lam = jnp.zeros((N, jmpc.num_multipliers(SOLVER)), jnp.float32)
+    lam = jnp.zeros((N, solvers.core.num_multipliers(SOLVER)), jnp.float32)
     u_prev = jnp.zeros(2, jnp.float32)
     xs, sols, params = [], [], []
     for _ in range(120):
         p = make_params(track, x, u_prev, X, s_guess)
-        sol = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        sol = solvers.solve_jit(p, U, VP, CFG, SOLVER, lam)
         u_prev = sol.U[0]
         x = plant(x, u_prev, VP, CFG.dt, CFG.substeps)
         U, X, s_guess, lam = (
@@ -80,7 +80,7 @@ def warm_starts(circle_loop, steps):
     track, _, sols, params = circle_loop
     x = circle_state(20.0)
     U0, _, _ = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
-    starts = [(params[0], U0, jnp.zeros((N, sqp.NUM_DUALS)))]
+    starts = [(params[0], U0, jnp.zeros((N, solvers.core.NUM_DUALS)))]
     return starts + [
         (params[i], mpc.shift(sols[i - 1].U), env_lib.next_multipliers(sols[i - 1])) for i in steps
     ]
@@ -96,7 +96,7 @@ def test_psd2_is_the_projection_onto_the_psd_cone():
         h = a + a.T
         w, v = np.linalg.eigh(h)
         want = (v * np.maximum(w, 0.0)) @ v.T
-        got = np.asarray(sqp._psd2(jnp.asarray(h, jnp.float32)))
+        got = np.asarray(solvers.sqp.psd2(jnp.asarray(h, jnp.float32)))
         np.testing.assert_allclose(got, want, atol=1e-4 * max(1.0, np.abs(h).max()))
 
 
@@ -104,7 +104,7 @@ def test_convexify_touches_only_the_position_block_and_vx():
     rng = np.random.default_rng(1)
     a = rng.normal(size=(12, 12))
     h = jnp.asarray(a + a.T, jnp.float32)
-    out = np.asarray(sqp.convexify(h))
+    out = np.asarray(solvers.sqp.convexify(h))
     mask = np.ones((12, 12), bool)
     mask[0:2, 0:2] = False
     mask[3, 3] = False
@@ -115,24 +115,26 @@ def test_convexify_touches_only_the_position_block_and_vx():
 def test_condensed_model_is_the_linearisation_of_the_rollout(circle_loop):
     track, _, sols, params = circle_loop
     p, sol = params[60], sols[59]
-    scale = jmpc.input_scale(VP)
+    scale = solvers.core.input_scale(VP)
     V = mpc.shift(sol.U) / scale
-    X = jmpc.rollout(p.x0, V * scale, VP, CFG)
-    H, g, Ca, c = jax.jit(lambda X, V: sqp._linearise(X, V, p, scale, VP, CFG, SOLVER))(X, V)
+    X = solvers.core.rollout(p.x0, V * scale, VP, CFG)
+    H, g, Ca, c = jax.jit(lambda X, V: solvers.sqp.linearise(X, V, p, scale, VP, CFG, SOLVER))(X, V)
     assert np.linalg.eigvalsh(np.asarray(H, np.float64)).min() > -1e-3 * float(jnp.max(jnp.diag(H)))
     # g is the exact gradient of the objective in the scaled inputs.
     grad = jax.jit(
-        jax.grad(lambda V: jmpc.merit_terms(jmpc.rollout(p.x0, V * scale, VP, CFG), V, p, VP, CFG, SOLVER)[0])
+        jax.grad(
+            lambda V: solvers.core.objective(solvers.core.rollout(p.x0, V * scale, VP, CFG), V, p, VP, CFG)
+        )
     )(V)
     np.testing.assert_allclose(np.asarray(g), np.asarray(grad).reshape(-1), rtol=2e-3, atol=1e-2)
     # The constraint rows predict the rollout's constraint change to first order.
     dv = jnp.asarray(np.random.default_rng(2).normal(size=(N, 2)) * 1e-2, jnp.float32)
-    w = jmpc.row_weights(SOLVER)
+    w = solvers.core.row_weights(SOLVER)
 
     @jax.jit
     def cons(V):
-        Xn = jmpc.rollout(p.x0, V * scale, VP, CFG)
-        return w * jax.vmap(lambda x, ln: jmpc.constraint_values(x, ln, VP, CFG))(Xn[1:], p.lin[1:])
+        Xn = solvers.core.rollout(p.x0, V * scale, VP, CFG)
+        return w * jax.vmap(lambda x, ln: solvers.core.constraint_values(x, ln, VP, CFG))(Xn[1:], p.lin[1:])
 
     actual = cons(V + dv) - cons(V)
     predicted = jnp.einsum("kji,i->kj", Ca, dv.reshape(-1))
@@ -143,17 +145,17 @@ def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
     """``condensed_hessian`` uses the stage Hessians' structure (positions and inputs only, no cross terms);
     it must equal the dense ``sum_k T_k^T h_k T_k`` on real problems, and the structure must hold."""
     track, _, sols, params = circle_loop
-    scale = jmpc.input_scale(VP)
+    scale = solvers.core.input_scale(VP)
     for i in (20, 60):
         p, sol = params[i], sols[i - 1]
         V = mpc.shift(sol.U) / scale
-        X = jmpc.rollout(p.x0, V * scale, VP, CFG)
-        node = jmpc._take(jmpc._node_data(p, CFG), slice(0, N))
-        W = jmpc._stage_inputs(X, V, p.u_prev / scale)
+        X = solvers.core.rollout(p.x0, V * scale, VP, CFG)
+        node = solvers.core.take(solvers.core.node_data(p, CFG), slice(0, N))
+        W = solvers.core.stage_inputs(X, V, p.u_prev / scale)
 
         def stage_hessian(w, nd, ref):
-            stage = lambda w_, nd_: jmpc._stage_cost(w_, nd_, ref, scale, VP, CFG)  # noqa: E731
-            return sqp.convexify(jax.hessian(stage)(w, nd))
+            stage = lambda w_, nd_: solvers.core.stage_cost(w_, nd_, ref, scale, VP, CFG)  # noqa: E731
+            return solvers.sqp.convexify(jax.hessian(stage)(w, nd))
 
         hs = np.asarray(jax.jit(jax.vmap(stage_hessian, (0, 0, None)))(W, node, p.ref))
         # The structure: curvature only in (px, py) and the inputs, no cross terms between them.
@@ -163,8 +165,8 @@ def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
         assert np.abs(hs[:, ~mask]).max() == 0.0
         assert np.abs(hs[:, 0:2, 0:2]).max() > 0.0
         # The product against the dense one, with the sensitivities of the rollout.
-        Ax, Bx = jax.jit(jax.vmap(lambda x, v: jmpc.rk4_jacobian(x, v * scale, VP, CFG)))(X[:N], V)
-        S = np.zeros((N + 1, jmpc.AUG_DIM, 2 * N))
+        Ax, Bx = jax.jit(jax.vmap(lambda x, v: solvers.core.rk4_jacobian(x, v * scale, VP, CFG)))(X[:N], V)
+        S = np.zeros((N + 1, solvers.core.AUG_DIM, 2 * N))
         for k in range(N):
             S[k + 1, :8] = np.asarray(Ax[k], np.float64) @ S[k, :8]
             S[k + 1, :8, 2 * k : 2 * k + 2] += np.asarray(Bx[k] * scale, np.float64)
@@ -172,12 +174,14 @@ def test_structured_condensed_hessian_equals_the_dense_product(circle_loop):
         E = np.eye(2 * N).reshape(N, 2, 2 * N)
         T = np.concatenate([S[:N], E], axis=1)
         dense = np.einsum("kai,kab,kbj->ij", T, hs.astype(np.float64), T)
-        got = np.asarray(sqp.condensed_hessian(jnp.asarray(S, jnp.float32), jnp.asarray(hs)), np.float64)
+        got = np.asarray(
+            solvers.sqp.condensed_hessian(jnp.asarray(S, jnp.float32), jnp.asarray(hs)), np.float64
+        )
         np.testing.assert_allclose(got, dense, rtol=1e-4, atol=1e-5 * np.abs(dense).max())
 
 
 def _reference_qp(H, g, A, c, lo, hi, solver):
-    """The QP of :func:`jaxrace.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved exactly by the
+    """The QP of :func:`jaxrace.solvers.sqp.qp_admm` with slacks ``t >= c + A x``, ``t >= 0``, solved exactly by the
     active-set solver qpOASES (CasADi's ``conic``) in the variables ``y = x / D`` (``D = diag(H)^-1/2``).
     (SLSQP stopped with "Positive directional derivative for linesearch" at this optimum on an AMD EPYC,
     though it passed on a Xeon: its verdict differed between the two CPUs.)"""
@@ -212,17 +216,17 @@ def _random_qp(infeasible):
 
 
 def _qp(qp_solver, iterations, H, g, A, c, lo, hi):
-    """``(dv, residual)`` of :func:`jaxrace.sqp.qp_admm` (converged settings, zero duals) or
-    :func:`jaxrace.sqp.qp_ipm` with ``iterations`` iterations, in float32."""
+    """``(dv, residual)`` of :func:`jaxrace.solvers.sqp.qp_admm` (converged settings, zero duals) or
+    :func:`jaxrace.solvers.sqp.qp_ipm` with ``iterations`` iterations, in float32."""
     args = tuple(jnp.asarray(a, jnp.float32) for a in (H, g, A, c, lo, hi))
     if qp_solver == "admm":
         solver = dataclasses.replace(SOLVER, qp_iterations=iterations, admm_rho=1.0)
-        x, _, _, res = sqp.qp_admm(
+        x, _, _, res = solvers.sqp.qp_admm(
             *args, jnp.zeros(len(c), jnp.float32), jnp.zeros(len(g), jnp.float32), solver
         )
     else:
         solver = dataclasses.replace(SOLVER, qp_solver="ipm", ipm_iterations=iterations)
-        x, _, _, res = sqp.qp_ipm(*args, solver)
+        x, _, _, res = solvers.sqp.qp_ipm(*args, solver)
     return np.asarray(x, np.float64), float(res)
 
 
@@ -252,29 +256,29 @@ def test_qp_solvers_solve_the_qp_a_reference_solver_solves(qp_solver, iterations
 
 @jax.jit
 def _qp_objectives(p, U, lam):
-    """The condensed QP of :func:`jaxrace.sqp.solve`'s first iteration from the warm start ``(U, lam)``, solved
+    """The condensed QP of :func:`jaxrace.solvers.sqp.solve`'s first iteration from the warm start ``(U, lam)``, solved
     by 4,000 ADMM iterations (the reference optimum), the 50 of the default (warm-started from ``lam``'s duals,
     as in the solve) and the interior point method: ``(objectives (3,), ipm's dv, ipm's row duals, box lo,
     box hi)``."""
-    ncon = jmpc.NUM_CONSTRAINTS
-    scale = jmpc.input_scale(VP)
+    ncon = solvers.core.NUM_CONSTRAINTS
+    scale = solvers.core.input_scale(VP)
     V = jnp.clip(U / scale, -1.0, 1.0)
-    X = jmpc.rollout(p.x0, V * scale, VP, CFG)
-    H, g, Ca, c = sqp._linearise(X, V, p, scale, VP, CFG, SOLVER)
+    X = solvers.core.rollout(p.x0, V * scale, VP, CFG)
+    H, g, Ca, c = solvers.sqp.linearise(X, V, p, scale, VP, CFG, SOLVER)
     H = H + SOLVER.sqp_reg * jnp.eye(2 * N) + SOLVER.sqp_reg_rel * jnp.diag(jnp.diag(H))
     A, c = Ca.reshape(N * ncon, -1), c.reshape(-1)
     lo, hi = (-1.0 - V).reshape(-1), (1.0 - V).reshape(-1)
     zr, zb = jnp.zeros(N * ncon), jnp.zeros(2 * N)
 
     def obj(dv):
-        return g @ dv + 0.5 * dv @ H @ dv + jnp.sum(sqp.exact_penalty(c + A @ dv, SOLVER))
+        return g @ dv + 0.5 * dv @ H @ dv + jnp.sum(solvers.sqp.exact_penalty(c + A @ dv, SOLVER))
 
-    ref = sqp.qp_admm(
+    ref = solvers.sqp.qp_admm(
         H, g, A, c, lo, hi, zr, zb, dataclasses.replace(SOLVER, qp_iterations=4000, admm_rho=10.0)
     )
     y_rows, y_box = jnp.clip(lam[:, :ncon], 0.0, None).reshape(-1), lam[:, ncon:].reshape(-1)
-    admm = sqp.qp_admm(H, g, A, c, lo, hi, y_rows, y_box, SOLVER)
-    dv, y, _, _ = sqp.qp_ipm(H, g, A, c, lo, hi, dataclasses.replace(SOLVER, qp_solver="ipm"))
+    admm = solvers.sqp.qp_admm(H, g, A, c, lo, hi, y_rows, y_box, SOLVER)
+    dv, y, _, _ = solvers.sqp.qp_ipm(H, g, A, c, lo, hi, dataclasses.replace(SOLVER, qp_solver="ipm"))
     return jnp.stack([obj(ref[0]), obj(admm[0]), obj(dv)]), dv, y, lo, hi
 
 
@@ -304,26 +308,26 @@ def test_solve_keeps_its_invariants(circle_loop):
         assert np.all(np.abs(U[:, 0]) <= VP.steer_rate_max * (1 + 1e-6))
         assert np.all(np.abs(U[:, 1]) <= VP.jerk_max * (1 + 1e-6))
         assert np.all(np.abs(X[:, 6]) <= VP.steer_max + 1e-6)
-        assert bool(s.finite) and s.multipliers.shape == (N, sqp.NUM_DUALS)
-        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= -1e-3)
+        assert bool(s.finite) and s.multipliers.shape == (N, solvers.core.NUM_DUALS)
+        assert np.all(np.asarray(s.multipliers[:, : solvers.core.NUM_CONSTRAINTS]) >= -1e-3)
 
 
 @pytest.mark.slow  # ~45 s compiling a second solver; the IPM is opt-in, its QP is tested above
 def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
-    """``qp_solver="ipm"`` through :func:`jaxrace.jmpc.solve`, three SQP iterations from the circle loop's
+    """``qp_solver="ipm"`` through :func:`jaxrace.solvers.solve`, three SQP iterations from the circle loop's
     warm starts: the merit never rises and falls on the cold start, the inputs stay in their box, the duals of
     the rows are non-negative, the reported duality gap is finite and non-negative."""
     ipm = dataclasses.replace(SOLVER, qp_solver="ipm", iterations=3)
     for k, (p, U, lam) in enumerate(warm_starts(circle_loop, (1, 80))):
-        s = jmpc.solve_jit(p, U, VP, CFG, ipm, lam)
+        s = solvers.solve_jit(p, U, VP, CFG, ipm, lam)
         h = np.asarray(s.merit_history)
         assert np.all(np.diff(h) <= 0.0), h
         if k == 0:
             assert h[-1] < h[0]
         assert bool(s.finite)
         assert np.all(np.abs(np.asarray(s.U)) <= np.array([VP.steer_rate_max, VP.jerk_max]) * (1 + 1e-6))
-        assert s.multipliers.shape == (N, sqp.NUM_DUALS)
-        assert np.all(np.asarray(s.multipliers[:, : jmpc.NUM_CONSTRAINTS]) >= 0.0)
+        assert s.multipliers.shape == (N, solvers.core.NUM_DUALS)
+        assert np.all(np.asarray(s.multipliers[:, : solvers.core.NUM_CONSTRAINTS]) >= 0.0)
         assert 0.0 <= float(s.qp_residual) < np.inf
 
 
@@ -332,10 +336,10 @@ def test_vmap_equals_unbatched(circle_loop):
     unbatched solve of the circle loop lane by lane."""
     starts = warm_starts(circle_loop, (5, 20, 40))[1:]
     P, Uw, L = (jax.tree_util.tree_map(lambda *a: jnp.stack(a), *part) for part in zip(*starts))
-    batched = jax.jit(jax.vmap(jmpc.solve, in_axes=(0, 0, None, None, None, 0)), static_argnums=(3, 4))
+    batched = jax.jit(jax.vmap(solvers.solve, in_axes=(0, 0, None, None, None, 0)), static_argnums=(3, 4))
     out = batched(P, Uw, VP, CFG, SOLVER, L)
     for b, (p, U, lam) in enumerate(starts):
-        single = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        single = solvers.solve_jit(p, U, VP, CFG, SOLVER, lam)
         np.testing.assert_allclose(out.U[b], single.U, rtol=1e-3, atol=1e-4 * 30.0)
         np.testing.assert_allclose(out.multipliers[b], single.multipliers, rtol=1e-3, atol=1e-3)
         assert float(out.cost[b] + out.penalty[b]) == pytest.approx(
@@ -351,15 +355,15 @@ def test_more_trust_scales_never_end_at_a_higher_merit(circle_loop):
     wide = dataclasses.replace(SOLVER, trust_scales=(1.0, 30.0))
     gains = []
     for p, U, lam in warm_starts(circle_loop, (1, 40, 80)):
-        one = jmpc.solve_jit(p, U, VP, CFG, SOLVER, lam)
-        two = jmpc.solve_jit(p, U, VP, CFG, wide, lam)
+        one = solvers.solve_jit(p, U, VP, CFG, SOLVER, lam)
+        two = solvers.solve_jit(p, U, VP, CFG, wide, lam)
         m1, m2 = float(one.cost + one.penalty), float(two.cost + two.penalty)
         assert m2 <= m1 + 1e-4 * (1.0 + abs(m1)), (m1, m2)
         assert np.all(np.diff(np.asarray(two.merit_history)) <= 0.0)
         gains.append(m1 - m2)
     assert max(gains) > 0.0, gains
     with pytest.raises(ValueError, match="trust_scales"):
-        jmpc.SolverConfig(trust_scales=(1.0, 0.0))
+        solvers.core.SolverConfig(trust_scales=(1.0, 0.0))
 
 
 def test_circle_runs_at_the_friction_limited_speed_on_the_track(circle_loop):
@@ -379,8 +383,9 @@ def test_non_finite_state_is_contained():
     x = circle_state(20.0)
     U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     p = make_params(track, x, jnp.zeros(2), X, s_guess)
-    lam = jnp.zeros((N, sqp.NUM_DUALS), jnp.float32)  # as the circle loop passes them: its compiled solve
-    sol = jmpc.solve_jit(p.replace(x0=x.at[4].set(jnp.nan)), U.at[3, 0].set(jnp.nan), VP, CFG, SOLVER, lam)
+    # Duals as the circle loop passes them: its compiled solve.
+    lam = jnp.zeros((N, solvers.core.NUM_DUALS), jnp.float32)
+    sol = solvers.solve_jit(p.replace(x0=x.at[4].set(jnp.nan)), U.at[3, 0].set(jnp.nan), VP, CFG, SOLVER, lam)
     assert not bool(sol.finite)
     assert np.all(np.isfinite(sol.U)) and np.all(
         np.abs(np.asarray(sol.U)) <= [VP.steer_rate_max, VP.jerk_max]
@@ -394,17 +399,17 @@ def test_wrong_multiplier_shape_and_bad_config_are_refused():
     U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     p = make_params(track, x, jnp.zeros(2), X, s_guess)
     with pytest.raises(ValueError, match="NUM_DUALS"):
-        sqp.solve(p, U, VP, CFG, SOLVER, jnp.zeros((N, jmpc.NUM_CONSTRAINTS)))
+        solvers.sqp.solve(p, U, VP, CFG, SOLVER, jnp.zeros((N, solvers.core.NUM_CONSTRAINTS)))
     with pytest.raises(ValueError, match="method"):
-        jmpc.SolverConfig(method="newton")
+        solvers.core.SolverConfig(method="newton")
     with pytest.raises(ValueError, match="admm_alpha"):
-        jmpc.SolverConfig(admm_alpha=2.5)
+        solvers.core.SolverConfig(admm_alpha=2.5)
     with pytest.raises(ValueError, match="qp_iterations"):
-        jmpc.SolverConfig(qp_iterations=0)
+        solvers.core.SolverConfig(qp_iterations=0)
     with pytest.raises(ValueError, match="qp_solver"):
-        jmpc.SolverConfig(qp_solver="qpoases")
+        solvers.core.SolverConfig(qp_solver="qpoases")
     with pytest.raises(ValueError, match="ipm_iterations"):
-        jmpc.SolverConfig(ipm_iterations=0)
+        solvers.core.SolverConfig(ipm_iterations=0)
 
 
 def test_env_carries_duals_of_the_sqp_width():
@@ -414,4 +419,4 @@ def test_env_carries_duals_of_the_sqp_width():
     env = env_lib.RaceEnv(cfg, solve_fn=standin.solve, track_fn=standin.track)
     s = jax.jit(env.reset)(jax.random.PRNGKey(0))
     for car in (s.info["race"].ego, s.info["race"].opp):
-        assert car.lam_warm.shape == (cfg.ego_mpc.horizon, sqp.NUM_DUALS)
+        assert car.lam_warm.shape == (cfg.ego_mpc.horizon, solvers.core.NUM_DUALS)

@@ -1,0 +1,84 @@
+"""The problem both JAX solvers see (jaxrace.solvers.core): its objective and its prediction model's Jacobians.
+
+References: mpc.total_cost (the problem's one definition), central differences of vehicle.rk4_step.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrace import mpc, solvers, vehicle
+from jaxrace import track as track_lib
+
+VP = vehicle.ego_params()
+CFG = mpc.ego_config()
+N = CFG.horizon
+R_CIRCLE = 80.0
+
+
+def circle_track():
+    th = np.linspace(0.0, 2.0 * np.pi, 400, endpoint=False)
+    w = np.full(th.shape, 6.0)
+    return track_lib.from_centerline(R_CIRCLE * np.cos(th), R_CIRCLE * np.sin(th), w, w, closed=True)
+
+
+def state(x, y, psi, v):
+    return jnp.array([x, y, psi, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+
+
+# --- the problem ------------------------------------------------------------------------------------------
+
+
+def test_merit_equals_total_cost_with_every_term_active():
+    cfg = mpc.ego_config(avoid_nodes=12)
+    track = circle_track()
+    rng = np.random.default_rng(0)
+    x0 = state(R_CIRCLE - 1.0, 2.0, math.pi / 2, 24.0)
+    U = jnp.asarray(rng.uniform(-1, 1, (N, 2)) * [0.15, 30.0], jnp.float32)
+    X = solvers.core.rollout(x0, U, VP, cfg)
+    lin = mpc.track_frames(track, X, jnp.linspace(0.0, 70.0, N + 1))
+    # The other car sits on the plan (avoidance active at early and late nodes; only <= 12 count).
+    other = jnp.concatenate([X[:, :3] + jnp.array([1.0, 0.5, 0.0]), jnp.ones((N + 1, 1))], axis=1)
+    ref = jnp.stack([jnp.array([X[k, 0] + 2.0, X[k, 1] - 1.0, 1.0, 1.0, 1.0]) for k in cfg.ref_nodes])
+    # v_term below the terminal speed: the terminal speed penalty J_term is active too.
+    v_term = jnp.asarray(float(X[N, 3]) - 3.0, jnp.float32)
+    p = mpc.MPCParams(x0=x0, u_prev=jnp.array([0.05, -3.0]), lin=lin, other=other, ref=ref, v_term=v_term)
+    V = U / solvers.core.input_scale(VP)
+    J = jax.jit(solvers.core.objective, static_argnums=(4,))(X, V, p, VP, cfg)
+    expected = jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p, VP, cfg)
+    assert float(J) == pytest.approx(float(expected), rel=1e-5, abs=1e-3)
+    # ... and the avoidance, reference and terminal terms really contributed.
+    p_off = p.replace(other=other.at[:, 3].set(0.0), ref=ref.at[:, 4].set(0.0), v_term=None)
+    assert (
+        abs(float(expected) - float(jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p_off, VP, cfg))) > 1.0
+    )
+    P = jax.jit(solvers.merit_terms, static_argnums=(4, 5))(X, V, p, VP, cfg, solvers.core.realtime_config())[
+        1
+    ]
+    assert float(P) >= 0.0
+
+
+def test_rk4_jacobian_matches_finite_differences_of_rk4_step():
+    """Chain-rule Jacobian (float32 JAX) against central differences of vehicle.rk4_step in float64 NumPy."""
+    rng = np.random.default_rng(1)
+    jac = jax.jit(lambda x, u: solvers.core.rk4_jacobian(x, u, VP, CFG))
+    stages = jax.jit(lambda x, u: solvers.core.rk4_stages(x, u, VP, CFG)[0])
+    h = 1e-6
+    for _ in range(4):
+        x = np.array([0.0, 0.0, 0.3, rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.4, 0.4),
+                      rng.uniform(-0.1, 0.1), rng.uniform(-8, 3)])  # fmt: skip
+        u = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-30, 30)])
+        w = np.concatenate([x, u])
+
+        def step(w):
+            return vehicle.rk4_step(w[:8], w[8:], VP, CFG.dt, CFG.substeps)
+
+        fd = np.stack([(step(w + h * e) - step(w - h * e)) / (2 * h) for e in np.eye(10)], axis=1)
+        A, B = jac(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32))
+        np.testing.assert_allclose(np.concatenate([A, B], axis=1), fd, rtol=2e-3, atol=2e-4)
+        # The stage-point integrator is vehicle.rk4_step.
+        np.testing.assert_allclose(stages(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)),
+                                   step(w), rtol=1e-5, atol=1e-4)  # fmt: skip
