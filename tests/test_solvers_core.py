@@ -55,10 +55,10 @@ def test_merit_equals_total_cost_with_every_term_active():
     assert (
         abs(float(expected) - float(jax.jit(mpc.total_cost, static_argnums=(4,))(X, U, p_off, VP, cfg))) > 1.0
     )
-    P = jax.jit(solvers.merit_terms, static_argnums=(4, 5))(X, V, p, VP, cfg, solvers.core.realtime_config())[
-        1
-    ]
-    assert float(P) >= 0.0
+    # Each method's merit adds its constraint price to this J.
+    for solver in (solvers.core.realtime_config(), solvers.core.training_config()):
+        J_m, P = jax.jit(solvers.merit_terms, static_argnums=(4, 5))(X, V, p, VP, cfg, solver)
+        assert float(J_m) == pytest.approx(float(J), rel=1e-6) and float(P) >= 0.0
 
 
 def test_rk4_jacobian_matches_finite_differences_of_rk4_step():

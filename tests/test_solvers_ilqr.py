@@ -146,6 +146,19 @@ def test_compiles_once_for_different_params(straight_run):
     assert solvers.solve_jit._cache_size() == size
 
 
+def test_cost_and_penalty_are_the_merit_of_the_returned_plan(straight_run):
+    """``cost, penalty`` are :func:`jaxrace.solvers.merit_terms` of the plan (the iLQR's quadratic penalty
+    without multipliers)."""
+    _, _, sols, params = straight_run
+    scale = solvers.core.input_scale(VP)
+    merit = jax.jit(lambda X, V, p: solvers.merit_terms(X, V, p, VP, CFG, SOLVER))
+    for i in (0, 10, 30):
+        s = sols[i]
+        J, P = merit(s.X, s.U / scale, params[i])
+        assert float(J) == pytest.approx(float(s.cost), rel=1e-5, abs=1e-3)
+        assert float(P) == pytest.approx(float(s.penalty), rel=1e-4, abs=1e-3)
+
+
 # --- closed loop -------------------------------------------------------------------------------------------
 
 

@@ -312,6 +312,19 @@ def test_solve_keeps_its_invariants(circle_loop):
         assert np.all(np.asarray(s.multipliers[:, : solvers.core.NUM_CONSTRAINTS]) >= -1e-3)
 
 
+def test_cost_and_penalty_are_the_merit_of_the_returned_plan(circle_loop):
+    """``cost, penalty`` are :func:`jaxrace.solvers.merit_terms` of the plan (the SQP's exact penalty), the
+    merit the env ranks the opponent's candidates by."""
+    _, _, sols, params = circle_loop
+    scale = solvers.core.input_scale(VP)
+    merit = jax.jit(lambda X, V, p: solvers.merit_terms(X, V, p, VP, CFG, SOLVER))
+    for i in (0, 30, 90):
+        s = sols[i]
+        J, P = merit(s.X, s.U / scale, params[i])
+        assert float(J) == pytest.approx(float(s.cost), rel=1e-5, abs=1e-3)
+        assert float(P) == pytest.approx(float(s.penalty), rel=1e-4, abs=1e-3)
+
+
 @pytest.mark.slow  # ~45 s compiling a second solver; the IPM is opt-in, its QP is tested above
 def test_solve_with_the_interior_point_qp_keeps_the_invariants(circle_loop):
     """``qp_solver="ipm"`` through :func:`jaxrace.solvers.solve`, three SQP iterations from the circle loop's
