@@ -41,8 +41,8 @@ class EvalArgs:
     Attributes:
       segments: segment ids to run, e.g. ``1-9`` or ``5,6,7`` or ``1-3,8``, or ``all`` (every segment of
         the track).
-      controllers: comma-separated controllers (benchmark, proposed, hold_inside), or ``all``: every one
-        that is available here (``proposed`` needs jaxrace.policy and a policy file).
+      controllers: comma-separated controllers (benchmark, proposed, zero, hold_inside, gate0), or ``all``:
+        every one but gate0 that is available here (proposed and gate0 need a policy file).
       duration: simulated seconds per run [s].
       track: a shipped circuit's name (tracks/<name>.csv) or the path of a TUMFTM CSV; its segments come
         from <name>_segments.csv beside it or, without one, from the curvature rule of jaxrace.segments.
@@ -165,7 +165,7 @@ def check_args(args: EvalArgs, policy_given: bool) -> tuple[list[str], dict]:
             "(or pass the path of a TUMFTM CSV)"
         )
     if args.controllers.strip() == "all":
-        names, explicit = list(registry.CONTROLLERS), False
+        names, explicit = list(registry.DEFAULT_CONTROLLERS), False
     else:
         names, explicit = [n.strip() for n in args.controllers.split(",") if n.strip()], True
         bad = [n for n in names if n not in registry.CONTROLLERS]
@@ -176,8 +176,8 @@ def check_args(args: EvalArgs, policy_given: bool) -> tuple[list[str], dict]:
             )
     run, unavailable = [], {}
     for n in names:
-        if n == "proposed" and not os.path.isfile(args.policy):
-            why = f"controller 'proposed' is unavailable: no trained policy file at {args.policy!r}"
+        if n in registry.POLICY_CONTROLLERS and not os.path.isfile(args.policy):
+            why = f"controller {n!r} is unavailable: no trained policy file at {args.policy!r}"
             if explicit or policy_given:
                 raise BadInput(f"--policy {args.policy!r}: no such file ({why})")
             unavailable[n] = why
@@ -261,7 +261,7 @@ def _main(args: EvalArgs, ctrls: list[str], unavailable: dict) -> int:
     except (trackio.TrackFileError, FileNotFoundError, OSError) as e:
         raise BadInput(f"--track {args.track!r}: {e}") from None
     seg_ids = parse_segments(args.segments, [g.id for g in segs])
-    if "proposed" in ctrls:
+    if any(c in registry.POLICY_CONTROLLERS for c in ctrls):
         _check_policy_file(args.policy)
     for why in unavailable.values():
         print(f"note: {why}", file=sys.stderr)

@@ -309,7 +309,8 @@ def run_duel(
     record_state()
     for t in range(T):
         # --- ego: references, then its MPC against the opponent's constant-speed prediction ---
-        refs = controller.references(x_e, fr_e, fr_o)
+        refs = controller.references(x_e, fr_e, fr_o, ego.warm_plan(x_e))
+        lambda_ref = 0.0 if refs is None else controller.lambda_ref
         if refs is None:
             ref = np.zeros((npts, mpc.REF_DIM))
             ref_xy = np.full((npts, 2), np.nan)
@@ -320,7 +321,7 @@ def run_duel(
             ref_sd = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
         fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
         other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
-        sol_e = ego.step(x_e, u_e, other_e, ref, controller.lambda_ref)
+        sol_e = ego.step(x_e, u_e, other_e, ref, lambda_ref)
         # --- opponent: its MPC against the ego's latest plan (1.0 s preview) ---
         other_o = np.asarray(
             mpc.with_activity(

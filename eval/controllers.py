@@ -2,14 +2,21 @@
 
 * ``benchmark`` — Spatial Envelope MPC without J_ref (``lambda_ref = 0``): the paper's ablation (Sec. III-F).
 * ``proposed`` — J_ref from the trained policy: ``obs -> action -> reference points`` through
-  :func:`jaxrace.observation.build` and :func:`jaxrace.references.action_to_references`, the very mapping
-  training uses. Available only when :mod:`jaxrace.policy` and a policy file exist.
+  :func:`jaxrace.observation.build` and :func:`jaxrace.references.references_for`, the very mapping
+  training uses (the one the policy file names). Available only when :mod:`jaxrace.policy` and a policy file
+  exist.
+* ``gate0`` — the same policy with its J_ref gate forced to 0: the policy runs, its points are dropped, and
+  the ego solves the benchmark's problem. It must match ``benchmark`` bit for bit (a check of the wiring).
+* ``zero`` — the residual mapping's action 0 with the gate open (g = 1): points on the MPC's own shifted
+  plan. What J_ref costs when it asks for nothing new.
 * ``hold_inside`` — a hand-written heuristic policy (not learned): every reference point sits on the inside
-  line of the next corner at the nominal pace, mapped through the same ``action_to_references``. It shows what
-  J_ref does with a plausible but naive strategy; it is never reported as ``proposed``.
+  line of the next corner at the nominal pace, mapped through the paper's mapping. It shows what J_ref does
+  with a plausible but naive strategy; it is never reported as ``proposed``.
 
-Each controller is ``references(x_ego, fr_ego, fr_opp) -> (ref (N_p, 5), s (N_p,), d (N_p,)) or None`` plus
-its ``lambda_ref``; :mod:`eval.closed_loop` calls the ego MPC with them.
+Each controller has ``references(x_ego, fr_ego, fr_opp, plan) -> dict(ref (N_p, 5), s (N_p,), d (N_p,)) or
+None`` (``plan``: the ego MPC's shifted previous plan ``(X (N+1, 8), s (N+1,))``) and a ``lambda_ref``;
+:mod:`eval.closed_loop` solves the ego MPC with them, and with ``lambda_ref = 0`` when there are no points (a
+closed gate gives exactly the benchmark's NLP parameters).
 """
 
 from __future__ import annotations
@@ -59,7 +66,11 @@ def _next_corner_sign(track, s, lookahead, kappa_min):
 
 
 def _refs_fn():
-    return jax.jit(references.action_to_references, static_argnames=("mpc_cfg", "ref_cfg"))
+    return jax.jit(references.references_for, static_argnames=("mpc_cfg", "ref_cfg"))
+
+
+def _np_refs(out: dict) -> dict:
+    return {k: np.asarray(v, np.float64) for k, v in out.items()}
 
 
 class Benchmark:
@@ -68,18 +79,41 @@ class Benchmark:
     name = "benchmark"
     lambda_ref = 0.0
 
-    def references(self, x_ego, fr_ego, fr_opp):
+    def references(self, x_ego, fr_ego, fr_opp, plan=None):
         return None
 
 
+class FixedAction:
+    """A constant action through the residual mapping (``zero``: all offsets 0, the gate open)."""
+
+    def __init__(self, name, track, vp, cfg: mpc.MPCConfig, action=None, ref_cfg=None):
+        self.name = name
+        self.track, self.vp, self.cfg = track, vp, cfg
+        self.ref_cfg = ref_cfg or references.ReferenceConfig()
+        n = references.action_dim(cfg, self.ref_cfg)
+        if action is None:
+            action = np.zeros(n)
+            if self.ref_cfg.gated:
+                action[-1] = 1.0
+        self.action = np.asarray(action, np.float64)
+        self.lambda_ref = cfg.lambda_ref
+        self._refs = _refs_fn()
+
+    def references(self, x_ego, fr_ego, fr_opp, plan):
+        X, s = plan
+        out = self._refs(jnp.asarray(self.action), fr_ego, self.track, X, s, self.cfg, self.ref_cfg, self.vp)
+        return _np_refs(out)
+
+
 class HoldInside:
-    """Heuristic policy: all points at the nominal pace (``ds = 0``) on the inside of the next corner."""
+    """Heuristic policy: all points at the nominal pace (``ds = 0``) on the inside of the next corner, through
+    the paper's mapping (its points are absolute offsets from the current line)."""
 
     name = "hold_inside"
 
     def __init__(self, track, vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, ref_cfg=None, hcfg=None):
         self.track, self.vp, self.cfg = track, vp, cfg
-        self.ref_cfg = ref_cfg or references.ReferenceConfig()
+        self.ref_cfg = ref_cfg or references.ReferenceConfig(mapping="paper")
         self.hcfg = hcfg or HoldInsideConfig()
         self.lambda_ref = cfg.lambda_ref
         self._refs = _refs_fn()
@@ -99,19 +133,28 @@ class HoldInside:
         dd = np.clip((target - float(fr_ego["d"])) / self.ref_cfg.dd_max, -1.0, 1.0)
         return np.concatenate([np.zeros(npts), np.full(npts, dd)])
 
-    def references(self, x_ego, fr_ego, fr_opp):
+    def references(self, x_ego, fr_ego, fr_opp, plan=None):
+        X, s = plan if plan is not None else (None, None)  # the paper's mapping needs no plan
         out = self._refs(
-            jnp.asarray(self.action(fr_ego)), fr_ego, self.track, self.cfg, self.ref_cfg, self.vp
+            jnp.asarray(self.action(fr_ego)), fr_ego, self.track, X, s, self.cfg, self.ref_cfg, self.vp
         )
-        return {k: np.asarray(v, np.float64) for k, v in out.items()}
+        return _np_refs(out)
 
 
 class Proposed:
-    """J_ref from the trained policy file (``jaxrace.policy``)."""
+    """J_ref from the trained policy file (``jaxrace.policy``); ``force_gate=0`` is ``gate0``."""
 
     name = "proposed"
 
-    def __init__(self, track, vp, cfg: mpc.MPCConfig, policy_path: str, s_origin: float = 0.0):
+    def __init__(
+        self,
+        track,
+        vp,
+        cfg: mpc.MPCConfig,
+        policy_path: str,
+        s_origin: float = 0.0,
+        force_gate: float | None = None,
+    ):
         policy_mod, obs_mod = load_policy_modules()
         if not os.path.isfile(policy_path):
             raise ControllerUnavailable(
@@ -131,13 +174,26 @@ class Proposed:
         trained = getattr(self.policy, "mpc_config", None)
         self.lambda_ref = float(trained.lambda_ref) if trained is not None else cfg.lambda_ref
         self.s_origin = s_origin
+        self.force_gate = force_gate
+        if force_gate is not None:
+            self.name = "gate0" if force_gate == 0 else f"gate{force_gate:g}"
         self._refs = _refs_fn()
 
-    def references(self, x_ego, fr_ego, fr_opp):
+    def references(self, x_ego, fr_ego, fr_opp, plan):
         obs = self.obs_mod.build(self.track, fr_ego, fr_opp, self.obs_cfg, self.s_origin)
         action = np.asarray(self.policy.act(obs), np.float64)
-        out = self._refs(jnp.asarray(action), fr_ego, self.track, self.cfg, self.ref_cfg, self.vp)
-        return {k: np.asarray(v, np.float64) for k, v in out.items()}
+        if self.force_gate is not None:
+            if self.force_gate == 0:
+                return None  # a closed gate: no J_ref, the benchmark's problem
+            if self.ref_cfg.gated:
+                action[-1] = self.force_gate
+        X, s = plan
+        out = _np_refs(
+            self._refs(jnp.asarray(action), fr_ego, self.track, X, s, self.cfg, self.ref_cfg, self.vp)
+        )
+        if out["g"] == 0.0:
+            return None  # the policy closed its gate
+        return out
 
 
 class PolicyFileError(ValueError):
@@ -162,7 +218,7 @@ def check_available(name: str, policy_path: str) -> str | None:
     """None if controller ``name`` can run here, else the reason it cannot (without building anything)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
-    if name != "proposed":
+    if name not in registry.POLICY_CONTROLLERS:
         return None
     try:
         load_policy_modules()
@@ -179,6 +235,10 @@ def make(name: str, track, vp, cfg: mpc.MPCConfig, policy_path: str = DEFAULT_PO
         return Benchmark()
     if name == "hold_inside":
         return HoldInside(track, vp, cfg)
+    if name == "zero":
+        return FixedAction("zero", track, vp, cfg)
     if name == "proposed":
         return Proposed(track, vp, cfg, policy_path, s_origin)
+    if name == "gate0":
+        return Proposed(track, vp, cfg, policy_path, s_origin, force_gate=0.0)
     raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")

@@ -858,6 +858,13 @@ class Planner:
         s_bar = np.concatenate([sb[1:], sb[-1:] + (sb[-1] - sb[-2])])
         return WarmStart(X=X, U=U, lam_x=lam_x, lam_g=lam_g, is_plan=False, s_bar=s_bar)
 
+    def warm_plan(self, x0) -> tuple[np.ndarray, np.ndarray]:
+        """The plan the next :meth:`step` from ``x0`` starts from: the shifted previous solution (or the
+        roll-forward guess before the first solve), ``(X (N+1, 8), s_bar (N+1,))``; the residual reference
+        mapping offsets the policy's points from it."""
+        warm = self._shifted_guess(np.asarray(x0, np.float64))
+        return np.asarray(warm.X), np.asarray(warm.s_bar)
+
     def step(self, x0, u_prev, other, ref, lambda_ref: float | None = None) -> Solution:
         """One MPC step from state ``x0`` (8,); ``Solution.U[0]`` is the input to apply.
 

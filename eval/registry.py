@@ -5,7 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 #: The ego's controllers (:mod:`eval.controllers`), in report order.
-CONTROLLERS = ("benchmark", "proposed", "hold_inside")
+CONTROLLERS = ("benchmark", "proposed", "zero", "hold_inside", "gate0")
+
+#: What ``--controllers all`` runs: every controller but ``gate0``, which repeats ``benchmark`` by design.
+DEFAULT_CONTROLLERS = ("benchmark", "proposed", "zero", "hold_inside")
+
+#: Controllers that run the policy file.
+POLICY_CONTROLLERS = ("proposed", "gate0")
 
 #: The project folder (where ``policies/`` and ``tracks/`` live), whatever the current folder.
 PROJECT_DIR = Path(__file__).resolve().parents[1]

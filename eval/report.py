@@ -52,7 +52,13 @@ METRIC_KEYS = (
 #: The metrics summarised per segment over the starts (``per_segment``).
 STAT_KEYS = METRIC_KEYS + ("overtaken", "fallbacks_opponent", "partial", "partial_opponent")
 SCHEMA_VERSION = 2
-CTRL_LABEL = {"benchmark": "Bench.", "proposed": "Prop.", "hold_inside": "Inside"}
+CTRL_LABEL = {
+    "benchmark": "Bench.",
+    "proposed": "Prop.",
+    "zero": "Zero",
+    "hold_inside": "Inside",
+    "gate0": "Gate 0",
+}
 EGO_COLOR, OPP_COLOR = "tab:blue", "tab:red"
 
 

@@ -4,17 +4,17 @@ policy action -> reference points -> MPC problems that training and ``eval`` sha
 One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
 
     ξ_t --policy--> μ_t                                             (the action, outside the env)
-    R   = references.action_to_references(μ_t, ego Frenet state)     (N_p points, eq. (7))
+    R   = references.references_for(μ_t, ego Frenet state, ego's shifted plan)   (N_p points and the gate)
     ego: MPC with J_ref(R), other car = constant-speed prediction of the opponent      -> U^e, X^e
     opp: its own MPC (no J_ref), other car = 1.0 s preview of X^e, then constant speed -> U^o, X^o
          (within the attack window: a follow and a passing-side-biased solve, the lower unbiased cost wins)
     both cars: u = U[0] held for dt, integrated by vehicle.plant_step (RK4) at sim_dt = 0.01 s
-    reward eq. (12)-(14) (jaxrace.rewards), termination, ξ_{t+1} (jaxrace.observation.build)
+    reward (jaxrace.rewards: the overtake time's share, or eq. (12)-(14)), termination, ξ_{t+1}
 
-Termination (``done = 1``): collision (``metrics.body_overlap``, penalty λ3), the ego's centre off the
-track (``metrics.off_track``, ``off_track_penalty``), a sustained loss of the lead — the opponent ahead by
-more than ``MetricConfig.ds_pass`` for ``t_hold`` (the definition of ``metrics.overtake_time``;
-``overtake_penalty``), the opponent off the track (no penalty), either car at the end of the open track
+Termination (``done = 1``): collision (``metrics.body_overlap``, penalised), the ego's centre off the
+track (``metrics.off_track``, penalised), a sustained loss of the lead — the opponent ahead by more than
+``MetricConfig.ds_pass`` for ``t_hold`` (the definition of ``metrics.overtake_time``; the paper's reward
+adds ``overtake_penalty``), the opponent off the track (no penalty), either car at the end of the open track
 (no penalty), and any non-finite value in the state, reward or observation (no reward, counted in
 ``metrics["nan"]``; see :class:`FreshResetWrapper` for how such a step is kept out of learning). The
 200-step limit is brax's ``EpisodeWrapper``'s (truncation, not termination).
@@ -211,8 +211,8 @@ class EnvConfig:
 
     @property
     def action_size(self) -> int:
-        """2 N_p."""
-        return references.action_dim(self.ego_mpc)
+        """2 N_p, plus the gate of the residual mapping (:func:`jaxrace.references.action_dim`)."""
+        return references.action_dim(self.ego_mpc, self.refs)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -342,12 +342,13 @@ def ego_problem(
       X_guess, s_guess: trajectory guess (N+1, 8) and its arc lengths (N+1,) for the track frames (the
         shifted previous plan, or :func:`initial_guess`).
       ego_frenet, opp_frenet: :func:`jaxrace.track.frenet_state` of both cars now.
-      action: the policy's action (2 N_p,) in [-1, 1].
+      action: the policy's action (:func:`jaxrace.references.action_dim`,) in [-1, 1]; the residual mapping
+        offsets the points from the plan ``X_guess`` (the shifted previous plan).
     Returns:
       ``(params, refs)``: :class:`jaxrace.mpc.MPCParams` and the dict of
-      :func:`jaxrace.references.action_to_references`.
+      :func:`jaxrace.references.references_for`.
     """
-    refs = references.action_to_references(action, ego_frenet, track, mpc_cfg, ref_cfg, vp)
+    refs = references.references_for(action, ego_frenet, track, X_guess, s_guess, mpc_cfg, ref_cfg, vp)
     other = mpc.predict_constant_speed(track, opp_frenet, mpc_cfg.horizon, mpc_cfg.dt)
     lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
     params = mpc.MPCParams(
@@ -436,7 +437,8 @@ class RaceEnv(brax_base.Env):
 
     ``reset(rng)`` draws a track and initial conditions; ``step(state, action)`` advances one control
     step (module docstring). Observations are :func:`jaxrace.observation.build` of ``cfg.obs``
-    (``observation_size``), actions are ``[ds_1..ds_Np, dd_1..dd_Np]`` in [-1, 1] (``action_size = 2 N_p``).
+    (``observation_size``), actions are ``[ds_1..ds_Np, dd_1..dd_Np(, gate)]`` in [-1, 1] (``action_size``:
+    :func:`jaxrace.references.action_dim`).
 
     Args:
       cfg: the environment configuration.
@@ -703,9 +705,16 @@ class RaceEnv(brax_base.Env):
             track_end = (fe["s"] >= end) | (fo["s"] >= end)
         else:
             track_end = jnp.asarray(False)
-        reward = rewards.total(r_prog, r_def, r_coll, r_bound, cfg.reward) - rewards.terminal_penalty(
-            overtaken, off_track, cfg.reward
-        )
+        dt = cfg.dt
+        # Overtake time (metrics.overtake_time): dt per step, and on the overtaking step subtract the t_hold
+        # window, so the episode sum is the time the opponent took the lead for good.
+        ot = jnp.where(overtaken, dt - (cfg.hold_steps - 1) * dt, dt)
+        if cfg.reward.kind == "lead_time":
+            reward = rewards.lead_time(ot, collision, off_track, cfg.reward)
+        else:
+            reward = rewards.total(r_prog, r_def, r_coll, r_bound, cfg.reward) - rewards.terminal_penalty(
+                overtaken, off_track, cfg.reward
+            )
 
         new_race = RaceState(
             track=track,
@@ -744,10 +753,6 @@ class RaceEnv(brax_base.Env):
         if cfg.terminate_on_opp_off_track:
             done = done | opp_off
 
-        dt = cfg.dt
-        # Overtake time (metrics.overtake_time): dt per step, and on the overtaking step subtract the t_hold
-        # window, so the episode sum is the time the opponent took the lead for good.
-        ot = jnp.where(overtaken, dt - (cfg.hold_steps - 1) * dt, dt)
         f32 = lambda b: jnp.where(finite, b.astype(jnp.float32), 0.0)  # noqa: E731
         step_metrics = {
             "r_prog": f32(r_prog),

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, traverse_util
 
-from jaxrace import cli, config_io
+from jaxrace import cli, config_io, references
 
 FORMAT = "jaxrace-policy"
 FORMAT_VERSION = 1
@@ -112,7 +112,7 @@ class Policy:
 
     @property
     def action_size(self) -> int:
-        return 2 * self.env_cfg.ego_mpc.num_refs
+        return references.action_dim(self.env_cfg.ego_mpc, self.env_cfg.refs)
 
     def __post_init__(self):
         from brax.training.acme import running_statistics
@@ -198,7 +198,7 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
             "distribution": "tanh_normal",
         },
         "observation_size": int(mean.shape[0]),
-        "action_size": int(2 * env_cfg.ego_mpc.num_refs),
+        "action_size": int(references.action_dim(env_cfg.ego_mpc, env_cfg.refs)),
         "versions": _versions(),
         "training": training or {},
     }
@@ -221,6 +221,9 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
 # projection (the frames found are the same while the window covers the car). Every other field shapes the
 # problem that the reference points enter, so it is compared on load.
 MPC_NUMERICS = ("frame_window", "frame_step_factor")
+# What a field added since a file was written meant when it was written: files without
+# ``refs.mapping`` were trained with the paper's mapping, files without ``reward.kind`` with its reward.
+LEGACY_VALUES = {("refs", "mapping"): "paper", ("reward", "kind"): "paper"}
 _ARRAYS = ("meta", "normalizer/mean", "normalizer/std")
 
 
@@ -343,6 +346,10 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
 
     arrays = _read_arrays(path)
     meta = _read_meta(path, arrays)
+    for (section, field), value in LEGACY_VALUES.items():
+        sub = meta["env"].get(section)
+        if isinstance(sub, dict) and field not in sub:
+            sub[field] = value
     try:
         trained_env = config_from_dict(env_lib.EnvConfig, meta["env"], "env")
     except TypeError as e:
@@ -350,7 +357,8 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
     except ValueError as e:
         raise _fail(path, f"stores an invalid configuration: {e}") from e
     hidden = tuple(meta["network"]["hidden_layer_sizes"])
-    obs_size, act_size = trained_env.obs.size, 2 * trained_env.ego_mpc.num_refs
+    obs_size = trained_env.obs.size
+    act_size = references.action_dim(trained_env.ego_mpc, trained_env.refs)
     if meta["observation_size"] != obs_size:
         raise _fail(
             path,
@@ -360,7 +368,8 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
     if meta["action_size"] != act_size:
         raise _fail(
             path,
-            f"is inconsistent: 2 N_p = {act_size} actions, 'meta' action_size says {meta['action_size']}",
+            f"is inconsistent: its {trained_env.refs.mapping!r} mapping takes {act_size} actions, 'meta' "
+            f"action_size says {meta['action_size']}",
         )
     net = _network(obs_size, act_size, hidden)
     shapes = jax.eval_shape(net.policy_network.init, jax.random.PRNGKey(0))

@@ -1,45 +1,69 @@
-"""The strategic layer's output: policy action -> spatial reference points (the paper's eq. (7) and Sec. III-C).
+"""The strategic layer's output: policy action -> spatial reference points (the paper's eq. (7), (15)).
 
-One mapping, used by the training env and by ``eval``'s ``proposed`` controller alike::
+One mapping, used by the training env and by ``eval``'s policy controllers alike
+(:func:`references_for`). Two are selectable by :attr:`ReferenceConfig.mapping`.
 
-    mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np] in [-1, 1]^(2 Np)      (SAC's tanh-squashed action)
-    s_bar_i = s_e + max(v_s^e, pace_floor) * k_i * dt                              (nominal node)
-    s_i  = max(s_bar_i + ds_max * mu_i,  s_e + max(min_ahead, v_min * k_i * dt))
-    d_i  = clip(d_e + dd_max * mu_{Np+i}, track limits)
-    R    = {(s_i, d_i, w_i)},  i = 1..Np,  attached to MPC nodes k_i (``MPCConfig.ref_nodes``)
+**``residual``** (default): the points are offsets from the ego MPC's own plan, and a gate scales J_ref::
 
-``s_bar_i`` is where the ego would be at node ``k_i`` if it held its current arc-length speed (at least
-``pace_floor``), so ``mu = 0`` asks for "carry on at this pace on this line"; negative ``ds`` pulls the point
-back and makes the MPC brake, ``dd`` moves the car across the track. The floor keeps repeated braking actions
-from compounding: with ``s_bar_i`` following the current speed alone, each brake moves the next step's
-nominal points closer, and a policy could (and did) drive the car down to a crawl. Reference points never lie
-behind what the MPC's own speed bound ``v_min`` reaches by node ``k_i`` (a point the car cannot get back to
-makes the NLP degenerate: measured, IPOPT then hit its time limit on most steps), nor beyond the usable track
-width. The weights ``w_i`` are fixed (``MPCConfig.ref_weights``).
+    mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np, g_raw] in [-1, 1]^(2 N_p + 1)         (SAC's tanh-squashed action)
+    (s_bar_i, d_bar_i) = Frenet point of the shifted previous plan at node k_i      (what the MPC would do)
+    s_i = s_bar_i + 0.5 accel_max t_i^2 ds_i,   t_i = k_i dt                        (at most accel_max of
+                                                                                      extra braking/driving)
+    d_i = clip(d_bar_i + dd_max dd_i, track limits)
+    g   = clip(g_raw, 0, 1)                                                         (the gate)
+    R   = {(s_i, d_i, w_i g)}
+
+``mu = 0`` with ``g = 1`` asks for the plan the MPC already holds; ``g = 0`` switches J_ref off, which is the
+benchmark problem exactly (``eval`` then solves with ``lambda_ref = 0`` and no points; the env multiplies
+every reference weight by 0). The gate is a hinge, so half of the initial policy's actions are the benchmark
+and the policy can output it exactly. The longitudinal shift grows with ``t_i^2``: at the default
+``accel_max = 10 m/s^2`` the last point of a 3 s horizon moves up to 45 m, the braking a hairpin after a
+straight needs (the paper's mapping's fixed +-25 m allowed 5.6 m/s^2 at 3 s).
+
+**``paper``**: the points are offsets from the ego's current state at a nominal pace::
+
+    mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np] in [-1, 1]^(2 N_p)
+    s_bar_i = s_e + max(v_s^e, pace_floor) * t_i
+    s_i  = s_bar_i + ds_max * mu_i,    d_i = clip(d_e + dd_max * mu_{Np+i}, track limits),   w_i = 1
+
+In both, points never lie behind what the MPC's speed bound ``v_min`` reaches by node ``k_i`` (a point the car
+cannot get back to makes the NLP degenerate: measured, IPOPT then hit its time limit on most steps), nor
+beyond the usable track width. The residual mapping also keeps each point ahead of the previous one by what
+``v_min`` covers between their nodes (so a set never runs backwards; the paper's mapping, kept as it was
+trained, lets 57 % of a trained policy's sets do so on Thunderhill). The node weights ``w_i`` are ``MPCConfig.ref_weights``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from jaxrace import mpc, vehicle
 from jaxrace import track as track_lib
 
+MAPPINGS = ("residual", "paper")
+
 
 @dataclasses.dataclass(frozen=True)
 class ReferenceConfig:
-    """Scaling of the policy action into reference points.
+    """Scaling of the policy action into reference points (module docstring).
 
     Attributes:
-      ds_max: largest longitudinal shift of a reference point from its nominal node [m].
-      dd_max: largest lateral shift of a reference point from the ego's current offset [m].
+      mapping: "residual" (offsets from the MPC's own plan, with a gate on J_ref; 2 N_p + 1 actions) or
+        "paper" (offsets from the current state at a nominal pace, the paper's Sec. III-C; 2 N_p actions).
+      accel_max: (residual) largest extra mean deceleration or acceleration a longitudinal action asks for
+        [m/s^2]: point i moves by up to 0.5 accel_max t_i^2.
+      ds_max: (paper) largest longitudinal shift of a reference point from its nominal node [m].
+      dd_max: largest lateral shift of a reference point from its nominal offset [m].
       edge_margin: clearance between the body's side and the track edge kept by every point [m].
       min_ahead: smallest distance of a reference point ahead of the ego [m] (at least ``v_min t_i``).
-      pace_floor: smallest speed of the nominal nodes ``s_bar_i`` [m/s] (module docstring).
+      pace_floor: (paper) smallest speed of the nominal nodes ``s_bar_i`` [m/s].
     """
 
+    mapping: str = "residual"
+    accel_max: float = 10.0
     ds_max: float = 25.0
     dd_max: float = 6.0
     edge_margin: float = 0.3
@@ -47,6 +71,12 @@ class ReferenceConfig:
     pace_floor: float = 10.0
 
     def __post_init__(self):
+        if self.mapping not in MAPPINGS:
+            raise ValueError(
+                f"ReferenceConfig.mapping={self.mapping!r}; expected one of {', '.join(MAPPINGS)}"
+            )
+        if not self.accel_max > 0:
+            raise ValueError(f"ReferenceConfig.accel_max must be > 0 m/s^2, got {self.accel_max}")
         for name in ("ds_max", "dd_max"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ReferenceConfig.{name} must be > 0 m, got {getattr(self, name)}")
@@ -55,10 +85,47 @@ class ReferenceConfig:
         if self.pace_floor < 0:
             raise ValueError(f"ReferenceConfig.pace_floor must be >= 0 m/s, got {self.pace_floor}")
 
+    @property
+    def gated(self) -> bool:
+        """Whether the action carries a gate (the last entry)."""
+        return self.mapping == "residual"
 
-def action_dim(mpc_cfg: mpc.MPCConfig) -> int:
-    """Size of the policy action, 2 N_p."""
-    return 2 * mpc_cfg.num_refs
+
+def action_dim(mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig | None = None) -> int:
+    """Size of the policy action: 2 N_p, plus the gate for the residual mapping."""
+    ref_cfg = ref_cfg or ReferenceConfig()
+    return 2 * mpc_cfg.num_refs + int(ref_cfg.gated)
+
+
+def gate(action, mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig):
+    """The J_ref gate ``g`` in [0, 1] of an action (1 for the paper's mapping, which has none)."""
+    a = jnp.asarray(action)
+    if not ref_cfg.gated:
+        return jnp.ones(a.shape[:-1], a.dtype)
+    return jnp.clip(a[..., 2 * mpc_cfg.num_refs], 0.0, 1.0)
+
+
+def plan_nominal(track: track_lib.Track, X_plan, s_plan, ego_s, mpc_cfg: mpc.MPCConfig) -> dict:
+    """The residual mapping's nominal points: the Frenet coordinates of a plan (N+1, >= 2) at the reference
+    nodes, ``s`` unwrapped ahead of ``ego_s`` [m] and ``d`` [m]. ``s_plan`` (N+1,) seeds the windowed
+    projection. The plan is the *shifted* previous one, whose last node repeats: a reference at node N is
+    extrapolated by the plan's last interval so that it does not ask the car to lose 0.1 s of progress."""
+    N = mpc_cfg.horizon
+    nodes = jnp.asarray(mpc_cfg.ref_nodes)
+    X_plan = jnp.asarray(X_plan)
+    idx = jnp.concatenate([nodes, jnp.asarray([max(N - 2, 0), max(N - 1, 0)])])
+    s_p, d_p = track_lib.cartesian_to_frenet(
+        track,
+        X_plan[idx, 0],
+        X_plan[idx, 1],
+        track_lib.wrap_s(track, jnp.asarray(s_plan)[idx]),
+        window=mpc_cfg.frame_window,
+    )
+    s_rel = track_lib.delta_s(track, s_p, ego_s)
+    last_step = jnp.maximum(s_rel[-1] - s_rel[-2], 0.0)
+    npts = mpc_cfg.num_refs
+    s_nom = s_rel[:npts] + jnp.where(nodes == N, last_step, 0.0)
+    return {"s": ego_s + s_nom, "d": d_p[:npts]}
 
 
 def action_to_references(
@@ -68,32 +135,71 @@ def action_to_references(
     mpc_cfg: mpc.MPCConfig,
     ref_cfg: ReferenceConfig,
     vp: vehicle.VehicleParams,
+    nominal: dict | None = None,
 ) -> dict:
-    """Map one action (2 N_p,) in [-1, 1] to reference points.
+    """Map one action (:func:`action_dim`,) in [-1, 1] to reference points (module docstring).
 
     Args:
-      action: ``[ds_1..ds_Np, dd_1..dd_Np]``, clipped to [-1, 1].
+      action: ``[ds_1..ds_Np, dd_1..dd_Np(, g)]``, clipped to [-1, 1].
       ego_frenet: the ego's :func:`jaxrace.track.frenet_state` (scalars ``s, d, v_s``).
+      nominal: (residual mapping, required) :func:`plan_nominal` of the ego's shifted plan.
     Returns:
-      dict with ``ref`` (N_p, 5) ``[X, Y, psi_c, w, active]`` for :class:`jaxrace.mpc.MPCParams`, and the
-      Frenet points ``s`` (N_p,) [m] (unwrapped, ahead of ``s_e``) and ``d`` (N_p,) [m] for plots and tests.
+      dict with ``ref`` (N_p, 5) ``[X, Y, psi_c, w, active]`` for :class:`jaxrace.mpc.MPCParams` (``w`` is
+      the gate), the Frenet points ``s`` (N_p,) [m] (unwrapped, ahead of ``s_e``) and ``d`` (N_p,) [m] for
+      plots and tests, and the gate ``g`` ().
     """
     npts = mpc_cfg.num_refs
     a = jnp.clip(jnp.asarray(action), -1.0, 1.0)
-    if a.shape[-1] != 2 * npts:
-        raise ValueError(f"action has {a.shape[-1]} entries, expected 2 * N_p = {2 * npts}")
-    k = jnp.asarray(mpc_cfg.ref_nodes, a.dtype)
-    t = k * mpc_cfg.dt
-    s_nominal = ego_frenet["s"] + jnp.maximum(ego_frenet["v_s"], ref_cfg.pace_floor) * t
+    want = action_dim(mpc_cfg, ref_cfg)
+    if a.shape[-1] != want:
+        raise ValueError(
+            f"action has {a.shape[-1]} entries, the {ref_cfg.mapping!r} mapping expects {want} "
+            f"(2 N_p{' + 1 gate' if ref_cfg.gated else ''}, N_p = {npts})"
+        )
+    t = jnp.asarray(mpc_cfg.ref_nodes, a.dtype) * mpc_cfg.dt
+    if ref_cfg.mapping == "residual":
+        if nominal is None:
+            raise ValueError(
+                "the 'residual' mapping needs the plan's nominal points (references.plan_nominal)"
+            )
+        s_ref = nominal["s"] + 0.5 * ref_cfg.accel_max * t * t * a[:npts]
+        d_base = nominal["d"]
+    else:
+        s_nominal = ego_frenet["s"] + jnp.maximum(ego_frenet["v_s"], ref_cfg.pace_floor) * t
+        s_ref = s_nominal + ref_cfg.ds_max * a[:npts]
+        d_base = ego_frenet["d"]
     reach = jnp.maximum(ref_cfg.min_ahead, mpc_cfg.v_min * t)  # what the speed bound covers by node k_i
-    s_ref = jnp.maximum(s_nominal + ref_cfg.ds_max * a[:npts], ego_frenet["s"] + reach)
+    s_ref = jnp.maximum(s_ref, ego_frenet["s"] + reach)
+    if ref_cfg.mapping == "residual":
+        # Never backwards: s_i - v_min t_i is non-decreasing along the set.
+        lead = s_ref - mpc_cfg.v_min * t
+        s_ref = jax.lax.cummax(lead, axis=lead.ndim - 1) + mpc_cfg.v_min * t
     c = track_lib.interp(track, s_ref)
     half = 0.5 * vp.width + ref_cfg.edge_margin
-    d_ref = jnp.clip(ego_frenet["d"] + ref_cfg.dd_max * a[npts:], -(c["w_right"] - half), c["w_left"] - half)
+    d_ref = jnp.clip(d_base + ref_cfg.dd_max * a[npts : 2 * npts], -(c["w_right"] - half), c["w_left"] - half)
     x, y = track_lib.frenet_to_cartesian(track, s_ref, d_ref)
+    g = gate(a, mpc_cfg, ref_cfg)
     ones = jnp.ones_like(x)
-    ref = jnp.stack([x, y, c["psi"], ones, ones], axis=-1)
-    return {"ref": ref, "s": s_ref, "d": d_ref}
+    ref = jnp.stack([x, y, c["psi"], ones * g, ones], axis=-1)
+    return {"ref": ref, "s": s_ref, "d": d_ref, "g": g}
+
+
+def references_for(
+    action,
+    ego_frenet: dict,
+    track: track_lib.Track,
+    X_plan,
+    s_plan,
+    mpc_cfg: mpc.MPCConfig,
+    ref_cfg: ReferenceConfig,
+    vp: vehicle.VehicleParams,
+) -> dict:
+    """:func:`action_to_references` of the ego whose shifted previous plan is ``X_plan`` (N+1, 8) with arc
+    lengths ``s_plan`` (N+1,): the one call of the training env and of ``eval``'s policy controllers."""
+    nominal = None
+    if ref_cfg.mapping == "residual":
+        nominal = plan_nominal(track, X_plan, s_plan, ego_frenet["s"], mpc_cfg)
+    return action_to_references(action, ego_frenet, track, mpc_cfg, ref_cfg, vp, nominal)
 
 
 @dataclasses.dataclass(frozen=True)

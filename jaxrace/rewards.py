@@ -1,6 +1,22 @@
-"""The strategic layer's reward — the paper's Sec. III-C, eq. (12)–(14) — pure functions of the duel's state.
+"""The strategic layer's reward, pure functions of the duel's state; :attr:`RewardConfig.kind` selects it.
 
-::
+**``lead_time``** (default): the metric itself. Per control step ``dt``::
+
+    r_t = dt_ot(t) − contact_penalty · r_coll − off_track_penalty · off_track
+
+with ``dt_ot(t)`` the step's share of the overtake time of :func:`jaxrace.metrics.overtake_time`: ``dt`` on
+every step, and on the step that confirms a pass (the opponent ahead by ``ds_pass`` for ``t_hold``) minus the
+confirmation window, so an episode's undiscounted return is its overtake time (the episode's duration when it
+is never passed, a lower bound) minus the penalties. Being passed ends the episode: its cost is the reward it
+no longer earns. With discount ``gamma`` the return of holding the lead ``T`` seconds is
+``dt (1 − gamma^(T/dt)) / (1 − gamma)``; at ``gamma = 0.995`` (a 20 s time constant) 10 s, 15 s and 20 s are
+worth 7.9, 10.6 and 12.6, so every extra second counts. A contact costs ``contact_penalty`` (20 s, more than
+any episode can earn) and ends the episode, whoever runs into whom: ``eval`` counts every contact, and the
+defender is the car that must not make a contact possible — a late braking or swerving move in front of a
+faster car that is committed to a line is what racing rules call an erratic defence, and the opponent's MPC
+already avoids the ego's announced plan.
+
+**``paper``**: the paper's Sec. III-C, eq. (12)–(14), kept for the ablation::
 
     r_t = λ1 r_prog + λ2 r_def − λ3 r_coll − λ4 r_bound                               (12)
     r_prog  = wrap(s_t − s_{t−1})                                                       (13)
@@ -24,12 +40,14 @@ import jax.numpy as jnp
 
 from jaxrace import track as track_lib
 
+KINDS = ("lead_time", "paper")
+
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
-    """Coefficients of eq. (12)–(14) and the terminal penalties (frozen, hashable).
+    """The reward: its kind and the coefficients of each (frozen, hashable).
 
-    Per-step magnitudes at the defaults: progress 0.1 * 2-3.5 m = 0.2-0.35; defence 0.2 + 0.02 * Δs
+    Per-step magnitudes of the paper's reward at the defaults: progress 0.1 * 2-3.5 m = 0.2-0.35; defence 0.2 + 0.02 * Δs
     (0.4 at a 10 m lead) or -0.5 when not ahead; so a defended 200-step episode returns ~100-150 and a
     collision (-150) or an overtake (-20 plus the lost defence reward) clearly outweighs a few metres of
     progress.
@@ -38,6 +56,9 @@ class RewardConfig:
     can learn to block into contact (docs/notes.md, "The collision weight").
 
     Attributes:
+      kind: "lead_time" (the overtake time, the default) or "paper" (eq. (12)-(14)); module docstring.
+      contact_penalty: (lead_time) penalty of a contact, which ends the episode [s].
+      lead_off_track_penalty: (lead_time) penalty of the ego's centre leaving the track, which ends it [s].
       lambda_prog: λ1, weight of arc-length progress [1/m].
       lambda_def: λ2, weight of the defence term [-].
       lambda_coll: λ3, weight of the binary collision penalty [-] (the collision also ends the episode).
@@ -52,6 +73,9 @@ class RewardConfig:
       off_track_penalty: added penalty on the step the ego's centre leaves the track [-].
     """
 
+    kind: str = "lead_time"
+    contact_penalty: float = 20.0
+    lead_off_track_penalty: float = 20.0
     lambda_prog: float = 0.1
     lambda_def: float = 1.0
     lambda_coll: float = 150.0
@@ -66,6 +90,11 @@ class RewardConfig:
     off_track_penalty: float = 50.0
 
     def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"RewardConfig.kind={self.kind!r}; expected one of {', '.join(KINDS)}")
+        for name in ("contact_penalty", "lead_off_track_penalty"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RewardConfig.{name} must be >= 0 s, got {getattr(self, name)}")
         for name in ("lambda_prog", "lambda_def", "lambda_coll", "lambda_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(
@@ -111,4 +140,14 @@ def terminal_penalty(overtaken, off_track, cfg: RewardConfig):
     ego leaving the track (booleans)."""
     return cfg.overtake_penalty * overtaken.astype(jnp.float32) + cfg.off_track_penalty * off_track.astype(
         jnp.float32
+    )
+
+
+def lead_time(ot_step, collision, off_track, cfg: RewardConfig):
+    """The ``lead_time`` reward [s]: the step's overtake-time share ``ot_step`` less the contact and
+    off-track penalties (booleans)."""
+    return (
+        ot_step
+        - cfg.contact_penalty * collision.astype(jnp.float32)
+        - cfg.lead_off_track_penalty * off_track.astype(jnp.float32)
     )

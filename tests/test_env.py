@@ -48,6 +48,15 @@ def jitted(env):
     return jax.jit(env.reset), jax.jit(env.step)
 
 
+@pytest.fixture(scope="module")
+def paper_env():
+    """The env with the paper's reward, eq. (12)-(14), and its compiled step."""
+    cfg = small_config()
+    cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, kind="paper"))
+    e = env_lib.RaceEnv(cfg, solve_fn=standin_solve, track_fn=standin_track)
+    return e, jax.jit(e.step)
+
+
 N_LANES = 3
 
 
@@ -157,7 +166,7 @@ def test_shapes_and_determinism(env, jitted):
     key = jax.random.PRNGKey(3)
     s0 = reset(key)
     assert s0.obs.shape == (env.observation_size,) == (cfg.obs.size,)
-    assert env.action_size == 2 * cfg.ego_mpc.num_refs == 4
+    assert env.action_size == 2 * cfg.ego_mpc.num_refs + 1 == 5  # the residual mapping's gate
     assert set(s0.metrics) == set(env_lib.METRIC_NAMES)
     race = s0.info["race"]
     assert race.ego.x.shape == (8,) and race.ego.U_warm.shape == (cfg.ego_mpc.horizon, 2)
@@ -333,8 +342,8 @@ def _expected_reward(cfg, r_prog, lead, r_coll=0.0, r_bound=0.0):
     )
 
 
-def test_env_step_reward_on_handmade_states(env, jitted):
-    _, step = jitted
+def test_env_step_paper_reward_on_handmade_states(paper_env):
+    env, step = paper_env
     cfg = env.cfg
     # Free running on a straight, ego 10 m ahead: progress and defence terms only.
     s = step(handmade_state(env, 100.0, 0.0, 90.0, 0.0), jnp.zeros(env.action_size))
@@ -369,8 +378,31 @@ def test_env_step_reward_on_handmade_states(env, jitted):
     np.testing.assert_allclose(float(s.reward), expected - cfg.reward.off_track_penalty, rtol=1e-5)
 
 
-def test_sustained_loss_of_lead_terminates_with_overtake_time(env, jitted):
+def test_lead_time_reward_is_the_overtake_time_less_the_penalties(env, jitted):
+    """The default reward: ``dt`` per step while the lead holds, the overtake time's share on the step that
+    confirms a pass, and the contact / off-track penalties on the steps that end an episode so."""
     _, step = jitted
+    cfg, rc = env.cfg, env.cfg.reward
+    assert rc.kind == "lead_time"
+    a = jnp.zeros(env.action_size)
+    s = step(handmade_state(env, 100.0, 0.0, 90.0, 0.0), a)
+    assert float(s.done) == 0.0
+    np.testing.assert_allclose(float(s.reward), cfg.dt, rtol=1e-6)
+    np.testing.assert_allclose(float(s.reward), float(s.metrics["overtake_time_s"]), rtol=1e-6)
+    s = step(handmade_state(env, 100.0, 0.0, 97.0, 0.5), a)  # overlapping bodies
+    assert float(s.metrics["collision"]) == 1.0 and float(s.done) == 1.0
+    np.testing.assert_allclose(float(s.reward), cfg.dt - rc.contact_penalty, rtol=1e-6)
+    s = step(handmade_state(env, 100.0, 6.4, 80.0, 0.0), a)  # centre beyond the edge
+    assert float(s.metrics["off_track"]) == 1.0
+    np.testing.assert_allclose(float(s.reward), cfg.dt - rc.lead_off_track_penalty, rtol=1e-6)
+    hold = cfg.hold_steps
+    s = step(handmade_state(env, 100.0, -3.0, 108.0, 3.0, behind_steps=hold - 1), a)  # the pass confirmed
+    assert float(s.metrics["overtaken"]) == 1.0 and float(s.done) == 1.0
+    np.testing.assert_allclose(float(s.reward), cfg.dt - (hold - 1) * cfg.dt, rtol=1e-5)
+
+
+def test_sustained_loss_of_lead_terminates_with_overtake_time(paper_env):
+    env, step = paper_env
     cfg = env.cfg
     hold = cfg.hold_steps
     assert hold == round(cfg.metric.t_hold / cfg.dt)
@@ -533,20 +565,23 @@ def test_invalid_configs_raise_clear_errors():
 
 
 def test_shared_wiring_matches_references_module(env):
-    """ego_problem puts exactly references.action_to_references' points into the MPC parameters."""
+    """ego_problem puts exactly references.references_for's points, offset from the ego's shifted plan, into
+    the MPC parameters."""
     st = handmade_state(env, 100.0, 1.0, 90.0, -1.0)
     race = st.info["race"]
     tr = race.track
     fr_e = track_lib.frenet_state(tr, race.ego.x)
     fr_o = track_lib.frenet_state(tr, race.opp.x)
-    a = jnp.array([0.5, -0.5, 0.2, -0.8])
+    a = jnp.array([0.5, -0.5, 0.2, -0.8, 0.6])
     cfg = env.cfg
     params, refs = env_lib.ego_problem(
         tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs,
         cfg.ego_vehicle,
     )  # fmt: skip
-    direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle)
+    nominal = references.plan_nominal(tr, race.ego.X_warm, race.ego.s_warm, fr_e["s"], cfg.ego_mpc)
+    direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle, nominal)
     np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(params.ref[:, 3]), 0.6, rtol=1e-6)  # the gate weighs every point
     assert params.lin.shape == (cfg.ego_mpc.horizon + 1, mpc.LIN_DIM)
     # The frames and the terminal speed limit are eval's: jaxrace.mpc.problem_frames (eval.ocp.Planner).
     lin, v_term = mpc.problem_frames(tr, race.ego.X_warm, race.ego.s_warm, cfg.ego_vehicle, cfg.ego_mpc)

@@ -314,3 +314,23 @@ def test_fallback_statuses_and_timed_out_iterates_are_counted_per_run_and_report
         "- Bench.: timed-out iterates applied, ego 15 (3.8 % of 400 steps), opponent 2 (0.5 % of 400 steps)."
         in table
     )
+
+
+def test_gate0_is_the_benchmark_bit_for_bit_and_zero_is_not():
+    """``gate0`` runs the committed policy and closes its gate: the ego must solve the benchmark's NLP with
+    the benchmark's parameters at every step, so without time limits the two runs are identical to the bit.
+    ``zero`` (points on the ego's own shifted plan, the gate open) is a different controller."""
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        seg = {g.id: g for g in trackio.load_segments("thunderhill_west")}[7]
+        cars = closed_loop.build_cars(track, DETERMINISTIC)
+        sim = closed_loop.SimConfig(duration_s=1.0)
+        runs = {
+            name: closed_loop.run_duel(cars, closed_loop.make_controller(name, cars), seg.start_s, sim)
+            for name in ("benchmark", "gate0", "zero")
+        }
+    for key in ("x_ego", "x_opp", "u_ego", "u_opp", "plan_ego", "iters_ego", "iters_opp"):
+        assert np.array_equal(runs["benchmark"][key], runs["gate0"][key]), key
+    assert np.all(np.isnan(runs["gate0"]["ref_xy"]))  # no points reach the solver
+    assert np.all(np.isfinite(runs["zero"]["ref_xy"]))
+    assert not np.array_equal(runs["benchmark"]["u_ego"], runs["zero"]["u_ego"])

@@ -15,7 +15,7 @@ from brax.training.acme import running_statistics, specs
 from brax.training.agents.sac import networks as sac_networks
 
 from jaxrace import env as env_lib
-from jaxrace import mpc, observation
+from jaxrace import mpc, observation, references
 from jaxrace import policy as policy_lib
 
 HIDDEN = (8, 8)
@@ -23,7 +23,7 @@ HIDDEN = (8, 8)
 
 def _brax_params(env_cfg, seed=0):
     """Random brax SAC policy params and a normaliser with non-trivial statistics."""
-    obs_size, act_size = env_cfg.obs.size, 2 * env_cfg.ego_mpc.num_refs
+    obs_size, act_size = env_cfg.obs.size, references.action_dim(env_cfg.ego_mpc, env_cfg.refs)
     net = sac_networks.make_sac_networks(
         obs_size, act_size, preprocess_observations_fn=running_statistics.normalize, hidden_layer_sizes=HIDDEN
     )
@@ -46,7 +46,9 @@ def saved(tmp_path_factory):
 def test_roundtrip_act_matches_brax_inference(saved):
     path, cfg, net, params = saved
     pol = policy_lib.load(path, env_cfg=cfg)
-    assert pol.observation_size == cfg.obs.size and pol.action_size == 2 * cfg.ego_mpc.num_refs
+    assert (
+        pol.observation_size == cfg.obs.size and pol.action_size == 2 * cfg.ego_mpc.num_refs + 1
+    )  # the residual mapping's gate
     assert pol.obs_config == cfg.obs and pol.ref_config == cfg.refs and pol.meta["training"]["steps"] == 123
     assert policy_lib.config_diff(pol.env_cfg, cfg) == []
     obs = np.asarray(jax.random.normal(jax.random.PRNGKey(5), (7, cfg.obs.size)))
@@ -199,7 +201,12 @@ MALFORMED = [
         r"stores an invalid configuration: MPCConfig\.ref_nodes .* outside the horizon",
     ),
     ("obs_size", lambda m: m.update(observation_size=12), None, r"observation_size says 12"),
-    ("action_size", lambda m: m.update(action_size=5), None, r"2 N_p = 6 actions, 'meta' action_size says 5"),
+    (
+        "action_size",
+        lambda m: m.update(action_size=5),
+        None,
+        r"'residual' mapping takes 7 actions, 'meta' action_size says 5",
+    ),
     ("no_std", None, lambda a: _drop(a, "normalizer/std"), r"lacks the array\(s\) \['normalizer/std'\]"),
     ("extra_array", None, lambda a: a.update(junk=np.zeros(3)), r"has unexpected array\(s\) \['junk'\]"),
     (
@@ -300,3 +307,30 @@ def test_config_dict_roundtrip():
     assert policy_lib.config_diff(cfg, d) == ["reward.k1: 0.02 vs 0.5"]
     with pytest.raises(TypeError, match="unknown field"):
         policy_lib.config_from_dict(env_lib.EnvConfig, {"bogus": 1})
+
+
+def test_a_file_without_the_new_fields_keeps_what_it_was_trained_with(tmp_path):
+    """Fields added after a file was written take the value that held when it was written
+    (policy.LEGACY_VALUES): a file without ``refs.mapping`` or ``reward.kind`` was trained with the paper's
+    mapping (2 N_p actions) and reward, never silently with today's defaults."""
+    cfg = env_lib.EnvConfig()
+    legacy = dataclasses.replace(
+        cfg,
+        refs=dataclasses.replace(cfg.refs, mapping="paper"),
+        reward=dataclasses.replace(cfg.reward, kind="paper"),
+    )
+    path = str(tmp_path / "legacy.npz")
+    _, params = _brax_params(legacy)
+    policy_lib.save(path, params, legacy, HIDDEN)
+    arrays = dict(np.load(path))
+    meta = json.loads(str(arrays["meta"]))
+    del meta["env"]["refs"]["mapping"], meta["env"]["reward"]["kind"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(path, **arrays)
+    pol = policy_lib.load(path)
+    assert pol.ref_cfg.mapping == "paper" and pol.env_cfg.reward.kind == "paper"
+    assert pol.action_size == 6
+    with pytest.raises(
+        policy_lib.PolicyFileError, match="refs.mapping: the file has 'paper', expected 'residual'"
+    ):
+        policy_lib.load(path, ref_cfg=references.ReferenceConfig())

@@ -1,5 +1,5 @@
-"""The policy action -> reference point mapping (``jaxrace.references.action_to_references``) on a straight,
-where every point's arc length and offset is known in closed form."""
+"""The policy action -> reference point mapping (``jaxrace.references``), both mappings, on a straight and
+across a closed track's finish line, where every point's arc length and offset is known in closed form."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +10,8 @@ from jaxrace import track as track_lib
 
 VP = vehicle.ego_params()
 CFG = mpc.ego_config()  # ref_nodes (10, 20, 30), dt 0.1 s: t_i = 1, 2, 3 s; v_min 3 m/s
-REFS = references.ReferenceConfig()  # ds_max 25 m, dd_max 6 m, min_ahead 2 m, pace_floor 10 m/s
+REFS = references.ReferenceConfig(mapping="paper")  # ds_max 25 m, dd_max 6 m, min_ahead 2 m, pace_floor 10
+RESIDUAL = references.ReferenceConfig()  # accel_max 10 m/s^2: shifts 5, 20, 45 m at t = 1, 2, 3 s
 T = np.asarray(CFG.ref_nodes) * CFG.dt
 
 
@@ -65,3 +66,83 @@ def test_bad_config_is_rejected_with_the_field_name():
         references.ReferenceConfig(pace_floor=-1.0)
     with pytest.raises(ValueError, match="action has 4 entries"):
         _map(np.zeros(4), v_s=20.0)
+    with pytest.raises(ValueError, match="mapping"):
+        references.ReferenceConfig(mapping="absolute")
+    with pytest.raises(ValueError, match="accel_max"):
+        references.ReferenceConfig(accel_max=0.0)
+
+
+# ---- the residual mapping ----------------------------------------------------------------------------
+
+
+def _plan(track, s0, v, d, n=CFG.horizon):
+    """A plan at constant Frenet speed ``v`` on offset ``d`` from arc length ``s0``, shifted as a warm start
+    is (its last node repeated)."""
+    s = s0 + v * CFG.dt * np.arange(n + 1)
+    x, y = track_lib.frenet_to_cartesian(track, jnp.asarray(s), jnp.full(s.shape, d))
+    X = np.zeros((n + 1, vehicle.STATE_DIM))
+    X[:, 0], X[:, 1], X[:, 3] = np.asarray(x), np.asarray(y), v
+    X, s = np.concatenate([X[1:], X[-1:]]), np.concatenate([s[1:], s[-1:]])
+    return X, s
+
+
+def _residual(action, track=None, s_e=100.0, v=20.0, d=1.0):
+    track = track or _straight()
+    X, s_plan = _plan(track, s_e - v * CFG.dt, v, d)  # the previous plan, one step old
+    fr = {"s": jnp.asarray(s_e), "d": jnp.asarray(d), "v_s": jnp.asarray(v)}
+    out = references.references_for(jnp.asarray(action), fr, track, X, s_plan, CFG, RESIDUAL, VP)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def test_residual_action_zero_sits_on_the_plan_and_the_gate_opens_j_ref():
+    a = np.zeros(7)
+    a[-1] = 1.0
+    out = _residual(a)
+    # Node k of the shifted plan is where the car will be k steps from now; node N is extrapolated.
+    np.testing.assert_allclose(out["s"], 100.0 + 20.0 * T, atol=1e-3)
+    np.testing.assert_allclose(out["d"], 1.0, atol=1e-6)
+    np.testing.assert_allclose(out["ref"][:, 3], 1.0)  # the gate is the weight column
+    np.testing.assert_allclose(out["ref"][:, 4], 1.0)
+
+
+def test_residual_longitudinal_authority_grows_with_t_squared():
+    a = np.zeros(7)
+    a[:3] = -1.0
+    out = _residual(a, v=30.0)
+    np.testing.assert_allclose(out["s"] - (100.0 + 30.0 * T), -0.5 * RESIDUAL.accel_max * T**2, atol=1e-3)
+    # The last point asks for 10 m/s^2 of mean braking over 3 s: 45 m short of the plan.
+    assert abs(out["s"][-1] - (100.0 + 90.0) + 45.0) < 1e-3
+
+
+def test_residual_gate_is_a_hinge_and_zero_closes_j_ref():
+    for raw, g in ((-0.5, 0.0), (0.0, 0.0), (0.7, 0.7), (1.0, 1.0)):
+        a = np.zeros(7)
+        a[-1] = raw
+        out = _residual(a)
+        assert float(out["g"]) == pytest.approx(g)
+        np.testing.assert_allclose(out["ref"][:, 3], g)
+    assert references.action_dim(CFG, RESIDUAL) == 7 and references.action_dim(CFG, REFS) == 6
+
+
+def test_residual_points_never_run_backwards():
+    # Point 1 pushed forward 5 m, point 2 pulled back 20 m: without the rule point 2 lies 5 m behind
+    # point 1 + nothing; with it, at least v_min (t_2 - t_1) = 3 m ahead of point 1.
+    a = np.array([1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    out = _residual(a, v=10.0)
+    s1, s2 = out["s"][0], out["s"][1]
+    assert s1 == pytest.approx(100.0 + 10.0 + 5.0, abs=1e-3)
+    assert s2 == pytest.approx(s1 + CFG.v_min * (T[1] - T[0]), abs=1e-3)
+    assert np.all(np.diff(out["s"]) > 0)
+
+
+def test_residual_nominal_is_unwrapped_across_the_finish_line():
+    theta = np.linspace(0.0, 2 * np.pi, 629)[:-1]
+    r = 100.0
+    w = np.full_like(theta, 6.0)
+    ring = track_lib.from_centerline(r * np.cos(theta), r * np.sin(theta), w, w, closed=True, name="ring")
+    L = float(ring.length)
+    s_e = L - 15.0  # the plan crosses the line after 15 m
+    a = np.zeros(7)
+    a[-1] = 1.0
+    out = _residual(a, track=ring, s_e=s_e, v=20.0, d=0.0)
+    np.testing.assert_allclose(out["s"], s_e + 20.0 * T, atol=0.05)  # beyond L, continuous
