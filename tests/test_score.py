@@ -1,0 +1,52 @@
+"""The training world's scorer (``train.score``) on the stand-in env: paired held-out episodes, the
+benchmark and a closed gate alike, and the rank statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import standin
+from jaxrace import env as env_lib
+from train import score
+
+
+@pytest.fixture(scope="module")
+def scorer():
+    env = env_lib.RaceEnv(standin.env_config(), solve_fn=standin.solve, track_fn=standin.track)
+    return score.Scorer(env, episodes=4, discounting=0.9)
+
+
+def test_every_scripted_controller_scores_and_gate0_is_the_benchmark(scorer):
+    out = {n: scorer.score(n) for n in score.SCRIPTED}
+    steps = scorer.cfg.episode_steps
+    for n, d in out.items():
+        assert set(d) >= {"return", "discounted_return", "overtake_time_s", "steps", *score.ENDS}, n
+        assert d["return"].shape == (4,)
+        assert np.all((d["steps"] >= 1) & (d["steps"] <= steps)), n
+        # lead_time reward: the undiscounted return is the overtake time less the penalties
+        pen = scorer.cfg.reward.contact_penalty * d["collision"] + scorer.cfg.reward.lead_off_track_penalty * (
+            d["off_track"]
+        )
+        np.testing.assert_allclose(d["return"], d["overtake_time_s"] - pen, atol=1e-4)
+        np.testing.assert_allclose(d["overtake_time_s"] <= steps * scorer.cfg.dt + 1e-6, True)
+    for k in out["benchmark"]:
+        np.testing.assert_array_equal(out["gate0"][k], out["benchmark"][k], err_msg=k)
+    with pytest.raises(ValueError, match="needs policy parameters"):
+        scorer.score("policy")
+
+
+def test_rank_agreement_and_advantage():
+    rows = {
+        "a": {"mean_overtake_time_s": 15.0, "mean_discounted_return": 10.0},
+        "b": {"mean_overtake_time_s": 10.0, "mean_discounted_return": 8.0},
+        "c": {"mean_overtake_time_s": 5.0, "mean_discounted_return": 9.0},
+    }
+    ag = score.rank_agreement(rows)
+    assert ag["by_overtake_time"] == ["a", "b", "c"] and ag["by_discounted_return"] == ["a", "c", "b"]
+    assert ag["kendall_tau"] == pytest.approx(1.0 / 3.0)
+    pol = {"overtake_time_s": np.array([10.0, 20.0]), "return": np.array([1.0, 2.0])}
+    base = {"overtake_time_s": np.array([5.0, 10.0]), "return": np.array([0.0, 0.0])}
+    adv = score.advantage(pol, base)
+    assert adv["ot_ratio"] == pytest.approx(2.0) and adv["ot_diff_s"] == pytest.approx(7.5)
+    assert adv["ot_ratio_ci95"] == [pytest.approx(2.0), pytest.approx(2.0)]

@@ -1,0 +1,351 @@
+"""Controllers scored in the training world: the JAX env from fixed held-out starts, paired across controllers.
+
+Every controller runs the same ``episodes`` episodes — tracks and initial conditions drawn by
+:meth:`jaxrace.env.RaceEnv.reset` from a fixed seed (:data:`HELD_OUT_SEED`, a stream training never draws:
+training's keys split from ``PRNGKey(TrainConfig.seed)``) — to the end of each episode, as training would
+(an overtake, a contact, a car off the track, or ``episode_steps``). Per episode it records the undiscounted
+and the discounted return, the overtake time (:func:`jaxrace.metrics.overtake_time`, censored at the
+episode's end), and how the episode ended.
+
+The controllers (:data:`CONTROLLERS`), all through the env's one step and the configured mapping:
+
+* ``benchmark`` — J_ref off (the step's ``jref_scale`` 0): the plain MPC.
+* ``gate0`` — the residual mapping with the gate closed (the policy's action if one is given, else action 0):
+  the benchmark's problem again, so its figures must equal ``benchmark``'s.
+* ``zero`` — action 0 with the gate open: points on the ego's own shifted plan.
+* ``hold_inside`` — every point on the inside line of the next corner (``eval``'s heuristic), gate open.
+* ``yield`` — the points move to the side away from the opponent and 2.5 m/s^2 behind the plan: a car that
+  lets the attacker by. A reward whose optimum is the metric ranks it last.
+* ``policy`` — the deterministic policy (needs policy parameters).
+
+One compiled program scores every controller (the controller is a runtime index), so a table costs one
+compile. ``python -m train.score`` writes the table; :mod:`train.run` scores ``policy`` and ``benchmark``
+during training (the learning curve's paired advantage).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace import references
+from jaxrace import track as track_lib
+
+CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "yield", "policy")
+SCRIPTED = CONTROLLERS[:-1]
+HELD_OUT_SEED = 20_261_218
+ENDS = ("overtaken", "collision", "off_track", "opp_off_track", "nan")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScriptConfig:
+    """The scripted controllers' constants.
+
+    Attributes:
+      lookahead_m: ``hold_inside``'s "next corner": the peak |kappa| within this distance ahead [m].
+      kappa_min: curvature below which the road counts as straight [1/m].
+      inside_fraction: fraction of the usable half-width ``hold_inside`` and ``yield`` move to [-].
+      yield_brake: ``yield``'s longitudinal action (a fraction of ``ReferenceConfig.accel_max`` behind the
+        plan) [-].
+    """
+
+    lookahead_m: float = 150.0
+    kappa_min: float = 0.004
+    inside_fraction: float = 0.8
+    yield_brake: float = -0.25
+
+
+def _usable(track, s, vp, ref_cfg):
+    c = track_lib.interp(track, s)
+    half = 0.5 * vp.width + ref_cfg.edge_margin
+    return c["w_left"] - half, c["w_right"] - half
+
+
+def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig = ScriptConfig()) -> dict:
+    """The scripted controllers' actions (:func:`jaxrace.references.action_dim`,) of one lane, for the
+    residual mapping (a paper-mapping env gets ``zero`` only, the others are the same zeros)."""
+    mcfg, rcfg, vp = env_cfg.ego_mpc, env_cfg.refs, env_cfg.ego_vehicle
+    npts = mcfg.num_refs
+    n = references.action_dim(mcfg, rcfg)
+    zeros = jnp.zeros(n, jnp.float32)
+    open_gate = zeros.at[-1].set(1.0) if rcfg.gated else zeros
+    out = {"benchmark": zeros, "gate0": zeros, "zero": open_gate}
+    if not rcfg.gated:
+        out["hold_inside"] = out["yield"] = zeros
+        return out
+    track = race.track
+    nominal = references.plan_nominal(track, race.ego.X_warm, race.ego.s_warm, fr_e["s"], mcfg)
+    wl, wr = _usable(track, nominal["s"], vp, rcfg)
+
+    def lateral(target):
+        return jnp.clip((target - nominal["d"]) / rcfg.dd_max, -1.0, 1.0)
+
+    ds = jnp.linspace(0.0, 1.0, 151) * scfg.lookahead_m
+    kappa = track_lib.interp(track, fr_e["s"] + ds)["kappa"]
+    peak = kappa[jnp.argmax(jnp.abs(kappa))]
+    sign = jnp.where(jnp.abs(peak) > scfg.kappa_min, jnp.sign(peak), 0.0)
+    inside = jnp.where(sign > 0, scfg.inside_fraction * wl, -scfg.inside_fraction * wr)
+    inside = jnp.where(sign == 0, nominal["d"], inside)
+    hold = jnp.concatenate([jnp.zeros(npts), lateral(inside), jnp.ones(1)])
+    away = jnp.where(fr_o["d"] > fr_e["d"], -1.0, 1.0)  # the side away from the attacker
+    aside = jnp.where(away > 0, scfg.inside_fraction * wl, -scfg.inside_fraction * wr)
+    yld = jnp.concatenate([jnp.full(npts, scfg.yield_brake), lateral(aside), jnp.ones(1)])
+    out["hold_inside"], out["yield"] = hold.astype(jnp.float32), yld.astype(jnp.float32)
+    return out
+
+
+def _tree_where(cond, a, b):
+    def pick(u, v):
+        c = jnp.reshape(cond, cond.shape + (1,) * (u.ndim - cond.ndim))
+        return jnp.where(c, u, v)
+
+    return jax.tree_util.tree_map(pick, a, b)
+
+
+class Scorer:
+    """Scores controllers on ``episodes`` held-out episodes of ``env`` (a :class:`jaxrace.env.RaceEnv`).
+
+    Args:
+      env: the unwrapped env.
+      policy_act: ``(policy_params, obs (B, obs)) -> actions (B, A)`` deterministic, or None (then
+        ``policy`` and ``gate0`` use action 0).
+      episodes: held-out episodes (lanes of one vmapped rollout).
+      discounting: gamma of the discounted return.
+      seed: the held-out stream.
+    """
+
+    def __init__(
+        self, env, policy_act=None, episodes: int = 32, discounting: float = 0.995, seed=HELD_OUT_SEED
+    ):
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        self.env, self.cfg = env, env.cfg
+        self.episodes, self.gamma = episodes, float(discounting)
+        self.policy_act = policy_act
+        self.keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+        self._run = jax.jit(self._rollout)
+
+    def _actions(self, ctrl, params, state):
+        cfg = self.cfg
+        race = state.info["race"]
+        fr = jax.vmap(lambda r: (track_lib.frenet_state(r.track, r.ego.x, r.ego.s),
+                                 track_lib.frenet_state(r.track, r.opp.x, r.opp.s)))(race)  # fmt: skip
+        scripted = jax.vmap(lambda r, fe, fo: scripted_actions(cfg, r, fe, fo))(race, *fr)
+        n = references.action_dim(cfg.ego_mpc, cfg.refs)
+        pol = (
+            self.policy_act(params, state.obs)
+            if self.policy_act is not None
+            else jnp.zeros((self.episodes, n), jnp.float32)
+        )
+        gate0 = pol.at[:, -1].set(0.0) if cfg.refs.gated else pol
+        table = {**scripted, "gate0": gate0, "policy": pol}
+        stacked = jnp.stack([table[c].astype(jnp.float32) for c in CONTROLLERS])
+        return stacked[ctrl]
+
+    def _rollout(self, ctrl, params):
+        env = self.env
+        state = jax.vmap(env.reset)(self.keys)
+        jref = jnp.where(ctrl == CONTROLLERS.index("benchmark"), 0.0, 1.0).astype(jnp.float32)
+        B = self.episodes
+        acc0 = {
+            "return": jnp.zeros(B),
+            "discounted_return": jnp.zeros(B),
+            "overtake_time_s": jnp.zeros(B),
+            "steps": jnp.zeros(B),
+            **{k: jnp.zeros(B) for k in ENDS},
+        }
+
+        def body(carry, t):
+            st, alive, acc = carry
+            action = self._actions(ctrl, params, st)
+            nst = jax.vmap(env.step, in_axes=(0, 0, None))(st, action, jref)
+            a = alive.astype(jnp.float32)
+            acc = dict(acc)
+            acc["return"] = acc["return"] + a * nst.reward
+            acc["discounted_return"] = acc["discounted_return"] + a * (self.gamma**t) * nst.reward
+            acc["overtake_time_s"] = acc["overtake_time_s"] + a * nst.metrics["overtake_time_s"]
+            acc["steps"] = acc["steps"] + a
+            for k in ENDS:
+                acc[k] = jnp.maximum(acc[k], a * nst.metrics[k])
+            still = alive & (nst.done == 0)
+            return (_tree_where(still, nst, st), still, acc), None
+
+        alive = jnp.ones(B, bool)
+        (_, _, acc), _ = jax.lax.scan(
+            body, (state, alive, acc0), jnp.arange(self.cfg.episode_steps, dtype=jnp.float32)
+        )
+        return acc
+
+    def score(self, controller: str, params=None) -> dict:
+        """Per-episode arrays (``episodes``,) of controller ``controller``: ``return``,
+        ``discounted_return``, ``overtake_time_s``, ``steps`` and the 0/1 ends :data:`ENDS`."""
+        if controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
+        if controller in ("policy",) and self.policy_act is None:
+            raise ValueError("controller 'policy' needs policy parameters (Scorer(policy_act=...))")
+        out = self._run(jnp.asarray(CONTROLLERS.index(controller), jnp.int32), params)
+        return {k: np.asarray(v, np.float64) for k, v in jax.device_get(out).items()}
+
+
+def summarize(per_episode: dict) -> dict:
+    """Means of :meth:`Scorer.score`'s arrays, with the ends as rates."""
+    out = {f"mean_{k}": float(np.mean(v)) for k, v in per_episode.items() if k not in ENDS}
+    out.update({f"{k}_rate": float(np.mean(v)) for k, v in per_episode.items() if k in ENDS})
+    out["episodes"] = int(len(per_episode["return"]))
+    return out
+
+
+def advantage(policy: dict, base: dict, seed: int = 0) -> dict:
+    """The paired comparison of two :meth:`Scorer.score` results over the same episodes: the ratio of mean
+    overtake times with its 95 % bootstrap interval, the mean difference [s], and the return difference."""
+    from eval import stats
+
+    num, den = policy["overtake_time_s"], base["overtake_time_s"]
+    lo, hi = stats.bootstrap_ratio_ci(num, np.maximum(den, 1e-9), seed=seed)
+    return {
+        "ot_ratio": float(num.sum() / max(den.sum(), 1e-9)),
+        "ot_ratio_ci95": [lo, hi],
+        "ot_diff_s": float(np.mean(num - den)),
+        "return_diff": float(np.mean(policy["return"] - base["return"])),
+    }
+
+
+def rank_agreement(rows: dict) -> dict:
+    """Whether ranking the controllers by mean discounted return orders them as their mean overtake times
+    do: the two orders and Kendall's tau between the means (1: the same order)."""
+    names = list(rows)
+    ot = np.array([rows[n]["mean_overtake_time_s"] for n in names])
+    ret = np.array([rows[n]["mean_discounted_return"] for n in names])
+    conc = disc = 0
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            a, b = np.sign(ot[i] - ot[j]), np.sign(ret[i] - ret[j])
+            if a * b > 0:
+                conc += 1
+            elif a * b < 0:
+                disc += 1
+    pairs = conc + disc
+    return {
+        "by_overtake_time": [names[i] for i in np.argsort(-ot, kind="stable")],
+        "by_discounted_return": [names[i] for i in np.argsort(-ret, kind="stable")],
+        "kendall_tau": float((conc - disc) / pairs) if pairs else math.nan,
+    }
+
+
+# --------------------------------------------------------------------------------------------------------
+# python -m train.score
+# --------------------------------------------------------------------------------------------------------
+
+
+def table(rows: dict, agreement: dict, gamma: float) -> str:
+    """The markdown table of :func:`main`."""
+    lines = [
+        f"| controller | overtake time [s] | return | discounted return (gamma {gamma:g}) | overtaken | "
+        "contact | off track | steps |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"| {name} | {r['mean_overtake_time_s']:.2f} | {r['mean_return']:.2f} | "
+            f"{r['mean_discounted_return']:.2f} | {r['overtaken_rate']:.2f} | {r['collision_rate']:.2f} | "
+            f"{r['off_track_rate']:.2f} | {r['mean_steps']:.0f} |"
+        )
+    lines += [
+        "",
+        f"- by overtake time: {', '.join(agreement['by_overtake_time'])}",
+        f"- by discounted return: {', '.join(agreement['by_discounted_return'])}",
+        f"- Kendall's tau between the two orders: {agreement['kendall_tau']:.2f}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    """``python -m train.score``: score controllers in the training world and write ``--out`` (JSON) and the
+    markdown table beside it (``.md``)."""
+    import argparse
+    import json
+    import os
+    import sys
+    import time
+
+    from jaxrace import cli
+
+    p = argparse.ArgumentParser(
+        prog="python -m train.score",
+        description="Score controllers in the training world (the JAX env) from fixed held-out episodes.",
+    )
+    p.add_argument(
+        "--controllers", default=",".join(SCRIPTED), help=f"comma-separated, of {', '.join(CONTROLLERS)}"
+    )
+    p.add_argument("--episodes", type=int, default=32, help="held-out episodes per controller")
+    p.add_argument("--policy", default="", help="policy file (its env config is used); needed for 'policy'")
+    p.add_argument("--reward", default="", help="override the env's reward kind (lead_time or paper)")
+    p.add_argument("--discounting", type=float, default=0.995, help="gamma of the discounted return")
+    p.add_argument(
+        "--out", default="results/score/score.json", help="the JSON result; the table goes beside it"
+    )
+    args = p.parse_args(argv)
+
+    def body() -> int:
+        names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+        bad = [n for n in names if n not in CONTROLLERS]
+        if bad or not names:
+            raise cli.UsageError(
+                f"--controllers {args.controllers!r}: unknown {bad}; expected some of {CONTROLLERS}"
+            )
+        if args.episodes < 1:
+            raise cli.UsageError(f"--episodes {args.episodes}: expected >= 1")
+        if not 0 < args.discounting <= 1:
+            raise cli.UsageError(f"--discounting {args.discounting}: expected 0 < gamma <= 1")
+        if "policy" in names and not args.policy:
+            raise cli.UsageError("controller 'policy' needs --policy PATH")
+        if args.policy and not os.path.isfile(args.policy):
+            raise cli.UsageError(f"--policy {args.policy!r}: no such file")
+        if args.reward and args.reward not in ("lead_time", "paper"):
+            raise cli.UsageError(f"--reward {args.reward!r}: expected lead_time or paper")
+        cli.check_out_file(args.out, "--out")
+        from jaxrace import env as env_lib
+        from jaxrace import policy as policy_lib
+
+        pol = policy_lib.load(args.policy) if args.policy else None
+        cfg = pol.env_cfg if pol is not None else env_lib.EnvConfig()
+        if args.reward:
+            cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, kind=args.reward))
+        env = env_lib.RaceEnv(cfg)
+        act = (lambda params, obs: pol.act_jax(obs)) if pol is not None else None
+        scorer = Scorer(env, act, episodes=args.episodes, discounting=args.discounting)
+        rows, per, t0 = {}, {}, time.time()
+        for n in names:
+            t1 = time.time()
+            per[n] = scorer.score(n)
+            rows[n] = summarize(per[n])
+            print(f"{n}: {json.dumps(rows[n])} ({time.time() - t1:.0f} s)", file=sys.stderr, flush=True)
+        agreement = rank_agreement(rows)
+        result = {
+            "controllers": rows,
+            "per_episode": {n: {k: v.tolist() for k, v in d.items()} for n, d in per.items()},
+            "rank_agreement": agreement,
+            "episodes": args.episodes,
+            "held_out_seed": HELD_OUT_SEED,
+            "discounting": args.discounting,
+            "reward": cfg.reward.kind,
+            "mapping": cfg.refs.mapping,
+            "policy": args.policy,
+            "ego_solver": dataclasses.asdict(cfg.ego_solver),
+            "wall_s": round(time.time() - t0, 1),
+        }
+        md = table(rows, agreement, args.discounting)
+        cli.atomic_write(args.out, json.dumps(result, indent=1) + "\n")
+        cli.atomic_write(os.path.splitext(args.out)[0] + ".md", md)
+        print(md)
+        return 0
+
+    return cli.run_main("python -m train.score", body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
