@@ -125,7 +125,7 @@ def test_cli_overrides_and_nested_fields():
     )
     assert cfg.num_envs == 8 and cfg.hidden_layer_sizes == (32, 32) and cfg.env.reward.k1 == 0.5
     assert cfg.env.ego_mpc.ref_nodes == (10, 30) and cfg.env.ego_mpc.ref_weights == (1.0, 2.0)
-    assert cfg.env.action_size == 4 and cfg.normalize_observations is False and ns.resume and not ns.force
+    assert cfg.env.action_size == 5 and cfg.normalize_observations is False and ns.resume and not ns.force
     assert cfg.grad_updates_per_step == config_lib.preset("quick").grad_updates_per_step
 
 

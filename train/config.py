@@ -40,8 +40,9 @@ class TrainConfig:
       min_replay_size: transitions collected before the first gradient step (by the initial random policy).
       grad_updates_per_step: SGD steps per vectorised env step (of num_envs transitions); the update-to-data
         ratio is grad_updates_per_step / num_envs.
-      discounting: discount factor gamma (brax's default 0.9 looks 1 s ahead; 0.98 looks ~5 s ahead, the
-        time scale of a pass).
+      discounting: discount factor gamma per 0.1 s step (0.995: a 20 s time constant, the length of an
+        episode and of eval's window, so that holding the lead 15 s is worth clearly more than 10 s with the
+        lead_time reward: 10.6 against 7.9).
       tau: Polyak rate of the target critics.
       reward_scaling: factor on rewards in the critic target.
       hidden_layer_sizes: hidden layers of actor and critics.
@@ -61,6 +62,10 @@ class TrainConfig:
         reset and training chunk instead of compiling them again; tracing remains (the smoke preset's
         resumed first chunk: 50 s against 101 s). XLA:CPU logs a spurious "+prefer-no-gather ... SIGILL"
         warning for every cache entry it loads.
+      eval_every: env steps between scorings of the deterministic policy on the held-out episodes of
+        train.score, paired with the benchmark on the same episodes (0: every 5 % of num_timesteps; -1:
+        never). Each is a metrics.jsonl row ("eval/..." keys) and a panel of the learning curve.
+      eval_episodes: held-out episodes of each scoring (train.score.HELD_OUT_SEED).
       env: the environment.
     """
 
@@ -71,7 +76,7 @@ class TrainConfig:
     replay_size: int = 1_000_000
     min_replay_size: int = 8192
     grad_updates_per_step: int = 8
-    discounting: float = 0.98
+    discounting: float = 0.995
     tau: float = 0.005
     reward_scaling: float = 1.0
     hidden_layer_sizes: tuple[int, ...] = (256, 256)
@@ -85,6 +90,8 @@ class TrainConfig:
     out_dir: str = "results/train"
     export_path: str = ""
     compilation_cache: str = os.path.join("build", "jax_cache")
+    eval_every: int = 0
+    eval_episodes: int = 32
     env: env_lib.EnvConfig = env_lib.EnvConfig()
 
 
@@ -116,6 +123,8 @@ def preset(name: str) -> TrainConfig:
             hidden_layer_sizes=(64, 64),
             log_every=2_048,
             checkpoint_every=8_192,
+            eval_every=8_192,
+            eval_episodes=16,
             out_dir="results/train/quick",
         )
     if name == "smoke":
@@ -129,6 +138,8 @@ def preset(name: str) -> TrainConfig:
             hidden_layer_sizes=(16, 16),
             log_every=256,
             checkpoint_every=1_024,
+            eval_every=1_024,
+            eval_episodes=4,
             out_dir="results/train/smoke",
             env=dataclasses.replace(
                 base.env,

@@ -35,6 +35,8 @@ RESUME_FREE = (
     "num_timesteps",
     "log_every",
     "checkpoint_every",
+    "eval_every",
+    "eval_episodes",
 )
 # The fields ``--help`` shows (``--help-all``: all of them).
 MAIN_FIELDS = (
@@ -242,6 +244,12 @@ def check_values(v) -> None:
     for name in ("min_replay_size", "bank_size", "resets_per_step"):
         if v[name] < 0:
             raise ValueError(f"--{name} must be >= 0, got {v[name]}")
+    if v.get("eval_every", 0) < -1:
+        raise ValueError(
+            f"--eval_every must be -1 (never), 0 (every 5 %) or a number of steps, got {v['eval_every']}"
+        )
+    if v.get("eval_episodes", 1) < 1:
+        raise ValueError(f"--eval_episodes must be >= 1, got {v['eval_episodes']}")
     if not v["learning_rate"] > 0:
         raise ValueError(f"--learning_rate must be > 0, got {v['learning_rate']}")
     if not 0 < v["discounting"] < 1:

@@ -1,5 +1,7 @@
 """Learning-curve figure from ``metrics.jsonl``: return, overtake rate, collision rate and mean lead Δs of the
-training episodes that finished in each chunk, against environment steps."""
+training episodes that finished in each chunk, against environment steps; and, where the run scored the
+deterministic policy on held-out episodes (``eval/*`` keys, :mod:`train.score`), its overtake time beside the
+benchmark's on the same episodes and their ratio with its 95 % interval."""
 
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ def read_jsonl(path: str) -> list[dict]:
 
 def plot_learning_curve(rows: list[dict], out_png: str, title: str = "") -> str | None:
     """Write the 2 x 2 learning-curve PNG (atomically); returns its path, or None without data."""
+    evals = [r for r in rows if "eval/ot_ratio" in r]
     rows = [r for r in rows if r.get("episodes", 0) > 0]
     if not rows:
         return None
@@ -43,8 +46,28 @@ def plot_learning_curve(rows: list[dict], out_png: str, title: str = "") -> str 
     import matplotlib.pyplot as plt
 
     steps = [r["step"] for r in rows]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
-    for ax, (key, name, ylabel) in zip(axes.ravel(), PANELS):
+    cols = 3 if evals else 2
+    fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 6.5), sharex=True, squeeze=False)
+    if evals:
+        es = [r["step"] for r in evals]
+        ax = axes[0, 2]
+        for name, style in (("policy", "o-"), ("benchmark", "s--")):
+            ax.plot(es, [r[f"eval/{name}_overtake_time_s"] for r in evals], style, ms=3, label=name)
+        ax.set_title(f"held-out overtake time ({evals[-1].get('eval/episodes', '?')} episodes)")
+        ax.set_ylabel("mean overtake time [s]")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        ax = axes[1, 2]
+        ratio = [r["eval/ot_ratio"] for r in evals]
+        ax.plot(es, ratio, "o-", ms=3)
+        ax.fill_between(
+            es, [r["eval/ot_ratio_lo"] for r in evals], [r["eval/ot_ratio_hi"] for r in evals], alpha=0.2
+        )
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.set_title("policy / benchmark (95 % interval)")
+        ax.set_ylabel("overtake-time ratio [-]")
+        ax.grid(alpha=0.3)
+    for ax, (key, name, ylabel) in zip(axes[:, :2].ravel(), PANELS):
         y = [r.get(key, float("nan")) for r in rows]
         ax.plot(steps, y, marker="o", ms=3)
         std = [r.get(key + "_std") for r in rows]

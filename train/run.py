@@ -103,7 +103,7 @@ def run(
     record = plan.record
 
     t0 = time.time()
-    _, wrapped = sac_lib.make_env(cfg, solve_fn=solve_fn, track_fn=track_fn)
+    env, wrapped = sac_lib.make_env(cfg, solve_fn=solve_fn, track_fn=track_fn)
     trainer = sac_lib.Trainer(wrapped, settings(cfg))
     key = jax.random.PRNGKey(cfg.seed)
     if record is not None:
@@ -128,6 +128,10 @@ def run(
             lambda path: sac_lib.save_state(path, carry, meta, include_replay=cfg.checkpoint_replay),
         )
 
+    eval_every = eval_interval(cfg)
+    next_eval = (step // eval_every + 1) * eval_every if eval_every else None
+    held_out = HeldOut(env, trainer, cfg) if eval_every else None
+
     bar = tqdm(total=cfg.num_timesteps, initial=step, unit="step", disable=not progress, dynamic_ncols=True)
     bar.set_description("compiling (MPC in the loop)")
     compile_s, last = None, {}
@@ -149,6 +153,10 @@ def run(
             "compiling": compiling,
             **row,
         }
+        if next_eval is not None and (step >= next_eval or step >= cfg.num_timesteps):
+            bar.set_description("scoring the policy (held-out episodes)")
+            row.update(held_out.score(trainer.params(carry)))
+            next_eval = (step // eval_every + 1) * eval_every
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         last = row
@@ -193,6 +201,52 @@ def run(
     summary["policy"] = cfg.export_path or policy_path
     _write_json(os.path.join(out_dir, layout.SUMMARY), summary)
     return summary
+
+
+def eval_interval(cfg: config_lib.TrainConfig) -> int:
+    """Env steps between held-out scorings (0: none): ``eval_every``, or 5 % of the run when it is 0."""
+    if cfg.eval_every < 0:
+        return 0
+    return cfg.eval_every or max(cfg.num_timesteps // 20, 1)
+
+
+class HeldOut:
+    """The deterministic policy and the benchmark on :mod:`train.score`'s held-out episodes of the training
+    env. The benchmark's figures do not depend on the policy: they are scored once per call."""
+
+    def __init__(self, env, trainer, cfg: config_lib.TrainConfig):
+        from train import score
+
+        self.score_lib = score
+
+        def act(params, obs):
+            return trainer.make_policy(params, deterministic=True)(obs, None)[0]
+
+        self.scorer = score.Scorer(env, act, episodes=cfg.eval_episodes, discounting=cfg.discounting)
+        self.base = None
+
+    def score(self, params) -> dict:
+        """``eval/*`` entries of a metrics row: both controllers' mean overtake time, return and contact and
+        overtake rates, the policy's gate, and the paired ratio of overtake times with its interval."""
+        sl = self.score_lib
+        t0 = time.time()
+        if self.base is None:
+            self.base = self.scorer.score("benchmark", params)
+        pol = self.scorer.score("policy", params)
+        row = {}
+        for name, d in (("policy", pol), ("benchmark", self.base)):
+            m = sl.summarize(d)
+            row[f"eval/{name}_overtake_time_s"] = m["mean_overtake_time_s"]
+            row[f"eval/{name}_return"] = m["mean_return"]
+            row[f"eval/{name}_collision"] = m["collision_rate"]
+            row[f"eval/{name}_overtaken"] = m["overtaken_rate"]
+        adv = sl.advantage(pol, self.base)
+        row["eval/ot_ratio"] = adv["ot_ratio"]
+        row["eval/ot_ratio_lo"], row["eval/ot_ratio_hi"] = adv["ot_ratio_ci95"]
+        row["eval/ot_diff_s"] = adv["ot_diff_s"]
+        row["eval/episodes"] = int(len(pol["return"]))
+        row["eval/s"] = round(time.time() - t0, 1)
+        return row
 
 
 def run_throughput(rows: list[dict], chunk_steps: int) -> dict:
