@@ -29,7 +29,8 @@ RESULT_PREFIX = "BENCH_MEMORY_RESULT "
 
 def train_config(num_envs: int, replay_size: int, vector_steps: int, out_dir: str, seed: int, standin: bool):
     """The :class:`train.config.TrainConfig` of the measured run: ``vector_steps`` vectorised env steps in
-    one compiled chunk."""
+    one compiled chunk (the held-out scoring off: it runs between chunks, on 32 lanes, and its program is
+    not part of the training step whose memory this measures)."""
     from train import config as config_lib
 
     base = config_lib.preset("paper")
@@ -47,6 +48,7 @@ def train_config(num_envs: int, replay_size: int, vector_steps: int, out_dir: st
             min_replay_size=0,
             log_every=steps,
             checkpoint_every=steps,
+            eval_every=-1,
             out_dir=out_dir,
             export_path="",
             seed=seed,

@@ -312,13 +312,14 @@ class Ocp:
         Args:
           params: this step's parameters (NumPy arrays of the shapes of :class:`jaxrace.mpc.MPCParams`).
           warm: initial guess (primal, and dual if it has multipliers).
-          lambda_ref: weight of J_ref (default ``cfg.lambda_ref``); 0 is the benchmark.
+          lambda_ref: weight of J_ref (default ``params.lambda_ref``, else ``cfg.lambda_ref``); 0 is the
+            benchmark.
           fallback_plan: ``(X, U)`` kept on a failure, its ``U[0]`` applied (the shifted previous plan);
             default ``(warm.X, warm.U)`` when ``warm.is_plan``, else none (the neutral input).
           init: use the initialisation solver (``SolverOptions.init_wall_time_s``), for the first solve of a
             run, before the clock starts.
         """
-        lam_ref = self.cfg.lambda_ref if lambda_ref is None else lambda_ref
+        lam_ref = float(mpc.jref_weight(params, self.cfg)) if lambda_ref is None else lambda_ref
         p = flatten_params(params, lam_ref, self.cfg)
         if fallback_plan is None and warm.is_plan:
             fallback_plan = (warm.X, warm.U)

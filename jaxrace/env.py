@@ -358,6 +358,7 @@ def ego_problem(
         other=mpc.with_activity(other),
         ref=refs["ref"].astype(x0.dtype),
         v_term=v_term.astype(x0.dtype),
+        lambda_ref=jnp.asarray(mpc_cfg.lambda_ref, x0.dtype),
     )
     return params, refs
 
@@ -376,14 +377,15 @@ def opponent_problem(
 ):
     """The opponent's MPC problem of one control step: the ego predicted by the first ``preview_steps``
     nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed; J_ref carries the
-    passing-side bias ``attack = (on, side, passing_cfg, lambda_ref)`` (:func:`opponent_references`), or
-    nothing when ``attack`` is None."""
+    passing-side bias ``attack = (on, side, passing_cfg)`` (:func:`opponent_references`, weighed by
+    ``passing_cfg.bias_lambda`` as the solve's runtime ``lambda_ref``), or nothing when ``attack`` is None."""
     other = mpc.preview_prediction(track, ego_plan_X, mpc_cfg.horizon, mpc_cfg.dt, preview_steps)
     lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
     if attack is None:
-        ref = references.no_references(mpc_cfg, x0.dtype)
+        ref, lam = references.no_references(mpc_cfg, x0.dtype), 0.0
     else:
         ref = opponent_references(track, other, *attack, mpc_cfg, vp).astype(x0.dtype)
+        lam = attack[2].bias_lambda
     return mpc.MPCParams(
         x0=x0,
         u_prev=u_prev,
@@ -391,20 +393,18 @@ def opponent_problem(
         other=mpc.with_activity(other),
         ref=ref,
         v_term=v_term.astype(x0.dtype),
+        lambda_ref=jnp.asarray(lam, x0.dtype),
     )
 
 
-def opponent_references(
-    track, other, on, side, cfg: references.PassingConfig, lambda_ref: float, mpc_cfg, vp
-):
+def opponent_references(track, other, on, side, cfg: references.PassingConfig, mpc_cfg, vp):
     """The opponent's reference block (N_p, 5): the passing-side bias points of
-    :func:`jaxrace.references.passing_references` beside the ego's prediction ``other`` (N+1, >= 2), active
-    when ``on``, their weight column ``bias_lambda / lambda_ref`` so that the solve's ``lambda_ref`` (a
-    static MPC setting) applies ``bias_lambda`` in effect."""
+    :func:`jaxrace.references.passing_references` beside the ego's prediction ``other`` (N+1, >= 2), weight
+    1, active when ``on``; the solve weighs them by ``bias_lambda`` (its runtime ``lambda_ref``), as eval's
+    opponent does."""
     ref = references.passing_references(track, other, side, mpc_cfg, vp, cfg)
-    weight = cfg.bias_lambda / max(lambda_ref, 1e-9)
     on = jnp.asarray(on, ref.dtype)
-    return ref.at[:, 3].set(weight).at[:, 4].set(on)
+    return ref.at[:, 4].set(on)
 
 
 def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
@@ -539,7 +539,7 @@ class RaceEnv(brax_base.Env):
     def _fusable(self) -> bool:
         """Whether both MPCs are the same problem up to J_ref's weight, so one compiled solver serves both.
 
-        The opponent's J_ref weight never matters (its bias rows carry ``bias_lambda / lambda_ref``). Without
+        The J_ref weight never matters (it is a runtime value of each solve, ``MPCParams.lambda_ref``). Without
         ``opp_attack`` its reference block is always inactive, so its ``q_s``, ``q_d``, ``ref_nodes`` and
         ``ref_weights`` do not matter either; with it they must equal the ego's."""
         c = self.cfg
@@ -548,12 +548,6 @@ class RaceEnv(brax_base.Env):
         )
         same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
         return same and c.ego_solver == c.opp_solver
-
-    def _opp_solve_cfg(self) -> mpc.MPCConfig:
-        """The opponent's MPC as solved: with ``opp_attack`` its J_ref weight is 1 (the bias rows carry
-        ``bias_lambda``; outside the attack window they are inactive, so the problem is the configured one)."""
-        c = self.cfg
-        return dataclasses.replace(c.opp_mpc, lambda_ref=1.0) if c.opp_attack else c.opp_mpc
 
     def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action, jref_scale=1.0):
         """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
@@ -585,18 +579,17 @@ class RaceEnv(brax_base.Env):
         # Opponent candidates: the biased attack solve alone, or (opp_choose) follow and attack.
         choose = cfg.opp_attack and cfg.opp_choose
         attack_flags = (jnp.asarray(False), attack_on) if choose else (attack_on,)
-        opp_cfg = self._opp_solve_cfg()
+        opp_cfg = cfg.opp_mpc
 
         if not self._fusable():
             sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
-            # J_ref's weight is static in the JAX solver: the bias rows carry bias_lambda / lambda_ref.
             cands = []
             for on in attack_flags:
                 p_o = opponent_problem(
                     track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
-                    cfg.opp_vehicle, (on, side, cfg.passing, opp_cfg.lambda_ref),
+                    cfg.opp_vehicle, (on, side, cfg.passing),
                 )  # fmt: skip
                 sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
                 U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
@@ -621,12 +614,15 @@ class RaceEnv(brax_base.Env):
             i, car, vp, on = inp
             preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
             other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
-            ref_o = opponent_references(track, preview, on, side, cfg.passing, mcfg.lambda_ref, mcfg, vp)
+            ref_o = opponent_references(track, preview, on, side, cfg.passing, mcfg, vp)
             ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
+            lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(cfg.passing.bias_lambda, p_e.ref.dtype))
             lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
             lin = jnp.where(i == 0, p_e.lin, lin_o)
             v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
-            params = mpc.MPCParams(x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref, v_term=v_term)
+            params = mpc.MPCParams(
+                x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref, v_term=v_term, lambda_ref=lam
+            )
             sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver, car.lam_warm)
             U = jnp.where(sol.finite, sol.U, car.U_warm)
             X = jnp.where(sol.finite, sol.X, car.X_warm)

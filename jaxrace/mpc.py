@@ -192,6 +192,8 @@ class MPCParams:
       ref: reference points (N_p, 5): X, Y, psi_c, weight, active.
       v_term: speed the horizon's last node may reach [m/s], () — :func:`terminal_speed_limit`; None
         leaves the terminal penalty out.
+      lambda_ref: J_ref's weight in this solve, () — a runtime value, so one compiled solver serves any
+        weight (the benchmark's 0, the opponent's bias); None: ``MPCConfig.lambda_ref``.
     """
 
     x0: jax.Array
@@ -200,6 +202,12 @@ class MPCParams:
     other: jax.Array
     ref: jax.Array
     v_term: jax.Array | None = None
+    lambda_ref: jax.Array | None = None
+
+
+def jref_weight(params: MPCParams, cfg: MPCConfig):
+    """J_ref's weight of a solve: ``params.lambda_ref`` where given, else ``cfg.lambda_ref``."""
+    return cfg.lambda_ref if params.lambda_ref is None else params.lambda_ref
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -332,8 +340,9 @@ def total_cost(X, U, params: MPCParams, vp: vehicle.VehicleParams, cfg: MPCConfi
         cost = cost + input_cost(U[k], u_prev, vp, cfg, xp)
         u_prev = U[k]
         cost = cost + node_cost(X[k + 1], params.lin[k + 1], params.other[k + 1], vp, cfg, xp, k < n_avoid)
+    lam = jref_weight(params, cfg)
     for i, (k, w) in enumerate(zip(cfg.ref_nodes, cfg.ref_weights)):
-        cost = cost + cfg.lambda_ref * reference_cost(X[k], params.ref[i], w, cfg, xp)
+        cost = cost + lam * reference_cost(X[k], params.ref[i], w, cfg, xp)
     if params.v_term is not None:
         cost = cost + terminal_cost(X[N], params.v_term, cfg, xp)
     return cost

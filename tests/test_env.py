@@ -629,7 +629,10 @@ def test_fused_and_separate_solves_agree(env):
     ref_f, ref_s = np.asarray(out_f[1][0].ref), np.asarray(out_s[1][0].ref)
     np.testing.assert_allclose(ref_f, ref_s, rtol=1e-5, atol=1e-4)
     assert np.all(ref_f[:, 4] == 1.0)
-    np.testing.assert_allclose(ref_f[:, 3], cfg.passing.bias_lambda, rtol=1e-6)
+    np.testing.assert_allclose(ref_f[:, 3], 1.0, rtol=1e-6)  # weight 1, weighed by the solve's lambda_ref:
+    for out in (out_f, out_s):
+        assert float(out[1][0].lambda_ref) == pytest.approx(cfg.passing.bias_lambda)
+        assert float(out[0][0].lambda_ref) == pytest.approx(cfg.ego_mpc.lambda_ref)
     ego_pred_d = np.asarray(out_f[1][0].other)[list(cfg.opp_mpc.ref_nodes), 1]  # y = d on the straight
     np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.passing.side_offset_m, atol=0.05)
 
@@ -652,7 +655,7 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack
     a = jnp.zeros(env.action_size)
     attack = attack_only[1](tr, race.ego, race.opp, fr_e, fr_o, a)[1]
     assert np.all(np.asarray(attack[0].ref[:, 4]) == 1.0)  # the biased problem
-    vp, mcfg = cfg.opp_vehicle, env._opp_solve_cfg()
+    vp, mcfg = cfg.opp_vehicle, cfg.opp_mpc
     # A worse follow plan: the same problem, the opponent braking hard instead.
     U_bad = jnp.broadcast_to(jnp.array([0.0, -vp.jerk_max]), attack[2].shape)
     X_bad = solvers.core.rollout(attack[0].x0, U_bad, vp, mcfg)

@@ -25,8 +25,9 @@ def test_every_scripted_controller_scores_and_gate0_is_the_benchmark(scorer):
         assert d["return"].shape == (4,)
         assert np.all((d["steps"] >= 1) & (d["steps"] <= steps)), n
         # lead_time reward: the undiscounted return is the overtake time less the penalties
-        pen = scorer.cfg.reward.contact_penalty * d["collision"] + scorer.cfg.reward.lead_off_track_penalty * (
-            d["off_track"]
+        pen = (
+            scorer.cfg.reward.contact_penalty * d["collision"]
+            + scorer.cfg.reward.lead_off_track_penalty * (d["off_track"])
         )
         np.testing.assert_allclose(d["return"], d["overtake_time_s"] - pen, atol=1e-4)
         np.testing.assert_allclose(d["overtake_time_s"] <= steps * scorer.cfg.dt + 1e-6, True)

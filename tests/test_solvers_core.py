@@ -61,6 +61,38 @@ def test_merit_equals_total_cost_with_every_term_active():
         assert float(J_m) == pytest.approx(float(J), rel=1e-6) and float(P) >= 0.0
 
 
+def test_lambda_ref_is_a_runtime_value_of_the_solve():
+    """``MPCParams.lambda_ref`` overrides ``MPCConfig.lambda_ref`` in the objective, the solvers and
+    ``mpc.total_cost`` alike: one compiled solver serves any J_ref weight."""
+    track = circle_track()
+    x0 = state(R_CIRCLE, 0.0, math.pi / 2, 20.0)
+    U = jnp.zeros((N, 2), jnp.float32)
+    X = solvers.core.rollout(x0, U, VP, CFG)
+    lin = mpc.track_frames(track, X, jnp.linspace(0.0, 60.0, N + 1))
+    other = jnp.zeros((N + 1, 4))
+    ref = jnp.stack([jnp.array([X[k, 0] - 3.0, X[k, 1] + 1.0, 1.0, 1.0, 1.0]) for k in CFG.ref_nodes])
+    p = mpc.MPCParams(x0=x0, u_prev=jnp.zeros(2), lin=lin, other=other, ref=ref)
+    V = U / solvers.core.input_scale(VP)
+    obj = jax.jit(solvers.core.objective, static_argnums=(4,))
+    half = mpc.ego_config(lambda_ref=0.5)
+    for lam, cfg in ((0.5, CFG), (0.0, CFG), (2.0, half)):
+        want = obj(X, V, p, VP, mpc.ego_config(lambda_ref=lam))
+        got = obj(X, V, p.replace(lambda_ref=jnp.asarray(lam, jnp.float32)), VP, cfg)
+        assert float(got) == pytest.approx(float(want), rel=1e-6)
+        total = mpc.total_cost(X, U, p.replace(lambda_ref=jnp.asarray(lam)), VP, cfg)
+        assert float(total) == pytest.approx(float(want), rel=1e-5)
+    # The SQP's and iLQR's local model (gradients and Hessians of the costs) takes the same weight.
+    solver = solvers.core.training_config()
+    scale = solvers.core.input_scale(VP)
+    model = jax.jit(solvers.core.local_model, static_argnums=(4, 5, 6))
+    a = model(X, V, p.replace(lambda_ref=jnp.asarray(0.25, jnp.float32)), scale, VP, CFG, solver)
+    b = model(X, V, p, scale, VP, mpc.ego_config(lambda_ref=0.25), solver)
+    for name in ("gs", "hs", "gN", "hN"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-5
+        )
+
+
 def test_rk4_jacobian_matches_finite_differences_of_rk4_step():
     """Chain-rule Jacobian (float32 JAX) against central differences of vehicle.rk4_step in float64 NumPy."""
     rng = np.random.default_rng(1)

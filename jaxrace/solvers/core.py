@@ -352,16 +352,23 @@ def take(node, sl):
     return tuple(a[sl] for a in node)
 
 
+def jref_block(params: mpc.MPCParams, cfg: mpc.MPCConfig):
+    """The reference block (N_p, 5) with J_ref's weight of the solve (:func:`jaxrace.mpc.jref_weight`, a
+    runtime value) folded into its weight column, as :func:`state_cost` takes it."""
+    lam = mpc.jref_weight(params, cfg)
+    return params.ref.at[:, 3].multiply(jnp.asarray(lam, params.ref.dtype))
+
+
 def state_cost(x_k, node, ref, vp, cfg):
-    """``node_cost + lambda_ref sum_i w_i reference_cost`` at one node; ``node`` = (lin_k, other_k,
-    state_on, avoid_on, ref_w_k), one node of :func:`node_data`."""
+    """``node_cost + sum_i w_i reference_cost`` at one node; ``node`` = (lin_k, other_k, state_on, avoid_on,
+    ref_w_k), one node of :func:`node_data`; ``ref`` is :func:`jref_block` (J_ref's weight folded in)."""
     lin_k, other_k, state_on, avoid_on, ref_w_k = node
     # Nodes beyond ``avoid_nodes`` switch the avoidance term off through the other car's activity column,
     # so node_cost keeps its one definition.
     other_masked = other_k.at[3].multiply(avoid_on)
     cost = mpc.node_cost(x_k, lin_k, other_masked, vp, cfg, XP, avoid=True)
     for i in range(cfg.num_refs):
-        cost = cost + cfg.lambda_ref * mpc.reference_cost(x_k, ref[i], ref_w_k[i], cfg, XP)
+        cost = cost + mpc.reference_cost(x_k, ref[i], ref_w_k[i], cfg, XP)
     return state_on * cost
 
 
@@ -397,9 +404,10 @@ def objective(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig):
     N = cfg.horizon
     node = node_data(params, cfg)
     W = stage_inputs(X, V, params.u_prev / scale)
-    stage = jax.vmap(lambda w, nd: stage_cost(w, nd, params.ref, scale, vp, cfg))
+    ref = jref_block(params, cfg)
+    stage = jax.vmap(lambda w, nd: stage_cost(w, nd, ref, scale, vp, cfg))
     return jnp.sum(stage(W, take(node, slice(0, N)))) + terminal_cost(
-        X[N], take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg
+        X[N], take(node, N), X[0], params.lin[0], ref, params.v_term, vp, cfg
     )
 
 
@@ -566,15 +574,17 @@ def local_model(
 
     W = stage_inputs(X, V, params.u_prev / scale)
 
+    ref = jref_block(params, cfg)
+
     def stage(w, nd):
-        return stage_cost(w, nd, params.ref, scale, vp, cfg)
+        return stage_cost(w, nd, ref, scale, vp, cfg)
 
     nodes = take(node, slice(0, N))
     gs = jax.vmap(jax.grad(stage))(W, nodes)
     hs = jax.vmap(lambda w, nd: curvature(jax.hessian(stage)(w, nd)))(W, nodes)
 
     def term(x):
-        return terminal_cost(x, take(node, N), X[0], params.lin[0], params.ref, params.v_term, vp, cfg)
+        return terminal_cost(x, take(node, N), X[0], params.lin[0], ref, params.v_term, vp, cfg)
 
     gN = jax.grad(term)(X[N])
     hN = curvature(jax.hessian(term)(X[N]))
