@@ -83,6 +83,9 @@ class BenchConfig:
       jax_duel_world: the JAX MPC of both cars in those duels: ``policy`` (the solver the policy file records,
         the world it was trained in) or ``training`` (the current training default,
         ``EnvConfig().ego_solver`` / ``opp_solver``: the world a retrain would see).
+      jref_on_segments: segment ids of the two-world duels with J_ref on (:mod:`benchmarks.duel_worlds`; empty:
+        every segment of ``track``).
+      jref_on_duration_s: simulated time of each of those duels, in each world [s] (0 skips them).
       memory_num_envs: env lanes of the training run whose peak RSS is measured.
       memory_replay_size: its replay buffer capacity [transitions].
       memory_vector_steps: vectorised env steps of that run (one compiled chunk).
@@ -133,6 +136,8 @@ class BenchConfig:
     jax_duel_segments: tuple[int, ...] = ()
     jax_duel_steps: int = 0
     jax_duel_world: str = "policy"
+    jref_on_segments: tuple[int, ...] = ()
+    jref_on_duration_s: float = 10.0
     memory_num_envs: int = 256
     memory_replay_size: int = 1_000_000
     memory_vector_steps: int = 4
@@ -163,6 +168,8 @@ def preset(mode: str) -> BenchConfig:
             fidelity_states=30,
             lap_distance_m=300.0,
             solo_runs=2,
+            jref_on_segments=(5, 7),
+            jref_on_duration_s=4.0,
             solo_run_s=5.0,
             memory_num_envs=32,
             memory_replay_size=100_000,
@@ -193,6 +200,8 @@ def preset(mode: str) -> BenchConfig:
             solo_run_s=0.3,
             jax_duel_segments=(1,),
             jax_duel_steps=3,
+            jref_on_segments=(1,),
+            jref_on_duration_s=0.3,
             memory_num_envs=4,
             memory_replay_size=1_000,
             memory_vector_steps=1,
@@ -255,6 +264,10 @@ def validate(cfg: BenchConfig) -> BenchConfig:
         )
     if cfg.jax_duel_world not in JAX_DUEL_WORLDS:
         raise ValueError(f"--jax_duel_world {cfg.jax_duel_world!r}: expected one of {JAX_DUEL_WORLDS}")
+    if cfg.jref_on_duration_s < 0:
+        raise ValueError(
+            f"--jref_on_duration_s must be >= 0 s (0: no two-world duels), got {cfg.jref_on_duration_s}"
+        )
     if cfg.jax_duel_steps < 0:
         raise ValueError(f"--jax_duel_steps must be >= 0 (0: the episode length), got {cfg.jax_duel_steps}")
     if not os.path.isfile(cfg.policy) and "fidelity" in cfg.sections:
@@ -427,11 +440,10 @@ def check_inputs(cfg: BenchConfig) -> None:
             raise ValueError(f"--segment {cfg.segment}: {cfg.track} has segments {ids}")
         if "reliability" in cfg.sections and cfg.fault_segment and cfg.fault_segment not in ids:
             raise ValueError(f"--fault_segment {cfg.fault_segment}: {cfg.track} has segments {ids}")
-        bad = [g for g in cfg.jax_duel_segments if g not in ids]
-        if "fidelity" in cfg.sections and bad:
-            raise ValueError(
-                f"--jax_duel_segments {list(cfg.jax_duel_segments)}: {cfg.track} has no segment {bad}"
-            )
+        for flag in ("jax_duel_segments", "jref_on_segments"):
+            bad = [g for g in getattr(cfg, flag) if g not in ids]
+            if "fidelity" in cfg.sections and bad:
+                raise ValueError(f"--{flag} {list(getattr(cfg, flag))}: {cfg.track} has no segment {bad}")
     if "fidelity" in cfg.sections:
         from jaxrace import policy as policy_lib
 

@@ -29,6 +29,10 @@ eval's Planner calls —, the shifted plan as the next warm start and the fallba
 T^IPOPT``; ``max_path_dev_m`` is the largest distance from a point of either path to the other path (Hausdorff
 distance of the densified polylines).
 
+**With J_ref on** (``details.jref_on``, :mod:`benchmarks.duel_worlds`): the same duels from each segment's
+start in both worlds, the ego on ``zero`` (points on its own shifted plan, the gate open) and on ``benchmark``:
+overtake time in each world, contact steps in each, and the distance between the two worlds' ego paths.
+
 **Solo runs** (``details.solo_runs``, :func:`solo_runs`). One lap is a single long closed loop: one early
 slide decides it, and the JAX MPC's lap time moves by tens of seconds with small changes of its settings. So
 each MPC also drives ``solo_runs`` runs of ``solo_run_s`` seconds from evenly spaced starts, each from a clean
@@ -386,6 +390,19 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         world=cfg.jax_duel_world,
     )
 
+    # ---- the same duels in both worlds with J_ref on ----
+    jref_on = None
+    if cfg.jref_on_duration_s > 0:
+        from benchmarks import duel_worlds
+
+        jref_on = duel_worlds.run(
+            th,
+            cfg.track,
+            segments=set(cfg.jref_on_segments) or None,
+            duration_s=cfg.jref_on_duration_s,
+            solve_fn=solve_fn,
+        )
+
     # ---- solo runs from evenly spaced starts (after the laps: they reset both controllers) ----
     ipopt_lap_fallbacks = planner.num_fallbacks
     runs = None
@@ -429,5 +446,6 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "solo_runs": runs,
             "jax_duels": duels,
             "jax_duel_world": cfg.jax_duel_world,
+            "jref_on": jref_on,
         },
     }

@@ -503,6 +503,16 @@ def _check_run(out_dir, mode):
         # every collision has its geometry and one kind; the braking ones are a subset of one kind
         assert len(d["contacts"]) == d["collision"] == sum(d["contact_kinds"].values())
         assert 0 <= d["contacts_ego_braking"] <= d["contact_kinds"]["opponent_into_ego_tail"]
+    jref = summary["fidelity"]["details"]["jref_on"]
+    assert jref["segments"] == list(cfg_segments := [int(k) for k in jref["per_segment"]]) and cfg_segments
+    for ctrl in ("benchmark", "zero"):
+        c = jref["controllers"][ctrl]
+        assert set(c["mean_overtake_time_s"]) == {"ipopt", "jax"} and c["mean_ego_path_diff_m"] >= 0.0
+        for seg in jref["per_segment"].values():
+            r = seg[ctrl]
+            assert 0.0 <= r["overtake_time_s"]["jax"] <= jref["duration_s"] + 1e-9
+            assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
+    assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
     runs = summary["fidelity"]["details"]["solo_runs"]
     n = len(runs["starts_m"])
     assert n >= 1 and runs["starts_m"][0] == 0.0

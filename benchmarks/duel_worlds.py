@@ -1,0 +1,161 @@
+"""The same duels in both worlds with J_ref on: how the training world (the JAX env) and the evaluation world
+(IPOPT, :mod:`eval.closed_loop`) answer the same reference points.
+
+The per-state figures of :mod:`benchmarks.fidelity` compare problems with J_ref off. A policy acts through
+J_ref, so this part runs whole duels with it on: from each segment's nominal start
+(:func:`eval.closed_loop.start_states`) the controller ``zero`` (the residual mapping's action 0 with the gate
+open: points on the ego's own shifted plan, a rule with no policy to train) drives the ego in both worlds for
+``duration_s``, each world's opponent attacking it, and the controller ``benchmark`` (J_ref off) beside it.
+Per segment and controller: the overtake time in each world (:func:`jaxrace.metrics.overtake_time` of the
+lead history, censored at the window), contact steps in each, and the distance between the two worlds' ego
+positions at equal times (mean and max over the run, up to the first contact in either world) [m]. The JAX
+world runs the full window whatever happens (no termination), as eval does.
+
+The JAX world is the current training default (``EnvConfig()``: residual mapping, both cars on its JAX MPC),
+so this is the figure by which to choose the training MPC: the closer its answers to eval's, the more a policy
+learns about eval's world.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CONTROLLERS = ("benchmark", "zero")
+
+
+def _f32(tree):
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, jnp.float32) if hasattr(a, "dtype") and a.dtype == jnp.float64 else a, tree
+    )
+
+
+def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
+    """``{segment: {controller: {"xy" (T+1, 2), "rel" (T+1,), "contact" (T,)}}}`` from the JAX env."""
+    from jaxrace import env as env_lib
+    from jaxrace import metrics, references
+    from jaxrace import track as track_lib
+
+    cfg = env_lib.EnvConfig()
+    track = _f32(track64)
+    env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
+    n = references.action_dim(cfg.ego_mpc, cfg.refs)
+    zero = jnp.zeros(n, jnp.float32)
+    if cfg.refs.gated:
+        zero = zero.at[-1].set(1.0)
+
+    @jax.jit
+    def rollout(xe, xo, jref):
+        st = env.reset(jax.random.PRNGKey(0))
+        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
+        opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
+        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
+        st = st.replace(info={**st.info, "race": race})
+
+        def body(carry, _):
+            st, s_e, s_o = carry
+            r = st.info["race"]
+            nst = env.step(st, zero, jref)
+            nr = nst.info["race"]
+            s_e = s_e + track_lib.delta_s(track, nr.ego.s, r.ego.s)
+            s_o = s_o + track_lib.delta_s(track, nr.opp.s, r.opp.s)
+            contact = metrics.body_overlap(nr.ego.x, nr.opp.x, cfg.ego_vehicle, cfg.opp_vehicle)
+            out = (nr.ego.x[:2], s_o - s_e, contact)
+            return (nst, s_e, s_o), out
+
+        s_o0 = track_lib.delta_s(track, race.opp.s, race.ego.s)
+        (_, _, _), (xy, rel, contact) = jax.lax.scan(body, (st, jnp.zeros(()), s_o0), None, length=steps)
+        xy = jnp.concatenate([xe[None, :2], xy])
+        rel = jnp.concatenate([s_o0[None], rel])
+        return xy, rel, contact
+
+    out = {}
+    for gid, (xe, xo) in starts.items():
+        xe, xo = jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32)
+        out[gid] = {}
+        for name in CONTROLLERS:
+            jref = jnp.asarray(0.0 if name == "benchmark" else 1.0, jnp.float32)
+            xy, rel, contact = jax.device_get(rollout(xe, xo, jref))
+            out[gid][name] = {"xy": np.asarray(xy, np.float64), "rel": np.asarray(rel, np.float64),
+                              "contact": np.asarray(contact, bool)}  # fmt: skip
+    return out
+
+
+def run(th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=None, progress=None) -> dict:
+    """The ``jref_on`` block of the fidelity section (module docstring).
+
+    Args:
+      th: :class:`benchmarks.solve_time.Thunderhill` (the track and the exact MPCs).
+      track_name: its name (for its segments).
+      segments: segment ids (None: all).
+      duration_s: simulated time of each duel in each world [s].
+      solve_fn: the JAX world's MPC solver (None: the training default; the smoke mode's stand-in).
+      progress: optional callable after each IPOPT duel.
+    """
+    from benchmarks import common
+    from eval import closed_loop
+    from jaxrace import metrics, trackio
+
+    cars, track = th.cars, th.track
+    segs = [g for g in trackio.load_segments(track_name) if segments is None or g.id in segments]
+    with common.x64():
+        starts = {
+            int(g.id): closed_loop.start_states(track, g.start_s, cars.vp_ego, cars.vp_opp) for g in segs
+        }
+    sim = closed_loop.SimConfig(duration_s=duration_s)
+    steps = sim.steps
+    t0 = time.time()
+    jax_runs = _jax_world(track, starts, steps, solve_fn)
+    jax_s = time.time() - t0
+    per, t1 = {}, time.time()
+    for g in segs:
+        gid = int(g.id)
+        per[gid] = {}
+        for name in CONTROLLERS:
+            with common.x64():
+                rec = closed_loop.run_duel(cars, closed_loop.make_controller(name, cars), g.start_s, sim)
+                s = closed_loop.summarize(rec, cars, sim)
+            ipopt_rel = np.asarray(rec["s_opp"]) - np.asarray(rec["s_ego"])
+            ipopt_xy = np.asarray(rec["x_ego"])[:, :2]
+            j = jax_runs[gid][name]
+            ot_i = metrics.overtake_time(ipopt_rel, sim.dt, window=duration_s)
+            ot_j = metrics.overtake_time(j["rel"], sim.dt, window=duration_s)
+            contact_i = np.asarray(
+                metrics.body_overlap(rec["x_ego"][1:], rec["x_opp"][1:], cars.vp_ego, cars.vp_opp)
+            )
+            first = [np.argmax(c) + 1 for c in (contact_i, j["contact"]) if np.any(c)]
+            upto = min(first) if first else len(ipopt_xy)
+            dist = np.linalg.norm(ipopt_xy[:upto] - j["xy"][:upto], axis=1)
+            per[gid][name] = {
+                "overtake_time_s": {"ipopt": ot_i, "jax": ot_j},
+                "contact_steps": {"ipopt": int(contact_i.sum()), "jax": int(j["contact"].sum())},
+                "ego_path_diff_m": {"mean": float(dist.mean()), "max": float(dist.max())},
+                "compared_steps": int(upto),
+                "ipopt_collisions": s["collisions"],
+            }
+            if progress is not None:
+                progress()
+    summary = {}
+    for name in CONTROLLERS:
+        rows = [per[g][name] for g in per]
+        summary[name] = {
+            "mean_overtake_time_s": {
+                w: float(np.mean([r["overtake_time_s"][w] for r in rows])) for w in ("ipopt", "jax")
+            },
+            "mean_abs_overtake_time_diff_s": float(
+                np.mean([abs(r["overtake_time_s"]["jax"] - r["overtake_time_s"]["ipopt"]) for r in rows])
+            ),
+            "runs_with_contact": {w: sum(r["contact_steps"][w] > 0 for r in rows) for w in ("ipopt", "jax")},
+            "mean_ego_path_diff_m": float(np.mean([r["ego_path_diff_m"]["mean"] for r in rows])),
+        }
+    return {
+        "controllers": summary,
+        "per_segment": per,
+        "duration_s": duration_s,
+        "segments": sorted(per),
+        "jax_world_s": round(jax_s, 1),
+        "ipopt_world_s": round(time.time() - t1, 1),
+    }
