@@ -59,10 +59,9 @@ def plot_learning_curve(rows: list[dict], out_png: str, title: str = "") -> str 
         ax.grid(alpha=0.3)
         ax = axes[1, 2]
         ratio = [r["eval/ot_ratio"] for r in evals]
-        ax.plot(es, ratio, "o-", ms=3)
-        ax.fill_between(
-            es, [r["eval/ot_ratio_lo"] for r in evals], [r["eval/ot_ratio_hi"] for r in evals], alpha=0.2
-        )
+        lo = [a - r["eval/ot_ratio_lo"] for a, r in zip(ratio, evals)]
+        hi = [r["eval/ot_ratio_hi"] - a for a, r in zip(ratio, evals)]
+        ax.errorbar(es, ratio, yerr=[lo, hi], fmt="o-", ms=3, capsize=3)
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_title("policy / benchmark (95 % interval)")
         ax.set_ylabel("overtake-time ratio [-]")
