@@ -21,7 +21,7 @@ state has no multiplier history; the solo lap below carries them as the env does
 
 **Solo lap.** Each MPC drives the ego alone around the track (``lap_distance_m``; 0 for one lap) from the
 start/finish line at :func:`eval.closed_loop.start_speed` in steady cornering, on the same float64 plant
-(:func:`eval.closed_loop.plant_step`): IPOPT through :class:`eval.ocp.Planner` exactly as
+(:func:`eval.closed_loop.plant_step`): IPOPT through :class:`eval.planner.Planner` exactly as
 :func:`eval.closed_loop.solo_lap` drives it (that function returns no trajectory, hence this loop), the JAX
 MPC wired as the training env wires it (:func:`jaxrace.env.initial_guess` on the first step, frames and
 terminal speed limit along the shifted previous plan by :func:`jaxrace.mpc.problem_frames` — the function
@@ -62,7 +62,7 @@ from benchmarks import common, standin
 from benchmarks.config import BenchConfig
 from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
-from eval import ocp as ocp_lib
+from eval import planner as planner_lib
 from jaxrace import backend, mpc, references, solvers, vehicle
 from jaxrace import env as env_lib
 from jaxrace import track as track_lib
@@ -339,7 +339,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
 
     # ---- the IPOPT solo lap (its solves join the pool of states) ----
     start = len(th.recorder.records)
-    planner = ocp_lib.Planner(cars.ocp_ego, track)
+    planner = planner_lib.Planner(cars.ocp_ego, track)
     no_other = np.zeros((cars.cfg_ego.horizon + 1, mpc.OTHER_DIM))
     no_ref = np.zeros((cars.cfg_ego.num_refs, mpc.REF_DIM))
 

@@ -10,7 +10,7 @@ is handed to the solver:
 * **naive** — ``Opti`` on MX symbols, no ``expand``, every bound a general constraint, IPOPT's default
   options apart from the tolerances (``tol``/``acceptable_tol``/``acceptable_iter`` equal to the tuned
   solver's, so both stop at the same accuracy) and a cold start: the primal guess is the roll-forward guess
-  of a first solve (:func:`eval.ocp.roll_forward_guess`), no multipliers, IPOPT's default barrier start.
+  of a first solve (:func:`eval.planner.roll_forward_guess`), no multipliers, IPOPT's default barrier start.
 * **fatrop** — the same ``Opti`` problem with ``expand=True`` and FATROP with ``structure_detection="auto"``.
   FATROP needs the variables in stage order ``[x_0, u_0, x_1, u_1, sigma_1, ..., x_N]`` and the
   constraints in stage order ``[gap_0, stage-0 constraints, gap_1, stage-1 constraints, ..., gap_{N-1},

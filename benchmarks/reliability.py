@@ -15,7 +15,7 @@
   smallest centre distance, whether the ego was overtaken, and whether every injected failure was counted
   as a fallback. Targets: the ego on track (0 off-track steps) and every failure counted, at every rate.
 * **Soak.** The training env (:class:`jaxrace.env.RaceEnv` wrapped by
-  :func:`jaxrace.env.wrap_for_training`: episodes end and restart on fresh generated tracks) driven by
+  :func:`jaxrace.wrappers.wrap_for_training`: episodes end and restart on fresh generated tracks) driven by
   uniformly random actions for ``soak_steps`` env steps at ``soak_envs`` lanes, in one jitted ``lax.scan``
   (:func:`soak_env`). Counted: the non-finite values among what leaves the env (observations, rewards,
   done flags, the step metrics and brax's episode metrics; target 0), the episodes, and the episodes ended
@@ -38,7 +38,7 @@ from benchmarks import common, standin, throughput
 from benchmarks.config import BenchConfig
 from eval import closed_loop
 from jaxrace import env as env_lib
-from jaxrace import metrics, trackio
+from jaxrace import metrics, trackio, wrappers
 
 INJECTED = (
     "injected_failure"  # eval.ocp.Solution.status of an injected failure (a "/neutral" suffix may follow)
@@ -180,7 +180,7 @@ def _emitted(state):
 
 
 def soak_env(wrapped, action_size: int, num_envs: int, vector_steps: int, seed: int) -> dict:
-    """Drive the batched training env ``wrapped`` (:func:`jaxrace.env.wrap_for_training`) with uniform random
+    """Drive the batched training env ``wrapped`` (:func:`jaxrace.wrappers.wrap_for_training`) with uniform random
     actions in [-1, 1] for ``vector_steps`` steps of ``num_envs`` lanes in one jitted ``lax.scan``.
 
     Returns:
@@ -265,7 +265,7 @@ def soak(cfg: BenchConfig) -> dict:
     patch = standin.patched_env() if cfg.standin else contextlib.nullcontext()
     with patch, common.x32():
         env = env_lib.RaceEnv(tcfg.env)
-        wrapped = env_lib.wrap_for_training(
+        wrapped = wrappers.wrap_for_training(
             env,
             tcfg.env.episode_steps,
             bank_size=tcfg.bank_size or n,

@@ -28,6 +28,7 @@ from benchmarks import common, opti_mpc
 from benchmarks.config import BenchConfig
 from eval import closed_loop
 from eval import ocp as ocp_lib
+from eval import planner as planner_lib
 from jaxrace import trackio
 
 NAIVE_TIME_LIMIT_S = 30.0  # [s] CPU; a safety net only (a naive solve here takes a few seconds)
@@ -111,7 +112,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     setup_s = {}
     with common.x64():
         r = records[0]
-        g = ocp_lib.roll_forward_guess(
+        g = planner_lib.roll_forward_guess(
             th.track, r.params.x0, cars.vp_ego, cars.cfg_ego, s0=r.params.lin[0, 4]
         )
         t0 = time.perf_counter()
@@ -138,7 +139,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
                 _same(rep.success, rep.cost, r.sol, 1e-6),
             )
             if i in naive_idx:
-                g = ocp_lib.roll_forward_guess(
+                g = planner_lib.roll_forward_guess(
                     th.track, r.params.x0, cars.vp_ego, cars.cfg_ego, s0=r.params.lin[0, 4]
                 )
                 res = naive.solve(r.params, r.lambda_ref, g.X, g.U)

@@ -4,7 +4,7 @@ minute; the figures of such a run measure nothing. ``tests/test_env.py`` drives 
 * :func:`solve` — an MPC "solver" with the :class:`jaxrace.solvers.core.JSolution` contract (a lane-keeping feedback
   law), for the fidelity section's JAX controller and the env tests.
 * :class:`ToyEnv` — a brax env with :class:`jaxrace.env.RaceEnv`'s interface (observation and action sizes,
-  metric names, ``info["race"]`` for :class:`jaxrace.env.FreshResetWrapper`) but a two-line point-mass step:
+  metric names, ``info["race"]`` for :class:`jaxrace.wrappers.FreshResetWrapper`) but a two-line point-mass step:
   even with the stand-in solver and track, RaceEnv's wrapped step takes ~20 s of CPU to compile per batch
   size, and the throughput section compiles four sizes. :func:`patched_env` makes :func:`train.bench.measure`
   and :func:`train.run.run` (which build their env themselves) use it.

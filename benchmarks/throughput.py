@@ -1,7 +1,7 @@
 """Training throughput.
 
 * **JAX.** Env steps per second of the training env (vmap, brax's ``EpisodeWrapper``,
-  :class:`jaxrace.env.FreshResetWrapper`; both JAX MPCs in every step, episodes ending and resetting on fresh
+  :class:`jaxrace.wrappers.FreshResetWrapper`; both JAX MPCs in every step, episodes ending and resetting on fresh
   generated tracks) for every ``num_envs``, after compilation, by :func:`train.bench.measure` — the fastest of
   ``jax_repeats`` timed runs; its compile time is reported apart.
 * **CasADi.** The paper's "custom Python/CasADi closed-loop racing simulator": :func:`eval.closed_loop.run_duel`

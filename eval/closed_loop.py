@@ -35,6 +35,7 @@ from scipy import optimize
 from eval import controllers as controllers_lib
 from eval import ocp as ocp_lib
 from eval import opponent as opponent_lib
+from eval import planner as planner_lib
 from jaxrace import backend, metrics, mpc, vehicle
 from jaxrace import track as track_lib
 
@@ -247,7 +248,7 @@ def run_duel(
     N = cars.cfg_ego.horizon
     npts = cars.cfg_ego.num_refs
     x_e, x_o = start_states(track, start_s, cars.vp_ego, cars.vp_opp, start)
-    ego = ocp_lib.Planner(cars.ocp_ego, track)
+    ego = planner_lib.Planner(cars.ocp_ego, track)
     opp = opponent_lib.Opponent(cars.ocp_opp, track, cars.opp_cfg)
     preview = opp.preview_steps
     u_e, u_o = np.zeros(2), np.zeros(2)
@@ -468,7 +469,7 @@ def solo_lap(
     """
     vp, ocp = (cars.vp_ego, cars.ocp_ego) if which == "ego" else (cars.vp_opp, cars.ocp_opp)
     cfg = ocp.cfg
-    planner = ocp_lib.Planner(ocp, cars.track)
+    planner = planner_lib.Planner(ocp, cars.track)
     other = np.zeros((cfg.horizon + 1, mpc.OTHER_DIM))
     ref = np.zeros((cfg.num_refs, mpc.REF_DIM))
     ms, iters, fb, partial = [], [], [0], [0]

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import ocp as ocp_lib
+from eval import planner as planner_lib
 from jaxrace import mpc, references
 from jaxrace import track as track_lib
 
@@ -61,8 +62,8 @@ class Opponent:
         self.ocp = ocp
         self.track = track
         self.cfg = cfg or OpponentConfig()
-        self.main = ocp_lib.Planner(ocp, track)
-        self.sides = {+1: ocp_lib.Planner(ocp, track), -1: ocp_lib.Planner(ocp, track)}
+        self.main = planner_lib.Planner(ocp, track)
+        self.sides = {+1: planner_lib.Planner(ocp, track), -1: planner_lib.Planner(ocp, track)}
         self._passing_refs = jax.jit(
             lambda trk, other, side: references.passing_references(
                 trk, other, side, ocp.cfg, ocp.vp, self.cfg.passing

@@ -353,11 +353,11 @@ class _FaultyToyEnv(standin.ToyEnv):
 
 def test_soak_counts_match_a_python_loop():
     """The scan's counts against the same steps taken one at a time in Python and counted in NumPy."""
-    from jaxrace import env as env_lib
+    from jaxrace import wrappers
 
     n, steps, seed = 4, 30, 0
     base = _FaultyToyEnv(standin.env_config())
-    wrapped = env_lib.wrap_for_training(base, 20, num_envs=n)
+    wrapped = wrappers.wrap_for_training(base, 20, num_envs=n)
     got = reliability.soak_env(wrapped, base.action_size, n, steps, seed)
 
     state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(seed), n))

@@ -20,7 +20,7 @@ from brax.training import types as brax_types
 
 from benchmarks import standin
 from jaxrace import env as env_lib
-from jaxrace import metrics, mpc, observation, references, rewards, solvers, vehicle
+from jaxrace import metrics, mpc, observation, references, rewards, solvers, vehicle, wrappers
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
@@ -63,7 +63,7 @@ N_LANES = 3
 @pytest.fixture(scope="module")
 def wrapped(env):
     """The training wrapper over N_LANES lanes with a 2-entry bank refilled 1 per step (compiled once)."""
-    w = env_lib.wrap_for_training(env, env.cfg.episode_steps, bank_size=2, resets_per_step=1)
+    w = wrappers.wrap_for_training(env, env.cfg.episode_steps, bank_size=2, resets_per_step=1)
     return w, jax.jit(w.reset), jax.jit(w.step)
 
 
@@ -561,7 +561,7 @@ def test_invalid_configs_raise_clear_errors():
     with pytest.raises(ValueError, match="opp_preview_s"):
         small_config(opp_preview_s=2.0)
     with pytest.raises(ValueError, match="bank_size"):
-        env_lib.FreshResetWrapper(None, None, 0, 1)
+        wrappers.FreshResetWrapper(None, None, 0, 1)
 
 
 def test_shared_wiring_matches_references_module(env):
@@ -583,7 +583,7 @@ def test_shared_wiring_matches_references_module(env):
     np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(params.ref[:, 3]), 0.6, rtol=1e-6)  # the gate weighs every point
     assert params.lin.shape == (cfg.ego_mpc.horizon + 1, mpc.LIN_DIM)
-    # The frames and the terminal speed limit are eval's: jaxrace.mpc.problem_frames (eval.ocp.Planner).
+    # The frames and the terminal speed limit are eval's: jaxrace.mpc.problem_frames (eval.planner.Planner).
     lin, v_term = mpc.problem_frames(tr, race.ego.X_warm, race.ego.s_warm, cfg.ego_vehicle, cfg.ego_mpc)
     np.testing.assert_allclose(np.asarray(params.lin), np.asarray(lin), rtol=1e-6)
     assert float(params.v_term) == pytest.approx(float(v_term))
@@ -720,7 +720,7 @@ def test_passing_side_rule():
 def test_real_mpc_env_runs_finite_episodes():
     cfg = env_lib.EnvConfig()
     env = env_lib.RaceEnv(cfg)
-    wrapped = env_lib.wrap_for_training(env, cfg.episode_steps, bank_size=4)
+    wrapped = wrappers.wrap_for_training(env, cfg.episode_steps, bank_size=4)
     reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
     s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
     a = jnp.zeros((4, env.action_size))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from eval import closed_loop, ocp
+from eval import planner as planner_lib
 from jaxrace import backend, mpc, vehicle
 from jaxrace import track as track_lib
 
@@ -59,7 +60,7 @@ def test_solution_satisfies_every_constraint_and_matches_the_shared_cost(setup):
     with jax.enable_x64(True):
         track, o = setup
         x0, other = _problem(track, o, other_s=25.0)
-        planner = ocp.Planner(o, track)
+        planner = planner_lib.Planner(o, track)
         sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0)
         assert sol.success, sol.status
         params = mpc.MPCParams(
@@ -98,7 +99,7 @@ def test_reference_cost_enters_with_lambda_ref(setup):
     with jax.enable_x64(True):
         track, o = setup
         x0, other = _problem(track, o)
-        planner = ocp.Planner(o, track)
+        planner = planner_lib.Planner(o, track)
         sol0 = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, 5)), 0.0)
         # Reference points 4 m to the left of the centre line at the reference nodes' nominal arc lengths.
         fr = closed_loop.frenet(track, x0)
@@ -125,7 +126,7 @@ def test_shift_duals_moves_each_stage_block_by_one():
     stage = ocp.NX + ocp.NU
     lam_x = np.arange(N * stage + ocp.NX, dtype=float)
     lam_g = np.arange(ocp.NX + N * (ocp.NX + ocp.NH), dtype=float)
-    lx, lg = ocp.shift_duals(lam_x, lam_g, N)
+    lx, lg = planner_lib.shift_duals(lam_x, lam_g, N)
     assert lx.shape == lam_x.shape and lg.shape == lam_g.shape
     np.testing.assert_array_equal(lx[:stage], lam_x[stage : 2 * stage])  # (x0,u0) <- old (x1,u1)
     np.testing.assert_array_equal(lx[-ocp.NX :], lam_x[-ocp.NX :])  # x_N repeated
@@ -134,7 +135,7 @@ def test_shift_duals_moves_each_stage_block_by_one():
     np.testing.assert_array_equal(lg[: ocp.NX], lam_g[ocp.NX : 2 * ocp.NX])  # init <- old first gap
     np.testing.assert_array_equal(lg[ocp.NX : ocp.NX + blk], lam_g[ocp.NX + blk : ocp.NX + 2 * blk])
     X, U = np.arange(5 * 8.0).reshape(5, 8), np.arange(4 * 2.0).reshape(4, 2)
-    Xs, Us = ocp.shift_primal(X, U)
+    Xs, Us = planner_lib.shift_primal(X, U)
     np.testing.assert_array_equal(Xs[:-1], X[1:])
     np.testing.assert_array_equal(Xs[-1], X[-1])
     np.testing.assert_array_equal(Us[:-1], U[1:])
@@ -150,7 +151,7 @@ def test_injected_failure_applies_the_shifted_previous_plan(setup):
             ocp.SolverOptions(codegen=False, max_wall_time_s=30.0, init_wall_time_s=30.0, fail_solves=(2,)),
         )
         x0, other = _problem(track, o)
-        planner = ocp.Planner(o, track)
+        planner = planner_lib.Planner(o, track)
         ref = np.zeros((CFG.num_refs, 5))
         sol0 = planner.step(x0, np.zeros(2), other, ref, 0.0)
         assert sol0.success and not sol0.fallback
@@ -178,7 +179,7 @@ def test_failure_without_any_plan_applies_the_neutral_input(setup):
         x0, other = _problem(track, o)
         x0 = np.array(x0)
         x0[7] = -4.0  # braking at 4 m/s^2
-        planner = ocp.Planner(o, track)
+        planner = planner_lib.Planner(o, track)
         sol = planner.step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, 5)), 0.0)
         assert sol.fallback and not sol.has_plan
         # Hold the wheel, release the brake as fast as the jerk bound allows (30 m/s^3: 0.1 s, 0.033 s).
@@ -199,7 +200,7 @@ def test_an_out_of_budget_iterate_is_applied_only_when_nearly_feasible(setup):
         o = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, max_iter=2))
         x0, other = _problem(track, o)
         ref = np.zeros((CFG.num_refs, 5))
-        planner = ocp.Planner(o, track)
+        planner = planner_lib.Planner(o, track)
         sol0 = planner.step(x0, np.zeros(2), other, ref, 0.0)  # the initialisation solve: no such limit
         assert sol0.success
         x1 = np.array(closed_loop.plant_step(x0, sol0.U[0], VP, closed_loop.SimConfig()))
@@ -253,7 +254,7 @@ def test_nan_parameters_are_rejected_at_the_boundary(setup):
         x0, other = _problem(track, o)
         x0 = x0.copy()
         x0[3] = np.nan
-        warm = ocp.roll_forward_guess(track, np.nan_to_num(x0, nan=25.0), VP, CFG)
+        warm = planner_lib.roll_forward_guess(track, np.nan_to_num(x0, nan=25.0), VP, CFG)
         lin = np.zeros((CFG.horizon + 1, 7))
         params = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=lin, other=other, ref=np.zeros((3, 5)))
         with pytest.raises(ValueError, match="x0"):
@@ -268,7 +269,9 @@ def test_structured_derivatives_equal_casadis_automatic_ones(setup):
         track, o = setup
         auto = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, structured_derivatives=False))
         x0, other = _problem(track, o, other_s=25.0)
-        sol = ocp.Planner(o, track).step(x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0)
+        sol = planner_lib.Planner(o, track).step(
+            x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0
+        )
         assert sol.success, sol.status
         rng = np.random.default_rng(3)
         ja, jb = (s.solver.get_function("nlp_jac_g") for s in (auto, o))

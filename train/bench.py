@@ -1,7 +1,7 @@
 """Environment throughput with both JAX MPCs in the loop — ``python -m train.bench``.
 
 For each ``num_envs`` it builds the training env exactly as ``python -m train`` does (vmap, brax's
-``EpisodeWrapper``, :class:`jaxrace.env.FreshResetWrapper`), jit-compiles a ``lax.scan`` of ``--steps``
+``EpisodeWrapper``, :class:`jaxrace.wrappers.FreshResetWrapper`), jit-compiles a ``lax.scan`` of ``--steps``
 vectorised steps with uniformly random actions (episodes end and are reset with fresh tracks inside, as in
 training), and reports compile time and env steps per second (``num_envs * steps / run time``, best of
 ``--repeats``). This is the simulator side of training only; SGD adds ``training/sps`` overhead (see
@@ -23,13 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace import env as env_lib
+from jaxrace import wrappers
 from train import config as config_lib
 
 
 def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int = 2, seed: int = 0) -> dict:
     """Compile time [s] and env steps/s of ``steps`` vectorised steps at ``num_envs``."""
     env = env_lib.RaceEnv(cfg.env)
-    wrapped = env_lib.wrap_for_training(
+    wrapped = wrappers.wrap_for_training(
         env,
         cfg.env.episode_steps,
         bank_size=cfg.bank_size or num_envs,

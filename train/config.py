@@ -53,7 +53,7 @@ class TrainConfig:
       checkpoint_every: env steps between checkpoints (taken at the first chunk boundary past each multiple).
       checkpoint_replay: store the replay buffer in checkpoints (1e6 transitions: ~0.3 GB per file), so a
         resume continues exactly; without it a resume refills the buffer.
-      bank_size: fresh reset states kept ready per env batch (0: num_envs); see jaxrace.env.FreshResetWrapper.
+      bank_size: fresh reset states kept ready per env batch (0: num_envs); see jaxrace.wrappers.FreshResetWrapper.
       resets_per_step: reset states generated per step when the bank is short (0: max(1, bank_size / 16)).
       out_dir: directory of metrics.jsonl, learning_curve.png, checkpoints/ and policy.npz.
       export_path: where the final policy is also written ("" = only out_dir/policy.npz).

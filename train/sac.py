@@ -43,7 +43,7 @@ from brax.training.acme import running_statistics, specs
 from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
 
-from jaxrace import cli
+from jaxrace import cli, wrappers
 from jaxrace import env as env_lib
 
 STATE_FORMAT = "jaxrace-train-state"
@@ -420,7 +420,7 @@ def _buffer_leaf(template: Carry) -> int:
 def make_env(cfg, solve_fn=None, track_fn=None):
     """The wrapped training env of a :class:`train.config.TrainConfig`."""
     env = env_lib.RaceEnv(cfg.env, solve_fn=solve_fn, track_fn=track_fn)
-    wrapped = env_lib.wrap_for_training(
+    wrapped = wrappers.wrap_for_training(
         env,
         cfg.env.episode_steps,
         bank_size=cfg.bank_size or cfg.num_envs,
