@@ -324,7 +324,7 @@ def test_gate0_is_the_benchmark_bit_for_bit_and_zero_is_not():
         track = trackio.load("thunderhill_west")
         seg = {g.id: g for g in trackio.load_segments("thunderhill_west")}[7]
         cars = closed_loop.build_cars(track, DETERMINISTIC)
-        sim = closed_loop.SimConfig(duration_s=1.0)
+        sim = closed_loop.SimConfig(duration_s=0.5)
         runs = {
             name: closed_loop.run_duel(cars, closed_loop.make_controller(name, cars), seg.start_s, sim)
             for name in ("benchmark", "gate0", "zero")

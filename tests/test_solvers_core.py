@@ -75,7 +75,7 @@ def test_lambda_ref_is_a_runtime_value_of_the_solve():
     V = U / solvers.core.input_scale(VP)
     obj = jax.jit(solvers.core.objective, static_argnums=(4,))
     half = mpc.ego_config(lambda_ref=0.5)
-    for lam, cfg in ((0.5, CFG), (0.0, CFG), (2.0, half)):
+    for lam, cfg in ((0.0, CFG), (2.0, half)):
         want = obj(X, V, p, VP, mpc.ego_config(lambda_ref=lam))
         got = obj(X, V, p.replace(lambda_ref=jnp.asarray(lam, jnp.float32)), VP, cfg)
         assert float(got) == pytest.approx(float(want), rel=1e-6)

@@ -334,7 +334,7 @@ def smoke_config(tmp_path, **overrides):
 
 
 def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch):
-    cfg = smoke_config(tmp_path)
+    cfg = smoke_config(tmp_path, eval_every=512, eval_episodes=2)
     kw = dict(solve_fn=test_env.standin_solve, track_fn=test_env.standin_track, progress=False)
 
     # Run 1: interrupted right after the second checkpoint was committed.
@@ -394,6 +394,14 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     assert summary["resumed_from"] == 512 and summary["steps"] >= cfg.num_timesteps
     rows = [json.loads(x) for x in open(os.path.join(out, layout.METRICS))]
     assert [r["step"] for r in rows] == [256, 512, 768]
+    # Held-out scorings at the 512 mark and at the end: the policy beside the benchmark, paired.
+    scored = [r for r in rows if "eval/ot_ratio" in r]
+    assert [r["step"] for r in scored] == [512, 768]
+    for r in scored:
+        assert (
+            r["eval/episodes"] == 2 and r["eval/ot_ratio_lo"] <= r["eval/ot_ratio"] <= r["eval/ot_ratio_hi"]
+        )
+        assert r["eval/benchmark_overtake_time_s"] > 0
     assert layout.read_record(out)["step"] == 768
     # The full state was restored: SGD continued from the interrupted run's count.
     assert rows[-1]["training/gradient_steps"] > rows[1]["training/gradient_steps"]

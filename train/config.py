@@ -138,7 +138,7 @@ def preset(name: str) -> TrainConfig:
             hidden_layer_sizes=(16, 16),
             log_every=256,
             checkpoint_every=1_024,
-            eval_every=1_024,
+            eval_every=-1,
             eval_episodes=4,
             out_dir="results/train/smoke",
             env=dataclasses.replace(
