@@ -130,21 +130,36 @@ class Scorer:
         self._run = jax.jit(self._rollout)
 
     def _actions(self, ctrl, params, state):
+        """The actions (B, A) of controller index ``ctrl``: a ``lax.switch`` on the scalar index, so a step
+        computes only that controller's action (the scripted ones need both cars' Frenet states)."""
         cfg = self.cfg
-        race = state.info["race"]
-        fr = jax.vmap(lambda r: (track_lib.frenet_state(r.track, r.ego.x, r.ego.s),
-                                 track_lib.frenet_state(r.track, r.opp.x, r.opp.s)))(race)  # fmt: skip
-        scripted = jax.vmap(lambda r, fe, fo: scripted_actions(cfg, r, fe, fo))(race, *fr)
         n = references.action_dim(cfg.ego_mpc, cfg.refs)
-        pol = (
-            self.policy_act(params, state.obs)
-            if self.policy_act is not None
-            else jnp.zeros((self.episodes, n), jnp.float32)
-        )
-        gate0 = pol.at[:, -1].set(0.0) if cfg.refs.gated else pol
-        table = {**scripted, "gate0": gate0, "policy": pol}
-        stacked = jnp.stack([table[c].astype(jnp.float32) for c in CONTROLLERS])
-        return stacked[ctrl]
+
+        def policy():
+            if self.policy_act is None:
+                return jnp.zeros((self.episodes, n), jnp.float32)
+            return self.policy_act(params, state.obs).astype(jnp.float32)
+
+        def scripted(name):
+            def act():
+                race = state.info["race"]
+
+                def one(r):
+                    fe = track_lib.frenet_state(r.track, r.ego.x, r.ego.s)
+                    fo = track_lib.frenet_state(r.track, r.opp.x, r.opp.s)
+                    return scripted_actions(cfg, r, fe, fo)[name]
+
+                return jax.vmap(one)(race).astype(jnp.float32)
+
+            return act
+
+        def gate0():
+            pol = policy()
+            return pol.at[:, -1].set(0.0) if cfg.refs.gated else pol
+
+        branches = {name: scripted(name) for name in SCRIPTED}
+        branches.update(gate0=gate0, policy=policy)
+        return jax.lax.switch(ctrl, [branches[c] for c in CONTROLLERS])
 
     def _rollout(self, ctrl, params):
         env = self.env
