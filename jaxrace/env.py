@@ -11,7 +11,7 @@ One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
     both cars: u = U[0] held for dt, integrated by vehicle.plant_step (RK4) at sim_dt = 0.01 s
     reward (jaxrace.rewards: the overtake time's share, or eq. (12)-(14)), termination, ξ_{t+1}
 
-Termination (``done = 1``): collision (``metrics.body_overlap``, penalised), the ego's centre off the
+Termination (``done = 1``): collision (``metrics.body_overlap``, penalised by who is to blame), the ego's centre off the
 track (``metrics.off_track``, penalised), a sustained loss of the lead — the opponent ahead by more than
 ``MetricConfig.ds_pass`` for ``t_hold`` (the definition of ``metrics.overtake_time``; the paper's reward
 adds ``overtake_penalty``), the opponent off the track (no penalty), either car at the end of the open track
@@ -277,6 +277,7 @@ METRIC_NAMES = (
     "overtaken",
     "overtake_time_s",
     "collision",
+    "collision_ego_fault",
     "off_track",
     "opp_off_track",
     "track_end",
@@ -290,7 +291,8 @@ METRIC_NAMES = (
     "mpc_qp_residual_opp_per_step",
 )
 """Keys of ``state.metrics`` (per step). Summed over an episode (brax's ``EpisodeWrapper`` / ``EvalWrapper``)
-they give: the reward terms; ``overtaken``, ``collision``, ``off_track``, ``opp_off_track``, ``track_end``,
+they give: the reward terms; ``overtaken``, ``collision``, ``collision_ego_fault`` (a contact the ego is to
+blame for, :func:`jaxrace.metrics.at_fault`), ``off_track``, ``opp_off_track``, ``track_end``,
 ``nan`` as 0/1 per episode; ``overtake_time_s`` the time at which the opponent took the lead for good
 (``metrics.overtake_time``), or the episode's duration when it never did (censored at the episode's end:
 20 s for a full episode). Names ending in ``_per_step`` are averaged over the episode by brax's evaluator:
@@ -688,6 +690,7 @@ class RaceEnv(brax_base.Env):
             xe_next, xo_next, cfg.ego_vehicle, cfg.opp_vehicle, cfg.metric.collision_inflation
         )
         r_coll = collision.astype(jnp.float32)
+        ego_fault = collision & metrics.at_fault(xe_next, xo_next)
         r_bound = rewards.boundary(fe["d"], fe["w_left"], fe["w_right"], cfg.reward)
 
         # Termination.
@@ -705,7 +708,7 @@ class RaceEnv(brax_base.Env):
         # window, so the episode sum is the time the opponent took the lead for good.
         ot = jnp.where(overtaken, dt - (cfg.hold_steps - 1) * dt, dt)
         if cfg.reward.kind == "lead_time":
-            reward = rewards.lead_time(ot, collision, off_track, cfg.reward)
+            reward = rewards.lead_time(ot, collision, off_track, cfg.reward, ego_fault)
         else:
             reward = rewards.total(r_prog, r_def, r_coll, r_bound, cfg.reward) - rewards.terminal_penalty(
                 overtaken, off_track, cfg.reward
@@ -757,6 +760,7 @@ class RaceEnv(brax_base.Env):
             "overtaken": f32(overtaken),
             "overtake_time_s": jnp.where(finite, ot, dt).astype(jnp.float32),
             "collision": f32(collision),
+            "collision_ego_fault": f32(ego_fault),
             "off_track": f32(off_track),
             "opp_off_track": f32(opp_off),
             "track_end": f32(track_end),

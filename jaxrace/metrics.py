@@ -78,6 +78,35 @@ def body_overlap(x_a, x_b, vp_a: vehicle.VehicleParams, vp_b: vehicle.VehiclePar
     return ~separated
 
 
+def closing_speeds(x_a, x_b):
+    """Each car's share of the speed at which the two centres approach [m/s]: ``(c_a, c_b)``, ``c_a`` the
+    component of car a's velocity toward car b and ``c_b`` car b's toward car a (negative when moving away).
+
+    ``x_a``, ``x_b``: states (..., 8), body-frame velocities ``vx, vy`` rotated by ``psi`` into the world
+    frame. The rate at which the gap closes is ``c_a + c_b``."""
+    xp = backend.of(x_a, x_b)
+    dx, dy = x_b[..., 0] - x_a[..., 0], x_b[..., 1] - x_a[..., 1]
+    n = xp.sqrt(dx * dx + dy * dy) + 1e-9
+    ux, uy = dx / n, dy / n
+
+    def world_v(x):
+        c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
+        return c * x[..., 3] - s * x[..., 4], s * x[..., 3] + c * x[..., 4]
+
+    vax, vay = world_v(x_a)
+    vbx, vby = world_v(x_b)
+    return vax * ux + vay * uy, -(vbx * ux + vby * uy)
+
+
+def at_fault(x_a, x_b):
+    """Whether car a is to blame for a contact with car b: it closes the gap faster than b does
+    (:func:`closing_speeds`). A car running into the tail of a slower or braking car ahead is at fault, and
+    so is a car that swerves into one beside it; a car braking or turning away is not. Boolean of the batch
+    shape."""
+    c_a, c_b = closing_speeds(x_a, x_b)
+    return c_a > c_b
+
+
 def gap(x_a, x_b):
     """Centre-to-centre distance [m]."""
     xp = backend.of(x_a, x_b)

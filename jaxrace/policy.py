@@ -222,8 +222,13 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
 # problem that the reference points enter, so it is compared on load.
 MPC_NUMERICS = ("frame_window", "frame_step_factor")
 # What a field added since a file was written meant when it was written: files without
-# ``refs.mapping`` were trained with the paper's mapping, files without ``reward.kind`` with its reward.
-LEGACY_VALUES = {("refs", "mapping"): "paper", ("reward", "kind"): "paper"}
+# ``refs.mapping`` were trained with the paper's mapping, files without ``reward.kind`` with its reward, files
+# without ``reward.opp_contact_penalty`` blamed the ego for every contact.
+LEGACY_VALUES = {
+    ("refs", "mapping"): "paper",
+    ("reward", "kind"): "paper",
+    ("reward", "opp_contact_penalty"): 20.0,
+}
 _ARRAYS = ("meta", "normalizer/mean", "normalizer/std")
 
 

@@ -2,7 +2,7 @@
 
 **``lead_time``** (default): the metric itself. Per control step ``dt``::
 
-    r_t = dt_ot(t) − contact_penalty · r_coll − off_track_penalty · off_track
+    r_t = dt_ot(t) − penalty(fault) · r_coll − lead_off_track_penalty · off_track
 
 with ``dt_ot(t)`` the step's share of the overtake time of :func:`jaxrace.metrics.overtake_time`: ``dt`` on
 every step, and on the step that confirms a pass (the opponent ahead by ``ds_pass`` for ``t_hold``) minus the
@@ -10,11 +10,14 @@ confirmation window, so an episode's undiscounted return is its overtake time (t
 is never passed, a lower bound) minus the penalties. Being passed ends the episode: its cost is the reward it
 no longer earns. With discount ``gamma`` the return of holding the lead ``T`` seconds is
 ``dt (1 − gamma^(T/dt)) / (1 − gamma)``; at ``gamma = 0.995`` (a 20 s time constant) 10 s, 15 s and 20 s are
-worth 7.9, 10.6 and 12.6, so every extra second counts. A contact costs ``contact_penalty`` (20 s, more than
-any episode can earn) and ends the episode, whoever runs into whom: ``eval`` counts every contact, and the
-defender is the car that must not make a contact possible — a late braking or swerving move in front of a
-faster car that is committed to a line is what racing rules call an erratic defence, and the opponent's MPC
-already avoids the ego's announced plan.
+worth 7.9, 10.6 and 12.6, so every extra second counts. A contact ends the episode (``eval`` counts every
+contact), and its penalty depends on who made it (:func:`jaxrace.metrics.at_fault`, the car that closes the
+gap faster): ``contact_penalty`` (20 s, more than any episode can earn) when the ego ran into the opponent or
+swerved into it, ``opp_contact_penalty`` (2 s) when the opponent ran into the ego. The training opponent, a
+real-time MPC iteration, runs into the tail of a braking ego in a fifth to a quarter of its episodes whatever
+the ego does; blaming the ego for those taught a policy to yield early (docs/notes.md, "Why the run was
+stopped"). A contact the opponent makes still ends the episode, so it costs what a pass at that moment
+costs plus ``opp_contact_penalty``: provoking one never pays.
 
 **``paper``**: the paper's Sec. III-C, eq. (12)–(14), kept for the ablation::
 
@@ -57,7 +60,9 @@ class RewardConfig:
 
     Attributes:
       kind: "lead_time" (the overtake time, the default) or "paper" (eq. (12)-(14)); module docstring.
-      contact_penalty: (lead_time) penalty of a contact, which ends the episode [s].
+      contact_penalty: (lead_time) penalty of a contact the ego is to blame for; it ends the episode [s].
+      opp_contact_penalty: (lead_time) penalty of a contact the opponent is to blame for; it ends the
+        episode too [s].
       lead_off_track_penalty: (lead_time) penalty of the ego's centre leaving the track, which ends it [s].
       lambda_prog: λ1, weight of arc-length progress [1/m].
       lambda_def: λ2, weight of the defence term [-].
@@ -75,6 +80,7 @@ class RewardConfig:
 
     kind: str = "lead_time"
     contact_penalty: float = 20.0
+    opp_contact_penalty: float = 2.0
     lead_off_track_penalty: float = 20.0
     lambda_prog: float = 0.1
     lambda_def: float = 1.0
@@ -92,7 +98,7 @@ class RewardConfig:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"RewardConfig.kind={self.kind!r}; expected one of {', '.join(KINDS)}")
-        for name in ("contact_penalty", "lead_off_track_penalty"):
+        for name in ("contact_penalty", "opp_contact_penalty", "lead_off_track_penalty"):
             if getattr(self, name) < 0:
                 raise ValueError(f"RewardConfig.{name} must be >= 0 s, got {getattr(self, name)}")
         for name in ("lambda_prog", "lambda_def", "lambda_coll", "lambda_bound"):
@@ -143,11 +149,13 @@ def terminal_penalty(overtaken, off_track, cfg: RewardConfig):
     )
 
 
-def lead_time(ot_step, collision, off_track, cfg: RewardConfig):
-    """The ``lead_time`` reward [s]: the step's overtake-time share ``ot_step`` less the contact and
-    off-track penalties (booleans)."""
+def lead_time(ot_step, collision, off_track, cfg: RewardConfig, ego_at_fault=True):
+    """The ``lead_time`` reward [s]: the step's overtake-time share ``ot_step`` less the contact penalty
+    (``contact_penalty`` where ``ego_at_fault``, else ``opp_contact_penalty``) and the off-track penalty
+    (booleans)."""
+    penalty = jnp.where(ego_at_fault, cfg.contact_penalty, cfg.opp_contact_penalty)
     return (
         ot_step
-        - cfg.contact_penalty * collision.astype(jnp.float32)
+        - penalty * collision.astype(jnp.float32)
         - cfg.lead_off_track_penalty * off_track.astype(jnp.float32)
     )

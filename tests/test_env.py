@@ -389,8 +389,14 @@ def test_lead_time_reward_is_the_overtake_time_less_the_penalties(env, jitted):
     assert float(s.done) == 0.0
     np.testing.assert_allclose(float(s.reward), cfg.dt, rtol=1e-6)
     np.testing.assert_allclose(float(s.reward), float(s.metrics["overtake_time_s"]), rtol=1e-6)
-    s = step(handmade_state(env, 100.0, 0.0, 97.0, 0.5), a)  # overlapping bodies
+    # Overlapping bodies, the faster opponent in the ego's tail: the opponent is to blame.
+    s = step(handmade_state(env, 100.0, 0.0, 97.0, 0.5, v_e=20.0, v_o=25.0), a)
     assert float(s.metrics["collision"]) == 1.0 and float(s.done) == 1.0
+    assert float(s.metrics["collision_ego_fault"]) == 0.0
+    np.testing.assert_allclose(float(s.reward), cfg.dt - rc.opp_contact_penalty, rtol=1e-6)
+    # ... and the faster ego in the opponent's tail: the ego is.
+    s = step(handmade_state(env, 97.0, 0.5, 100.0, 0.0, v_e=25.0, v_o=20.0), a)
+    assert float(s.metrics["collision"]) == 1.0 and float(s.metrics["collision_ego_fault"]) == 1.0
     np.testing.assert_allclose(float(s.reward), cfg.dt - rc.contact_penalty, rtol=1e-6)
     s = step(handmade_state(env, 100.0, 6.4, 80.0, 0.0), a)  # centre beyond the edge
     assert float(s.metrics["off_track"]) == 1.0

@@ -129,6 +129,40 @@ def test_body_overlap_batched_matches_unbatched_on_both_backends():
 # --- per-run summary -----------------------------------------------------------------------------------------
 
 
+def _car(X, Y, psi, vx, vy=0.0):
+    return np.array([X, Y, psi, vx, vy, 0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "ego, opp, ego_fault",
+    [
+        # the opponent 5 m behind at 25 m/s, the ego braking at 15 m/s: the opponent runs into its tail
+        (_car(5.0, 0.0, 0.0, 15.0), _car(0.0, 0.0, 0.0, 25.0), False),
+        # the same with the ego behind: the ego runs into the opponent
+        (_car(0.0, 0.0, 0.0, 25.0), _car(5.0, 0.0, 0.0, 15.0), True),
+        # side by side at one speed, the ego sliding 2 m/s toward the opponent on its left (+Y)
+        (_car(0.0, 0.0, 0.0, 20.0, 2.0), _car(0.0, 2.0, 0.0, 20.0), True),
+        # ... and the opponent sliding toward the ego instead
+        (_car(0.0, 0.0, 0.0, 20.0), _car(0.0, 2.0, 0.0, 20.0, -2.0), False),
+        # heading pi: the world velocity is the body velocity rotated (the ego ahead at -X, driving -X)
+        (_car(-5.0, 0.0, np.pi, 15.0), _car(0.0, 0.0, np.pi, 25.0), False),
+    ],
+)
+def test_at_fault_blames_the_car_that_closes_the_gap(ego, opp, ego_fault):
+    assert bool(metrics.at_fault(ego, opp)) is ego_fault
+    assert bool(metrics.at_fault(opp, ego)) is (not ego_fault)
+    c_e, c_o = metrics.closing_speeds(ego, opp)
+    # the two shares add up to the rate at which the centres approach
+    d = opp[:2] - ego[:2]
+    v = lambda x: np.array(
+        [np.cos(x[2]) * x[3] - np.sin(x[2]) * x[4], np.sin(x[2]) * x[3] + np.cos(x[2]) * x[4]]
+    )  # noqa: E731
+    closing = -np.dot(d / np.linalg.norm(d), v(opp) - v(ego))
+    assert float(c_e + c_o) == pytest.approx(closing, rel=1e-6)
+    jax_fault = metrics.at_fault(jnp.asarray(ego[None], jnp.float32), jnp.asarray(opp[None], jnp.float32))
+    assert bool(jax_fault[0]) is ego_fault
+
+
 def test_duel_summary_on_a_synthetic_pass():
     T = 200
     t = np.arange(T + 1) * DT

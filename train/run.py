@@ -239,6 +239,7 @@ class HeldOut:
             row[f"eval/{name}_overtake_time_s"] = m["mean_overtake_time_s"]
             row[f"eval/{name}_return"] = m["mean_return"]
             row[f"eval/{name}_collision"] = m["collision_rate"]
+            row[f"eval/{name}_collision_ego_fault"] = m["collision_ego_fault_rate"]
             row[f"eval/{name}_overtaken"] = m["overtaken_rate"]
         adv = sl.advantage(pol, self.base)
         row["eval/ot_ratio"] = adv["ot_ratio"]

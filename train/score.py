@@ -14,6 +14,8 @@ The controllers (:data:`CONTROLLERS`), all through the env's one step and the co
   the benchmark's problem again, so its figures must equal ``benchmark``'s.
 * ``zero`` — action 0 with the gate open: points on the ego's own shifted plan.
 * ``hold_inside`` — every point on the inside line of the next corner (``eval``'s heuristic), gate open.
+* ``block`` — while the opponent is behind and within ``block_range_m``, every point at the opponent's
+  lateral offset (within the usable width), gate open; otherwise the gate is closed (the benchmark).
 * ``yield`` — the points move to the side away from the opponent and 2.5 m/s^2 behind the plan: a car that
   lets the attacker by. A reward whose optimum is the metric ranks it last.
 * ``policy`` — the deterministic policy (needs policy parameters).
@@ -35,10 +37,10 @@ import numpy as np
 from jaxrace import references
 from jaxrace import track as track_lib
 
-CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "yield", "policy")
+CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "block", "yield", "policy")
 SCRIPTED = CONTROLLERS[:-1]
 HELD_OUT_SEED = 20_261_218
-ENDS = ("overtaken", "collision", "off_track", "opp_off_track", "nan")
+ENDS = ("overtaken", "collision", "collision_ego_fault", "off_track", "opp_off_track", "nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +51,7 @@ class ScriptConfig:
       lookahead_m: ``hold_inside``'s "next corner": the peak |kappa| within this distance ahead [m].
       kappa_min: curvature below which the road counts as straight [1/m].
       inside_fraction: fraction of the usable half-width ``hold_inside`` and ``yield`` move to [-].
+      block_range_m: ``block`` covers the opponent's line while it is behind by less than this [m].
       yield_brake: ``yield``'s longitudinal action (a fraction of ``ReferenceConfig.accel_max`` behind the
         plan) [-].
     """
@@ -56,6 +59,7 @@ class ScriptConfig:
     lookahead_m: float = 150.0
     kappa_min: float = 0.004
     inside_fraction: float = 0.8
+    block_range_m: float = 30.0
     yield_brake: float = -0.25
 
 
@@ -75,7 +79,7 @@ def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig = ScriptConfi
     open_gate = zeros.at[-1].set(1.0) if rcfg.gated else zeros
     out = {"benchmark": zeros, "gate0": zeros, "zero": open_gate}
     if not rcfg.gated:
-        out["hold_inside"] = out["yield"] = zeros
+        out["hold_inside"] = out["yield"] = out["block"] = zeros
         return out
     track = race.track
     nominal = references.plan_nominal(track, race.ego.X_warm, race.ego.s_warm, fr_e["s"], mcfg)
@@ -94,7 +98,12 @@ def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig = ScriptConfi
     away = jnp.where(fr_o["d"] > fr_e["d"], -1.0, 1.0)  # the side away from the attacker
     aside = jnp.where(away > 0, scfg.inside_fraction * wl, -scfg.inside_fraction * wr)
     yld = jnp.concatenate([jnp.full(npts, scfg.yield_brake), lateral(aside), jnp.ones(1)])
+    gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])  # > 0: the opponent is behind
+    near = ((gap > 0) & (gap < scfg.block_range_m)).astype(jnp.float32)
+    cover = jnp.clip(fr_o["d"], -wr, wl)
+    blk = jnp.concatenate([jnp.zeros(npts), lateral(cover), near[None]])
     out["hold_inside"], out["yield"] = hold.astype(jnp.float32), yld.astype(jnp.float32)
+    out["block"] = blk.astype(jnp.float32)
     return out
 
 
@@ -260,13 +269,14 @@ def table(rows: dict, agreement: dict, gamma: float) -> str:
     """The markdown table of :func:`main`."""
     lines = [
         f"| controller | overtake time [s] | return | discounted return (gamma {gamma:g}) | overtaken | "
-        "contact | off track | steps |",
-        "|---|---|---|---|---|---|---|---|",
+        "contact | ego to blame | off track | steps |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
             f"| {name} | {r['mean_overtake_time_s']:.2f} | {r['mean_return']:.2f} | "
             f"{r['mean_discounted_return']:.2f} | {r['overtaken_rate']:.2f} | {r['collision_rate']:.2f} | "
+            f"{r['collision_ego_fault_rate']:.2f} | "
             f"{r['off_track_rate']:.2f} | {r['mean_steps']:.0f} |"
         )
     lines += [
