@@ -23,7 +23,7 @@ state has no multiplier history; the solo lap below carries them as the env does
 start/finish line at :func:`eval.closed_loop.start_speed` in steady cornering, on the same float64 plant
 (:func:`eval.closed_loop.plant_step`): IPOPT through :class:`eval.planner.Planner` exactly as
 :func:`eval.closed_loop.solo_lap` drives it (that function returns no trajectory, hence this loop), the JAX
-MPC wired as the training env wires it (:func:`jaxrace.env.initial_guess` on the first step, frames and
+MPC wired as the training env wires it (:func:`jaxrace.duel.initial_guess` on the first step, frames and
 terminal speed limit along the shifted previous plan by :func:`jaxrace.mpc.problem_frames` — the function
 eval's Planner calls —, the shifted plan as the next warm start and the fallback). ``lap_time_diff_pct = 100 (T^JAX - T^IPOPT) /
 T^IPOPT``; ``max_path_dev_m`` is the largest distance from a point of either path to the other path (Hausdorff
@@ -63,7 +63,7 @@ from benchmarks.config import BenchConfig
 from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
 from eval import planner as planner_lib
-from jaxrace import backend, mpc, references, solvers, vehicle
+from jaxrace import backend, duel, mpc, references, solvers, vehicle
 from jaxrace import env as env_lib
 from jaxrace import track as track_lib
 
@@ -85,7 +85,7 @@ class JaxController:
         self._solve = jax.jit(lambda p, U, lam: fn(p, U, vp, cfg, solver, lam))
         self._frames = jax.jit(lambda trk, X, s: mpc.problem_frames(trk, X, s, vp, cfg))
         self._start = jax.jit(
-            lambda trk, x: env_lib.initial_guess(trk, x, track_lib.frenet_state(trk, x), cfg.horizon, cfg.dt)
+            lambda trk, x: duel.initial_guess(trk, x, track_lib.frenet_state(trk, x), cfg.horizon, cfg.dt)
         )
         self.compile_s = None
         self.reset()
@@ -121,15 +121,12 @@ class JaxController:
             x32 = jnp.asarray(np.asarray(x, np.float32))
             if self.U_warm is None:
                 self.U_warm, self.X_warm, self.s_warm = self._start(self.track, x32)
-            lin, v_term = self._frames(self.track, self.X_warm, self.s_warm)
-            params = mpc.MPCParams(
-                x0=x32,
-                u_prev=jnp.asarray(np.asarray(u_prev, np.float32)),
-                lin=lin,
-                other=jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32),
-                ref=references.no_references(self.cfg),
-                v_term=v_term,
-            )
+            frames = self._frames(self.track, self.X_warm, self.s_warm)
+            params = duel.car_problem(
+                self.track, x32, np.asarray(u_prev, np.float32), None, None,
+                jnp.zeros((N + 1, mpc.OTHER_DIM), jnp.float32), references.no_references(self.cfg),
+                self.cfg.lambda_ref, self.vp, self.cfg, frames=frames,
+            )  # fmt: skip
         sol = self.solve(params, self.U_warm, self.lam_warm)
         with common.x32():
             ok = bool(sol.finite)
@@ -140,7 +137,7 @@ class JaxController:
                 self.qp_residuals.append(float(sol.qp_residual))
             U = jnp.asarray(sol.U) if ok else self.U_warm
             X = jnp.asarray(sol.X) if ok else self.X_warm
-            self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(lin[:, 4])
+            self.U_warm, self.X_warm, self.s_warm = mpc.shift(U), mpc.shift(X), mpc.shift(params.lin[:, 4])
             self.lam_warm = env_lib.next_multipliers(jax.tree_util.tree_map(jnp.asarray, sol))
         return np.asarray(U, np.float64)
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs import base as brax_base
 
-from jaxrace import backend, mpc, observation, solvers, trackgen
+from jaxrace import backend, duel, mpc, observation, solvers, trackgen
 from jaxrace import env as env_lib
 from jaxrace import track as track_lib
 
@@ -83,7 +83,7 @@ def env_config() -> env_lib.EnvConfig:
     mcfg = dict(horizon=8, ref_nodes=(4, 8), ref_weights=(1.0, 1.0))
     return env_lib.EnvConfig(
         episode_steps=20,
-        opp_preview_s=0.5,
+        opponent=duel.OpponentConfig(preview_s=0.5, candidates="follow+side"),
         init=env_lib.InitConfig(start_s_range=(40.0, 80.0)),
         obs=observation.ObsConfig(preview_distances=(10.0, 40.0, 80.0)),
         ego_mpc=mpc.ego_config(**mcfg),

@@ -10,7 +10,8 @@ the track (J_safe) and non-smooth control (J_input + J_smooth) are penalised as 
 
 **Active overtaking (multi-start).** One IPOPT solve only finds the local optimum of its warm start; behind
 the ego that is usually "follow it". Whenever the ego is ahead by less than ``attack_range_m`` (and the
-pass is not yet complete), the opponent also solves from two *passing-side* candidates, one per side, each
+pass is not yet complete), the opponent also solves the *passing-side* candidates of
+:attr:`jaxrace.duel.OpponentConfig.candidates` (by default two, one per side), each
 pulled to a line ``side_offset_m`` beside the ego's predicted path by a small J_ref bias
 (``bias_lambda``; :func:`jaxrace.references.passing_references`, the training env's opponent uses the same
 points on one heuristically chosen side). Every candidate is then scored by the **unbiased** objective, and the best one is applied:
@@ -29,24 +30,11 @@ import numpy as np
 
 from eval import ocp as ocp_lib
 from eval import planner as planner_lib
-from jaxrace import mpc, references
+from jaxrace import duel, mpc, references
 from jaxrace import track as track_lib
 
-
-@dataclasses.dataclass(frozen=True)
-class OpponentConfig:
-    """Prediction of the ego and the attack heuristic of the opponent.
-
-    Attributes:
-      preview_s: how much of the ego's latest plan the opponent sees [s] (the paper: 1.0 s).
-      multi_start: solve the passing-side candidates when attacking.
-      passing: the attack window and the bias points (:class:`jaxrace.references.PassingConfig`, shared
-        with the training env's opponent).
-    """
-
-    preview_s: float = 1.0
-    multi_start: bool = True
-    passing: references.PassingConfig = references.PassingConfig()
+#: The opponent's configuration, the class the training env takes too (:class:`jaxrace.duel.OpponentConfig`).
+OpponentConfig = duel.OpponentConfig
 
 
 class Opponent:
@@ -62,6 +50,11 @@ class Opponent:
         self.ocp = ocp
         self.track = track
         self.cfg = cfg or OpponentConfig()
+        if self.cfg.candidates == "side":
+            raise ValueError(
+                "OpponentConfig.candidates='side' (the biased solve alone) is the training env's; eval's "
+                "opponent always keeps its follow chain: use 'follow', 'follow+side' or 'follow+both'"
+            )
         self.main = planner_lib.Planner(ocp, track)
         self.sides = {+1: planner_lib.Planner(ocp, track), -1: planner_lib.Planner(ocp, track)}
         self._passing_refs = jax.jit(
@@ -69,11 +62,12 @@ class Opponent:
                 trk, other, side, ocp.cfg, ocp.vp, self.cfg.passing
             )
         )
+        self._frenet = jax.jit(track_lib.cartesian_to_frenet)
         self.reset()
 
     @property
     def preview_steps(self) -> int:
-        return int(round(self.cfg.preview_s / self.ocp.cfg.dt))
+        return self.cfg.preview_steps(self.ocp.cfg.dt)
 
     def reset(self):
         self.main.reset()
@@ -88,6 +82,17 @@ class Opponent:
         (:func:`jaxrace.references.passing_references`)."""
         refs = self._passing_refs(self.track, jnp.asarray(np.asarray(other)), side)
         return np.asarray(refs, np.float64)
+
+    def _heuristic_side(self, x0, other):
+        """``candidates="follow+side"``: the training env's side rule (:func:`jaxrace.references.passing_side`)
+        from the opponent's state ``x0`` and the ego's predicted pose now (``other[0]``); None otherwise."""
+        if self.cfg.candidates != "follow+side":
+            return None
+        pts = np.array([np.asarray(other)[0, :2], np.asarray(x0)[:2]], np.float64)
+        s, d = self._frenet(self.track, jnp.asarray(pts[:, 0]), jnp.asarray(pts[:, 1]))
+        c = track_lib.interp(self.track, s[0])
+        side = references.passing_side(d[0], d[1], c["w_left"], c["w_right"], self.cfg.passing)
+        return int(np.sign(float(side)))
 
     def step(self, x0, u_prev, other, gap_m: float) -> tuple[ocp_lib.Solution, dict]:
         """One opponent step.
@@ -110,7 +115,7 @@ class Opponent:
             self.main.plan_age,
         )  # the follow chain's state at t - 1
         main = self.main.step(x0, u_prev, other, no_ref, 0.0)
-        attack = self.cfg.multi_start and bool(references.attacking(gap_m, self.cfg.passing))
+        attack = self.cfg.attacks and bool(references.attacking(gap_m, self.cfg.passing))
         if not attack:
             if self.attacking:
                 for p in self.sides.values():
@@ -127,7 +132,9 @@ class Opponent:
         costs = {0: main.cost if main.success else np.inf}
         sols = {0: main}
         total_ms, total_cpu, total_it = main.solve_ms, main.cpu_ms, main.iters
-        for side, planner in self.sides.items():
+        sides = [sl for sl in self.cfg.sides(self._heuristic_side(x0, other)) if sl != 0]
+        for side in sides:
+            planner = self.sides[side]
             ref = self._bias_refs(other, side)
             sol = planner.step(x0, u_prev, other, ref, self.cfg.passing.bias_lambda)
             total_ms += sol.solve_ms
@@ -135,14 +142,11 @@ class Opponent:
             total_it += sol.iters
             sols[side] = sol
             if sol.success:
-                params = mpc.MPCParams(
-                    x0=x0,
-                    u_prev=u_prev,
-                    lin=sol.lin,
-                    other=np.asarray(other),
-                    ref=ref,
-                    v_term=planner.terminal_speed(sol.lin[-1, 4]),
-                )
+                v_term = planner.terminal_speed(sol.lin[-1, 4])
+                params = duel.car_problem(
+                    self.track, np.asarray(x0, np.float64), u_prev, None, None, other, ref, 0.0, self.ocp.vp,
+                    mcfg, frames=(sol.lin, v_term),
+                )  # fmt: skip
                 p = ocp_lib.flatten_params(params, 0.0, mcfg)
                 costs[side] = float(self.ocp.cost_fn(self.ocp.pack(sol.X, sol.U), p))
             else:

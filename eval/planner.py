@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.ocp import NH, NU, NX, Ocp, Solution, WarmStart
-from jaxrace import mpc, vehicle
+from jaxrace import duel, mpc, vehicle
 from jaxrace import track as track_lib
 
 
@@ -168,13 +168,19 @@ class Planner:
             # plan left and the neutral input applies.
             plan = shift_primal(*self.plan)
         lin, v_term = self.frames(warm.X, warm.s_bar)
-        params = mpc.MPCParams(
-            x0=x0,
-            u_prev=np.asarray(u_prev, np.float64),
-            lin=lin,
-            other=np.asarray(other),
-            ref=np.asarray(ref),
-            v_term=v_term,
+        lam = self.ocp.cfg.lambda_ref if lambda_ref is None else lambda_ref
+        params = duel.car_problem(
+            self.track,
+            x0,
+            u_prev,
+            None,
+            None,
+            other,
+            ref,
+            lam,
+            self.ocp.vp,
+            self.ocp.cfg,
+            frames=(lin, v_term),
         )
         sol = self.ocp.solve(params, warm, lambda_ref, fallback_plan=plan, init=init)
         if init and self.reproject_first and sol.success:

@@ -86,7 +86,14 @@ def average(runs: list[dict], controller: str, segments) -> dict:
         and (r["segment"] in keys or (r["segment"], r.get("start", 0)) in keys)
     ]
     out = {"num_runs": len(rows)}
-    extra = ("solve_ms_opponent", "cpu_ms", "cpu_ms_opponent", "mean_iters", "mean_iters_opponent")
+    extra = (
+        "collisions_ego_fault",
+        "solve_ms_opponent",
+        "cpu_ms",
+        "cpu_ms_opponent",
+        "mean_iters",
+        "mean_iters_opponent",
+    )
     for k in METRIC_KEYS + extra + ("fallbacks_opponent", "partial", "partial_opponent", "overtaken"):
         if not rows or k not in rows[0]:
             continue
@@ -221,7 +228,7 @@ def table_md(summary: dict) -> str:
         "wall time exceeds CPU time, both are listed below. The opponent's time per step is the sum of its "
         "solves: up to three within its attack range (follow, and one passing candidate per side).",
         "",
-        "| Seg. | Start | Ctrl. | overtaken | collisions | off-track steps | fallbacks ego/opp | timed-out iterates "
+        "| Seg. | Start | Ctrl. | overtaken | collisions (ego to blame) | off-track steps | fallbacks ego/opp | timed-out iterates "
         "ego/opp | min gap (m) | ego solve ms mean/std/max/p99 (CPU mean) | ego iters | opp solve ms mean/max "
         "(CPU mean) |",
         "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -232,7 +239,8 @@ def table_md(summary: dict) -> str:
         cpu_o = r.get("cpu_ms_opponent", {}).get("mean", float("nan"))
         lines.append(
             f"| {r['segment']} | {r.get('start', 0)} | {CTRL_LABEL.get(r['controller'], r['controller'])} | "
-            f"{'yes' if r['overtaken'] else 'no'} | {r['collisions']} | {r['off_track_steps']} | "
+            f"{'yes' if r['overtaken'] else 'no'} | {r['collisions']} ({r.get('collisions_ego_fault', '—')}) | "
+            f"{r['off_track_steps']} | "
             f"{r['fallbacks']}/{r['fallbacks_opponent']} | {r.get('partial', 0)}/{r.get('partial_opponent', 0)} | "
             f"{r['min_gap_m']:.2f} | "
             f"{s['mean']:.1f}/{s['std']:.1f}/{s['max']:.1f}/{s['p99']:.1f} ({cpu:.1f}) | "

@@ -122,3 +122,22 @@ def differences(a, b) -> list[tuple[str, object, object]]:
 def diff(a, b, prefix: str = "") -> list[str]:
     """``"name: a vs b"`` for each of :func:`differences` (names prefixed with ``prefix``)."""
     return [f"{prefix}{k}: {va!r} vs {vb!r}" for k, va, vb in differences(a, b)]
+
+
+def upgrade_env(env: dict) -> dict:
+    """An ``EnvConfig`` dict (a policy file's or a checkpoint record's) in today's layout: files written before
+    the opponent's settings became one :class:`jaxrace.duel.OpponentConfig` (``EnvConfig.opponent``) had
+    ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level. Returns a new dict; one
+    already in today's layout comes back equal."""
+    old = ("opp_preview_s", "opp_attack", "opp_choose", "passing")
+    if not isinstance(env, dict) or not any(k in env for k in old):
+        return env
+    out = {k: v for k, v in env.items() if k not in old}
+    attack, choose = env.get("opp_attack", True), env.get("opp_choose", True)
+    opponent = dict(out.get("opponent", {}))
+    opponent.setdefault("preview_s", env.get("opp_preview_s", 1.0))
+    opponent.setdefault("candidates", "follow" if not attack else ("follow+side" if choose else "side"))
+    if "passing" in env:
+        opponent.setdefault("passing", env["passing"])
+    out["opponent"] = opponent
+    return out

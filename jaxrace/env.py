@@ -1,5 +1,5 @@
-"""The two-car defence environment (the paper's Sec. III-C, IV-A) as a brax ``Env``, and the per-step wiring
-policy action -> reference points -> MPC problems that training and ``eval`` share.
+"""The two-car defence environment (the paper's Sec. III-C, IV-A) as a brax ``Env``. Its per-step wiring,
+policy action -> reference points -> both cars' MPC problems, is :mod:`jaxrace.duel`'s, which ``eval`` shares.
 
 One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
 
@@ -7,7 +7,8 @@ One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
     R   = references.references_for(μ_t, ego Frenet state, ego's shifted plan)   (N_p points and the gate)
     ego: MPC with J_ref(R), other car = constant-speed prediction of the opponent      -> U^e, X^e
     opp: its own MPC (no J_ref), other car = 1.0 s preview of X^e, then constant speed -> U^o, X^o
-         (within the attack window: a follow and a passing-side-biased solve, the lower unbiased cost wins)
+         (within the attack window: duel.OpponentConfig.candidates, by default a follow and a
+         passing-side-biased solve; the lower unbiased cost wins)
     both cars: u = U[0] held for dt, integrated by vehicle.plant_step (RK4) at sim_dt = 0.01 s
     reward (jaxrace.rewards: the overtake time's share, or eq. (12)-(14)), termination, ξ_{t+1}
 
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 from brax.envs import base as brax_base
 from flax import struct
 
-from jaxrace import backend, metrics, mpc, observation, references, rewards, solvers, vehicle
+from jaxrace import backend, duel, metrics, mpc, observation, references, rewards, solvers, vehicle
 from jaxrace import track as track_lib
 from jaxrace import trackgen as trackgen_lib
 
@@ -98,19 +99,13 @@ class EnvConfig:
     Attributes:
       episode_steps: control steps per episode (the paper's Table I: 200 steps = 20 s).
       sim_dt: integration step of the simulator [s] (0.01: ten RK4 sub-steps per 0.1 s control step).
-      opp_preview_s: how much of the ego's latest plan the opponent's MPC sees [s] (the paper: 1.0 s).
-      opp_attack: while within the attack window, the opponent's MPC gets the passing-side bias of
-        :func:`jaxrace.references.passing_references` on the side :func:`jaxrace.references.passing_side`
-        picks. Without it a warm-started gradient MPC behind the ego mostly follows it, and the policy
-        learns that a slow ego is never passed.
-      opp_choose: with ``opp_attack``, the opponent solves twice per step, once without the bias (follow)
-        and once with it (attack), and applies the plan whose **unbiased** cost ``J + P``
-        (:func:`jaxrace.solvers.merit_terms`, J_ref inactive) is lower: ``eval``'s rule (:mod:`eval.opponent`,
-        which solves follow, left and right), with the heuristic side only. It passes when passing is better
-        for its own progress, never because of the bias: with the bias alone it is pulled into an ego that
-        blocks the chosen side (the JAX duels on Thunderhill ended in collisions that way). One more solve
-        per step. False: the biased solve alone.
-      passing: the attack window and bias points (shared with ``eval``'s opponent).
+      opponent: how the opponent predicts the ego and which candidate plans it solves
+        (:class:`jaxrace.duel.OpponentConfig`, the class ``eval``'s opponent takes too); the training env's
+        default, :data:`jaxrace.duel.TRAINING_OPPONENT`, solves follow and one passing side (the side
+        :func:`jaxrace.references.passing_side` picks) and applies the plan whose **unbiased** cost ``J + P``
+        (:func:`jaxrace.solvers.merit_terms`, J_ref inactive) is lower. With the biased solve alone it is
+        pulled into an ego that blocks the chosen side; without the bias a warm-started gradient MPC behind
+        the ego mostly follows it, and the policy learns that a slow ego is never passed.
       terminate_on_opp_off_track: end the episode (without penalty) when the opponent's centre leaves the
         track.
       track_end_margin: an episode ends (without penalty) when a car comes this close to the end of the
@@ -130,10 +125,7 @@ class EnvConfig:
 
     episode_steps: int = 200
     sim_dt: float = 0.01
-    opp_preview_s: float = 1.0
-    opp_attack: bool = True
-    opp_choose: bool = True
-    passing: references.PassingConfig = references.PassingConfig()
+    opponent: duel.OpponentConfig = duel.TRAINING_OPPONENT
     terminate_on_opp_off_track: bool = True
     track_end_margin: float = 5.0
     reward: rewards.RewardConfig = rewards.RewardConfig()
@@ -159,10 +151,10 @@ class EnvConfig:
             dt / self.sim_dt, round(dt / self.sim_dt), rel_tol=1e-6
         ):
             raise ValueError(f"EnvConfig.sim_dt={self.sim_dt} must divide the control step {dt} s")
-        if not 0 <= self.opp_preview_s <= self.opp_mpc.horizon * dt:
+        if not self.opponent.preview_s <= self.opp_mpc.horizon * dt:
             raise ValueError(
-                f"EnvConfig.opp_preview_s={self.opp_preview_s} s must lie within the opponent's horizon "
-                f"{self.opp_mpc.horizon * dt:g} s"
+                f"EnvConfig.opponent.preview_s={self.opponent.preview_s} s must lie within the opponent's "
+                f"horizon {self.opp_mpc.horizon * dt:g} s"
             )
         if self.ego_mpc.num_refs < 1:
             raise ValueError("EnvConfig.ego_mpc needs at least one reference node (ref_nodes) for the policy")
@@ -206,7 +198,7 @@ class EnvConfig:
     @property
     def preview_steps(self) -> int:
         """Nodes of the ego's plan the opponent sees."""
-        return int(round(self.opp_preview_s / self.dt))
+        return self.opponent.preview_steps(self.dt)
 
     @property
     def action_size(self) -> int:
@@ -305,109 +297,6 @@ fixed QP budget stopped from its QPs' solutions (the ADMM's primal residual in w
 the interior point method's duality gap in units of the QP's objective)."""
 
 
-# --------------------------------------------------------------------------------------------------------
-# Shared wiring: one control step's MPC problems (used by RaceEnv and by eval's `proposed` controller)
-# --------------------------------------------------------------------------------------------------------
-
-
-def initial_guess(track: track_lib.Track, x0, fr: dict, horizon: int, dt: float):
-    """A neutral warm start for a car with no previous plan: zero inputs and the constant-Frenet-speed
-    prediction of :func:`jaxrace.mpc.predict_constant_speed` as the trajectory guess.
-
-    Returns ``(U (N, 2), X (N+1, 8), s (N+1,))``.
-    """
-    poses = mpc.predict_constant_speed(track, fr, horizon, dt)
-    X = jnp.broadcast_to(x0, (horizon + 1, vehicle.STATE_DIM)).at[:, :3].set(poses)
-    s = fr["s"] + jnp.maximum(fr["v_s"], 0.0) * jnp.arange(horizon + 1) * dt
-    return jnp.zeros((horizon, vehicle.INPUT_DIM), x0.dtype), X, track_lib.wrap_s(track, s)
-
-
-def ego_problem(
-    track: track_lib.Track,
-    x0,
-    u_prev,
-    X_guess,
-    s_guess,
-    ego_frenet: dict,
-    opp_frenet: dict,
-    action,
-    mpc_cfg: mpc.MPCConfig,
-    ref_cfg: references.ReferenceConfig,
-    vp: vehicle.VehicleParams,
-):
-    """The ego's MPC problem of one control step: the policy's action as J_ref reference points, the
-    opponent predicted at constant Frenet speed.
-
-    Args:
-      x0: ego state (8,); u_prev: its last input (2,).
-      X_guess, s_guess: trajectory guess (N+1, 8) and its arc lengths (N+1,) for the track frames (the
-        shifted previous plan, or :func:`initial_guess`).
-      ego_frenet, opp_frenet: :func:`jaxrace.track.frenet_state` of both cars now.
-      action: the policy's action (:func:`jaxrace.references.action_dim`,) in [-1, 1]; the residual mapping
-        offsets the points from the plan ``X_guess`` (the shifted previous plan).
-    Returns:
-      ``(params, refs)``: :class:`jaxrace.mpc.MPCParams` and the dict of
-      :func:`jaxrace.references.references_for`.
-    """
-    refs = references.references_for(action, ego_frenet, track, X_guess, s_guess, mpc_cfg, ref_cfg, vp)
-    other = mpc.predict_constant_speed(track, opp_frenet, mpc_cfg.horizon, mpc_cfg.dt)
-    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
-    params = mpc.MPCParams(
-        x0=x0,
-        u_prev=u_prev,
-        lin=lin,
-        other=mpc.with_activity(other),
-        ref=refs["ref"].astype(x0.dtype),
-        v_term=v_term.astype(x0.dtype),
-        lambda_ref=jnp.asarray(mpc_cfg.lambda_ref, x0.dtype),
-    )
-    return params, refs
-
-
-def opponent_problem(
-    track: track_lib.Track,
-    x0,
-    u_prev,
-    X_guess,
-    s_guess,
-    ego_plan_X,
-    mpc_cfg: mpc.MPCConfig,
-    preview_steps: int,
-    vp: vehicle.VehicleParams,
-    attack=None,
-):
-    """The opponent's MPC problem of one control step: the ego predicted by the first ``preview_steps``
-    nodes of its latest plan ``ego_plan_X`` (N+1, 8), then at constant Frenet speed; J_ref carries the
-    passing-side bias ``attack = (on, side, passing_cfg)`` (:func:`opponent_references`, weighed by
-    ``passing_cfg.bias_lambda`` as the solve's runtime ``lambda_ref``), or nothing when ``attack`` is None."""
-    other = mpc.preview_prediction(track, ego_plan_X, mpc_cfg.horizon, mpc_cfg.dt, preview_steps)
-    lin, v_term = mpc.problem_frames(track, X_guess, s_guess, vp, mpc_cfg)
-    if attack is None:
-        ref, lam = references.no_references(mpc_cfg, x0.dtype), 0.0
-    else:
-        ref = opponent_references(track, other, *attack, mpc_cfg, vp).astype(x0.dtype)
-        lam = attack[2].bias_lambda
-    return mpc.MPCParams(
-        x0=x0,
-        u_prev=u_prev,
-        lin=lin,
-        other=mpc.with_activity(other),
-        ref=ref,
-        v_term=v_term.astype(x0.dtype),
-        lambda_ref=jnp.asarray(lam, x0.dtype),
-    )
-
-
-def opponent_references(track, other, on, side, cfg: references.PassingConfig, mpc_cfg, vp):
-    """The opponent's reference block (N_p, 5): the passing-side bias points of
-    :func:`jaxrace.references.passing_references` beside the ego's prediction ``other`` (N+1, >= 2), weight
-    1, active when ``on``; the solve weighs them by ``bias_lambda`` (its runtime ``lambda_ref``), as eval's
-    opponent does."""
-    ref = references.passing_references(track, other, side, mpc_cfg, vp, cfg)
-    on = jnp.asarray(on, ref.dtype)
-    return ref.at[:, 4].set(on)
-
-
 def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
     """Advance the simulator one control step (:func:`jaxrace.vehicle.plant_step`, eval's plant too): ``u``
     (2,) clipped to the input bounds and held for ``dt``, ``substeps`` RK4 steps of ``dt / substeps`` each
@@ -490,10 +379,10 @@ class RaceEnv(brax_base.Env):
         return ic.corner_speed_factor * jnp.sqrt(vp.mu_f * vehicle.GRAVITY / jnp.maximum(kappa_max, 1e-4))
 
     def _car(self, track, x, mpc_cfg: mpc.MPCConfig, solver: solvers.core.SolverConfig):
-        """CarState of a freshly placed car with the neutral warm start of :func:`initial_guess` (the paper's Sec.
-        IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
+        """CarState of a freshly placed car with the neutral warm start of :func:`jaxrace.duel.initial_guess`
+        (the paper's Sec. IV-A: "in the absence of any prior solution, a neutral control input is applied")."""
         fr = track_lib.frenet_state(track, x)
-        U0, X0, s0 = initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
+        U0, X0, s0 = duel.initial_guess(track, x, fr, mpc_cfg.horizon, mpc_cfg.dt)
         u_prev = jnp.zeros(vehicle.INPUT_DIM, x.dtype)
         lam0 = jnp.zeros((mpc_cfg.horizon, solvers.core.num_multipliers(solver)), x.dtype)
         return CarState(x=x, u_prev=u_prev, s=fr["s"], U_warm=U0, X_warm=X0, s_warm=s0, lam_warm=lam0), fr
@@ -540,12 +429,14 @@ class RaceEnv(brax_base.Env):
     def _fusable(self) -> bool:
         """Whether both MPCs are the same problem up to J_ref's weight, so one compiled solver serves both.
 
-        The J_ref weight never matters (it is a runtime value of each solve, ``MPCParams.lambda_ref``). Without
-        ``opp_attack`` its reference block is always inactive, so its ``q_s``, ``q_d``, ``ref_nodes`` and
+        The J_ref weight never matters (it is a runtime value of each solve, ``MPCParams.lambda_ref``). For an
+        opponent that never attacks (``candidates="follow"``) its reference block is always inactive, so its ``q_s``, ``q_d``, ``ref_nodes`` and
         ``ref_weights`` do not matter either; with it they must equal the ego's."""
         c = self.cfg
         ref_fields = (
-            ("lambda_ref",) if c.opp_attack else ("lambda_ref", "q_s", "q_d", "ref_nodes", "ref_weights")
+            ("lambda_ref",)
+            if c.opponent.attacks
+            else ("lambda_ref", "q_s", "q_d", "ref_nodes", "ref_weights")
         )
         same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
         return same and c.ego_solver == c.opp_solver
@@ -558,7 +449,7 @@ class RaceEnv(brax_base.Env):
         When :meth:`_fusable`, the two solves run as a ``lax.scan`` of length 2 over the cars (the ego's plan
         in the carry), so the solver is compiled once instead of twice — it dominates compile time."""
         cfg = self.cfg
-        p_e, _ = ego_problem(
+        p_e, _ = duel.ego_problem(
             track,
             ego.x,
             ego.u_prev,
@@ -573,13 +464,16 @@ class RaceEnv(brax_base.Env):
         )
         if not (isinstance(jref_scale, float) and jref_scale == 1.0):
             p_e = p_e.replace(ref=p_e.ref.at[:, 4].multiply(jnp.asarray(jref_scale, p_e.ref.dtype)))
-        # The opponent's attack (passing-side bias): on within the attack window, on a heuristic side.
+        # The opponent's candidates (duel.OpponentConfig.candidates): follow (bias off) and / or biased solves,
+        # the bias on within the attack window. A follow slot carries the heuristic side too (inactive rows).
+        oc = cfg.opponent
         gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
-        attack_on = references.attacking(gap, cfg.passing) & cfg.opp_attack
-        side = references.passing_side(fr_e["d"], fr_o["d"], fr_e["w_left"], fr_e["w_right"], cfg.passing)
-        # Opponent candidates: the biased attack solve alone, or (opp_choose) follow and attack.
-        choose = cfg.opp_attack and cfg.opp_choose
-        attack_flags = (jnp.asarray(False), attack_on) if choose else (attack_on,)
+        attack_on = references.attacking(gap, oc.passing)
+        side_h = references.passing_side(fr_e["d"], fr_o["d"], fr_e["w_left"], fr_e["w_right"], oc.passing)
+        slots = oc.sides(side_h)
+        is_follow = [isinstance(sl, int) and sl == 0 for sl in slots]
+        attack_flags = tuple(jnp.asarray(False) if f else attack_on for f in is_follow)
+        sides = tuple(side_h if f else jnp.asarray(sl, side_h.dtype) for f, sl in zip(is_follow, slots))
         opp_cfg = cfg.opp_mpc
 
         if not self._fusable():
@@ -587,10 +481,10 @@ class RaceEnv(brax_base.Env):
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             cands = []
-            for on in attack_flags:
-                p_o = opponent_problem(
+            for on, side in zip(attack_flags, sides):
+                p_o = duel.opponent_problem(
                     track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
-                    cfg.opp_vehicle, (on, side, cfg.passing),
+                    cfg.opp_vehicle, (on, side, oc.passing),
                 )  # fmt: skip
                 sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
                 U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
@@ -609,20 +503,21 @@ class RaceEnv(brax_base.Env):
             stack(ego, *([opp] * len(attack_flags))),
             stack(cfg.ego_vehicle, *([cfg.opp_vehicle] * len(attack_flags))),
             jnp.stack([jnp.asarray(False), *attack_flags]),
+            jnp.stack([side_h, *sides]),
         )
 
         def one(ego_plan, inp):
-            i, car, vp, on = inp
+            i, car, vp, on, side = inp
             preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
             other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
-            ref_o = opponent_references(track, preview, on, side, cfg.passing, mcfg, vp)
+            ref_o = duel.opponent_references(track, preview, on, side, oc.passing, mcfg, vp)
             ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
-            lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(cfg.passing.bias_lambda, p_e.ref.dtype))
+            lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
             lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
             lin = jnp.where(i == 0, p_e.lin, lin_o)
             v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
-            params = mpc.MPCParams(
-                x0=car.x, u_prev=car.u_prev, lin=lin, other=other, ref=ref, v_term=v_term, lambda_ref=lam
+            params = duel.car_problem(
+                track, car.x, car.u_prev, None, None, other, ref, lam, vp, mcfg, frames=(lin, v_term)
             )
             sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver, car.lam_warm)
             U = jnp.where(sol.finite, sol.U, car.U_warm)

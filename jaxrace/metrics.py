@@ -175,7 +175,8 @@ def duel_summary(
       ``overtake_time_s`` (:func:`overtake_time` of ``s_opp - s_ego``), ``overtaken`` (bool),
       ``opponent_distance_m`` (``s_opp[T] - s_opp[0]``), ``front_tire_utilization_pct`` (mean over the T+1
       states of :func:`front_tire_utilization`, %), ``solve_ms`` and ``solve_ms_opponent``
-      (:func:`solve_time_stats`), ``collisions`` (states with :func:`body_overlap`), ``off_track_steps``
+      (:func:`solve_time_stats`), ``collisions`` (states with :func:`body_overlap`), ``collisions_ego_fault``
+      (those in which the ego is to blame, :func:`at_fault`), ``off_track_steps``
       (ego states with :func:`off_track`), ``fallbacks`` / ``fallbacks_opponent`` (counts), ``min_gap_m``
       (smallest centre distance), ``ego_distance_m``, ``final_gap_m`` (``s_ego[T] - s_opp[T]``).
     """
@@ -194,6 +195,7 @@ def duel_summary(
         "solve_ms": solve_time_stats(solve_ms_ego),
         "solve_ms_opponent": solve_time_stats(solve_ms_opp),
         "collisions": int(overlap.sum()),
+        "collisions_ego_fault": int((overlap & np.asarray(at_fault(x_ego, x_opp))).sum()),
         "off_track_steps": int(off.sum()),
         "fallbacks": int(np.sum(fallbacks_ego)),
         "fallbacks_opponent": int(np.sum(fallbacks_opp)),

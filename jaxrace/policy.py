@@ -351,6 +351,7 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
 
     arrays = _read_arrays(path)
     meta = _read_meta(path, arrays)
+    meta["env"] = config_io.upgrade_env(meta["env"])
     for (section, field), value in LEGACY_VALUES.items():
         sub = meta["env"].get(section)
         if isinstance(sub, dict) and field not in sub:

@@ -19,8 +19,8 @@ from brax.training import replay_buffers
 from brax.training import types as brax_types
 
 from benchmarks import standin
+from jaxrace import duel, metrics, mpc, observation, references, rewards, solvers, vehicle, wrappers
 from jaxrace import env as env_lib
-from jaxrace import metrics, mpc, observation, references, rewards, solvers, vehicle, wrappers
 from jaxrace import track as track_lib
 
 # --------------------------------------------------------------------------------------------------------
@@ -72,6 +72,10 @@ def straight_track(w=6.0):
     return track_lib.from_curvature(jnp.zeros(TRACK_SAMPLES, jnp.float32), 1.0, w, w, name="standin")
 
 
+def _candidates(cfg, candidates):
+    return dataclasses.replace(cfg.opponent, candidates=candidates)
+
+
 def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
     """A RaceState on a straight track (x = s, y = d) with both cars aligned with the road."""
     track = straight_track()
@@ -80,7 +84,7 @@ def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
     def car(s, d, v, mcfg):
         x = jnp.array([s, d, 0.0, v, 0.0, 0.0, 0.0, 0.0], jnp.float32)
         fr = track_lib.frenet_state(track, x)
-        U, X, sw = env_lib.initial_guess(track, x, fr, mcfg.horizon, mcfg.dt)
+        U, X, sw = duel.initial_guess(track, x, fr, mcfg.horizon, mcfg.dt)
         lam = jnp.zeros((mcfg.horizon, solvers.core.NUM_CONSTRAINTS))
         return env_lib.CarState(
             x=x, u_prev=jnp.zeros(2), s=fr["s"], U_warm=U, X_warm=X, s_warm=sw, lam_warm=lam
@@ -564,8 +568,10 @@ def test_invalid_configs_raise_clear_errors():
         env_lib.EnvConfig(init=env_lib.InitConfig(gap_range=(2.0, 10.0)))
     with pytest.raises(ValueError, match="sim_dt"):
         env_lib.EnvConfig(sim_dt=0.03)
-    with pytest.raises(ValueError, match="opp_preview_s"):
-        small_config(opp_preview_s=2.0)
+    with pytest.raises(ValueError, match="opponent.preview_s"):
+        small_config(opponent=duel.OpponentConfig(preview_s=2.0, candidates="follow+side"))
+    with pytest.raises(ValueError, match="candidates"):
+        duel.OpponentConfig(candidates="left")
     with pytest.raises(ValueError, match="bank_size"):
         wrappers.FreshResetWrapper(None, None, 0, 1)
 
@@ -580,7 +586,7 @@ def test_shared_wiring_matches_references_module(env):
     fr_o = track_lib.frenet_state(tr, race.opp.x)
     a = jnp.array([0.5, -0.5, 0.2, -0.8, 0.6])
     cfg = env.cfg
-    params, refs = env_lib.ego_problem(
+    params, refs = duel.ego_problem(
         tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs,
         cfg.ego_vehicle,
     )  # fmt: skip
@@ -625,10 +631,12 @@ def test_fused_and_separate_solves_agree(env):
     )
     # 8 m behind, the opponent attacks: its J_ref holds the passing-side bias (the same in both paths),
     # on its own (right) side, side_offset_m beside the ego's predicted path, weighted bias_lambda. (With
-    # opp_choose the stand-in, blind to J_ref, makes follow and attack tie, and the tie applies follow; the
-    # attack candidate alone is the opp_choose=False env's.)
+    # follow+side the stand-in, blind to J_ref, makes follow and attack tie, and the tie applies follow; the
+    # attack candidate alone is the candidates="side" env's.)
     attack_only = lambda c: env_lib.RaceEnv(  # noqa: E731
-        dataclasses.replace(c, opp_choose=False), solve_fn=standin_solve, track_fn=standin_track
+        dataclasses.replace(c, opponent=_candidates(c, "side")),
+        solve_fn=standin_solve,
+        track_fn=standin_track,
     )
     out_f = jax.jit(attack_only(cfg)._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
     out_s = jax.jit(attack_only(sep_cfg)._plan)(tr, race.ego, race.opp, fr_e, fr_o, a)
@@ -637,22 +645,22 @@ def test_fused_and_separate_solves_agree(env):
     assert np.all(ref_f[:, 4] == 1.0)
     np.testing.assert_allclose(ref_f[:, 3], 1.0, rtol=1e-6)  # weight 1, weighed by the solve's lambda_ref:
     for out in (out_f, out_s):
-        assert float(out[1][0].lambda_ref) == pytest.approx(cfg.passing.bias_lambda)
+        assert float(out[1][0].lambda_ref) == pytest.approx(cfg.opponent.passing.bias_lambda)
         assert float(out[0][0].lambda_ref) == pytest.approx(cfg.ego_mpc.lambda_ref)
     ego_pred_d = np.asarray(out_f[1][0].other)[list(cfg.opp_mpc.ref_nodes), 1]  # y = d on the straight
-    np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.passing.side_offset_m, atol=0.05)
+    np.testing.assert_allclose(ref_f[:, 1], ego_pred_d - cfg.opponent.passing.side_offset_m, atol=0.05)
 
 
 @pytest.fixture(scope="module")
 def attack_only(env):
-    """The module env without ``opp_choose`` (the attack solve alone) and its jitted ``_plan``, compiled once."""
-    e = env_lib.RaceEnv(dataclasses.replace(env.cfg, opp_choose=False), solve_fn=standin_solve,
+    """The module env whose opponent solves the attack candidate alone (``candidates="side"``) and its jitted ``_plan``, compiled once."""
+    e = env_lib.RaceEnv(dataclasses.replace(env.cfg, opponent=_candidates(env.cfg, "side")), solve_fn=standin_solve,
                         track_fn=standin_track)  # fmt: skip
     return e, jax.jit(e._plan)
 
 
 def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack_only):
-    """opp_choose: of the follow and the attack solve, the plan with the lower J + P with J_ref switched off
+    """``follow+side``: of the follow and the attack solve, the plan with the lower J + P with J_ref switched off
     is applied; the bias itself never decides, and a non-finite candidate never wins."""
     cfg = env.cfg
     race = handmade_state(env, 100.0, 1.0, 92.0, -1.5, v_o=24.0).info["race"]
@@ -686,7 +694,7 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack
 
 def test_opponent_attacks_only_within_the_window(attack_only):
     """Out of the attack window (60 m behind) the opponent's reference block is inactive; with
-    ``opp_attack=False`` it is inactive everywhere."""
+    ``candidates="follow"`` it is inactive everywhere."""
     env, plan = attack_only  # the attack solve alone (the stand-in ignores J_ref)
     a = jnp.zeros(env.action_size)
 
@@ -702,7 +710,9 @@ def test_opponent_attacks_only_within_the_window(attack_only):
     # Level with the ego's line, the opponent takes the side with more room (equal here: left).
     assert np.all(near[:, 1] > 2.0)
     calm = env_lib.RaceEnv(
-        dataclasses.replace(env.cfg, opp_attack=False), solve_fn=standin_solve, track_fn=standin_track
+        dataclasses.replace(env.cfg, opponent=_candidates(env.cfg, "follow")),
+        solve_fn=standin_solve,
+        track_fn=standin_track,
     )
     assert np.all(opp_ref(calm, 10.0, jax.jit(calm._plan))[:, 4] == 0.0)
 

@@ -309,7 +309,7 @@ def test_fallback_statuses_and_timed_out_iterates_are_counted_per_run_and_report
     assert "- Bench., opponent: none." in table
     # the applied iterates of out-of-budget solves are counted apart from the fallbacks
     assert avg["partial"] == 7.5 and avg["partial_opponent"] == 1.0
-    assert "| 1 | 0 | Bench. | yes | 0 | 0 | 3/0 | 5/1 |" in table
+    assert "| 1 | 0 | Bench. | yes | 0 (—) | 0 | 3/0 | 5/1 |" in table
     assert (
         "- Bench.: timed-out iterates applied, ego 15 (3.8 % of 400 steps), opponent 2 (0.5 % of 400 steps)."
         in table

@@ -14,8 +14,8 @@ import pytest
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.sac import networks as sac_networks
 
+from jaxrace import config_io, mpc, observation, references
 from jaxrace import env as env_lib
-from jaxrace import mpc, observation, references
 from jaxrace import policy as policy_lib
 
 HIDDEN = (8, 8)
@@ -309,6 +309,15 @@ def test_config_dict_roundtrip():
         policy_lib.config_from_dict(env_lib.EnvConfig, {"bogus": 1})
 
 
+def test_upgrade_env_maps_the_flat_opponent_fields():
+    flat = {"episode_steps": 200, "opp_attack": False, "opp_choose": True, "opp_preview_s": 0.5}
+    up = config_io.upgrade_env(flat)
+    assert up == {"episode_steps": 200, "opponent": {"preview_s": 0.5, "candidates": "follow"}}
+    assert config_io.upgrade_env({"opp_attack": True})["opponent"]["candidates"] == "follow+side"
+    today = config_io.to_dict(env_lib.EnvConfig())
+    assert config_io.upgrade_env(today) == today
+
+
 def test_a_file_without_the_new_fields_keeps_what_it_was_trained_with(tmp_path):
     """Fields added after a file was written take the value that held when it was written
     (policy.LEGACY_VALUES): a file without ``refs.mapping`` or ``reward.kind`` was trained with the paper's
@@ -325,10 +334,19 @@ def test_a_file_without_the_new_fields_keeps_what_it_was_trained_with(tmp_path):
     arrays = dict(np.load(path))
     meta = json.loads(str(arrays["meta"]))
     del meta["env"]["refs"]["mapping"], meta["env"]["reward"]["kind"]
+    del meta["env"]["reward"]["opp_contact_penalty"]
+    # ... and the opponent's settings in their old, flat layout (an opponent solving its attack alone)
+    opponent = meta["env"].pop("opponent")
+    meta["env"].update(
+        opp_preview_s=0.8, opp_attack=True, opp_choose=False, passing=opponent["passing"] | {"lead_m": 3.0}
+    )
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(path, **arrays)
     pol = policy_lib.load(path)
     assert pol.ref_cfg.mapping == "paper" and pol.env_cfg.reward.kind == "paper"
+    assert pol.env_cfg.reward.opp_contact_penalty == pol.env_cfg.reward.contact_penalty
+    op = pol.env_cfg.opponent
+    assert (op.preview_s, op.candidates, op.passing.lead_m) == (0.8, "side", 3.0)
     assert pol.action_size == 6
     with pytest.raises(
         policy_lib.PolicyFileError, match="refs.mapping: the file has 'paper', expected 'residual'"

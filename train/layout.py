@@ -176,7 +176,10 @@ def _check_writable(d: str):
 def check_resume_config(record: dict, values: dict, out_dir) -> None:
     """Refuse a resume whose configuration (``values``: dotted names, or a nested dict) differs from the
     checkpointed run's in a field other than :data:`train.flags.RESUME_FREE`, naming each field."""
-    stored = config_io.flatten(record["config"])
+    config = dict(record["config"])
+    if isinstance(config.get("env"), dict):
+        config["env"] = config_io.upgrade_env(config["env"])
+    stored = config_io.flatten(config)
     now = config_io.flatten(values) if any(isinstance(v, dict) for v in values.values()) else dict(values)
     for k in flags.RESUME_FREE:
         stored.pop(k, None)
