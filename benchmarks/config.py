@@ -15,11 +15,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import inspect
 import json
 import os
-import re
-import typing
 from pathlib import Path
 
 from jaxrace import cli
@@ -295,20 +292,6 @@ def validate(cfg: BenchConfig) -> BenchConfig:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _attribute_docs() -> dict[str, str]:
-    doc = inspect.getdoc(BenchConfig) or ""
-    body = doc.split("Attributes:", 1)[1]
-    out, name = {}, None
-    for line in body.splitlines():
-        m = re.match(r"^  ([a-z_]+): (.*)$", line)
-        if m:
-            name = m.group(1)
-            out[name] = m.group(2).strip()
-        elif name and line.strip():
-            out[name] += " " + line.strip()
-    return out
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with its errors as one line (:class:`jaxrace.cli.UsageError`, no usage block)."""
 
@@ -326,24 +309,11 @@ def build_parser() -> argparse.ArgumentParser:
         "JAX MPC fidelity vs IPOPT, peak RSS of training, the exact closed loop under injected solver failures "
         "and a soak of the training env.",
     )
-    docs = _attribute_docs()
-    hints = typing.get_type_hints(BenchConfig)
     p.add_argument("--quick", action="store_true", help="shortcut for --mode quick")
     p.add_argument("--smoke", action="store_true", help="shortcut for --mode smoke (tests)")
-    for f in dataclasses.fields(BenchConfig):
-        tp, flag, help_text = hints[f.name], f"--{f.name}", docs.get(f.name, " ").replace("%", "%%")
-        default = f.default
-        if f.name == "mode":
-            p.add_argument(flag, choices=MODES, default=None, help=f"{help_text} (default: full)")
-        elif tp is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        elif typing.get_origin(tp) is tuple:
-            elem = typing.get_args(tp)[0]
-            p.add_argument(
-                flag, type=elem, nargs="+", default=None, help=f"{help_text} (full mode: {list(default)})"
-            )
-        else:
-            p.add_argument(flag, type=tp, default=None, help=f"{help_text} (full mode: {default!r})")
+    mode_help = cli.attribute_docs(BenchConfig).get("mode", "").replace("%", "%%")
+    p.add_argument("--mode", choices=MODES, default=None, help=f"{mode_help} (default: full)")
+    cli.add_dataclass_flags(p, BenchConfig, dashes=False, mode_defaults="full", skip=("mode",))
     return p
 
 
@@ -355,12 +325,8 @@ def parse_args(argv=None) -> BenchConfig:
     if ns.mode and (ns.quick or ns.smoke) and ns.mode != ("smoke" if ns.smoke else "quick"):
         raise ValueError(f"--mode {ns.mode} contradicts --{'smoke' if ns.smoke else 'quick'}")
     cfg = preset(mode)
-    updates = {}
-    for f in dataclasses.fields(BenchConfig):
-        v = getattr(ns, f.name)
-        if v is None or f.name == "mode":
-            continue
-        updates[f.name] = tuple(v) if isinstance(v, list) else v
+    updates = cli.flag_values(BenchConfig, ns, given_only=True)
+    updates.pop("mode", None)
     return validate(dataclasses.replace(cfg, **updates))
 
 

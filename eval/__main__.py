@@ -85,27 +85,8 @@ class EvalArgs:
 
 def parser() -> argparse.ArgumentParser:
     """The CLI, generated from :class:`EvalArgs` (help texts from its docstring)."""
-    doc = EvalArgs.__doc__.split("Attributes:")[1]
-    helps, name = {}, None
-    for line in doc.splitlines():
-        s = line.strip()
-        if not s:
-            continue
-        if ":" in s and line.startswith("      ") and not line.startswith("        "):
-            name, text = s.split(":", 1)
-            helps[name] = text.strip()
-        elif name:
-            helps[name] += " " + s
     p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(EvalArgs):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action="store_true", help=helps.get(f.name, ""))
-        else:
-            typ = {"int": int, "float": float}.get(str(f.type), str)
-            p.add_argument(
-                flag, type=typ, default=f.default, help=f"{helps.get(f.name, '')} (default: {f.default})"
-            )
+    cli.add_dataclass_flags(p, EvalArgs)
     return p
 
 

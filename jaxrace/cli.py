@@ -16,6 +16,10 @@ anything else (a user's folder, a file)       refused, ``--force`` or not: nothi
 
 Each refusal is a :class:`UsageError` whose message names the path, the flag and the way out.
 
+**Flags from a dataclass.** :func:`add_dataclass_flags` gives every field of a config dataclass a flag whose
+help is the field's entry in the class docstring's ``Attributes:`` section (:func:`attribute_docs`), so one
+place documents a knob for the code and for ``--help``; :func:`flag_values` reads them back.
+
 **Stops.** :func:`run_main` runs a command's work in a child process that the command's own process only
 supervises, so SIGINT and SIGTERM are seen at once even while XLA compiles or IPOPT solves: the command prints
 one line (``PROG: interrupted (SIGINT) ...``), the child and its workers are terminated and the command exits
@@ -25,13 +29,19 @@ with status 130 (SIGINT) or 143 (SIGTERM). Writers of the project are atomic (te
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import inspect
 import json
 import os
+import re
 import signal
 import sys
 import tempfile
 import threading
 import time
+import types
+import typing
 from pathlib import Path
 
 MARKER = ".jaxrace-output"
@@ -315,3 +325,92 @@ def _run_in_thread(prog: str, body, on_interrupt) -> int:
             return fail(prog, str(exc))
         raise exc
     return int(box.get("rc", 0) or 0)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Flags from a config dataclass
+# --------------------------------------------------------------------------------------------------------
+
+
+def attribute_docs(cls) -> dict[str, str]:
+    """Field help texts from the ``Attributes:`` section of a class docstring (Google style; entries
+    ``name: text`` or ``name_a, name_b: text``, continuation lines indented deeper)."""
+    doc = inspect.getdoc(cls) or ""
+    m = re.search(r"^Attributes:\s*$", doc, re.M)
+    if not m:
+        return {}
+    out, names, buf = {}, None, []
+    for line in doc[m.end() :].splitlines():
+        if line and not line.startswith(" "):
+            break
+        entry = re.match(r"^  ([A-Za-z_][\w, ]*):\s*(.*)$", line)
+        if entry:
+            if names:
+                for n in names:
+                    out[n] = " ".join(buf)
+            names = [n.strip() for n in entry.group(1).split(",")]
+            buf = [entry.group(2).strip()]
+        elif names and line.strip():
+            buf.append(line.strip())
+    if names:
+        for n in names:
+            out[n] = " ".join(buf)
+    return out
+
+
+def add_dataclass_flags(
+    parser: argparse.ArgumentParser,
+    cls,
+    *,
+    dashes: bool = True,
+    mode_defaults: str | None = None,
+    skip: tuple[str, ...] = (),
+) -> None:
+    """One flag per field of the dataclass ``cls`` (``--field-name``, or ``--field_name`` without ``dashes``),
+    typed by its annotation, with the docstring's text as help and the default in it.
+
+    A ``bool`` field that defaults to False is a switch (``--flag``), one that defaults to True a
+    ``--flag / --no-flag`` pair; a tuple field takes its entries (``nargs``); an optional field its element
+    type. With ``mode_defaults`` (the name of a preset the defaults belong to) every flag defaults to None,
+    "not given", and the help says ``(MODE mode: default)``, so the caller can lay the given flags over a
+    preset (:func:`flag_values` with ``given_only``)."""
+    hints = typing.get_type_hints(cls)
+    docs = attribute_docs(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        tp, default = hints[f.name], f.default
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        flag = "--" + (f.name.replace("_", "-") if dashes else f.name)
+        text = docs.get(f.name) or f.metadata.get("help", "")
+        label = f"{mode_defaults} mode" if mode_defaults else "default"
+        shown = list(default) if isinstance(default, tuple) else default
+        kw = {"default": None if mode_defaults else default}
+        if tp is bool:
+            if default is False and not mode_defaults:
+                parser.add_argument(flag, action="store_true", help=text.replace("%", "%%"))
+                continue
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            kw["type"] = args[0]
+            kw["nargs"] = "+" if (len(args) == 2 and args[1] is Ellipsis) else len(args)
+            kw["metavar"] = args[0].__name__.upper()
+        else:
+            kw["type"] = tp
+        parser.add_argument(flag, help=f"{text} ({label}: {shown!r})".replace("%", "%%"), **kw)
+
+
+def flag_values(cls, ns: argparse.Namespace, given_only: bool = False) -> dict:
+    """The fields of ``cls`` read back from parsed flags (:func:`add_dataclass_flags`), tuples as tuples;
+    with ``given_only`` only the flags given (not None)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if not hasattr(ns, f.name):
+            continue
+        v = getattr(ns, f.name)
+        if given_only and v is None:
+            continue
+        out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out

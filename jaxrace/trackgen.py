@@ -33,13 +33,13 @@ Usage::
     cfg = trackgen.TrackGenConfig()
     tracks = jax.jit(jax.vmap(lambda k: trackgen.generate(k, cfg)))(jax.random.split(key, 1024))
 
-CLI: ``python -m jaxrace.trackgen sheet --out results/trackgen/sheet.png`` draws a 3x4 sheet like Fig. 4;
-``python -m jaxrace.trackgen bench`` measures throughput. Every config field is a CLI flag.
+CLI: ``python -m tracks generate --out results/trackgen/sheet.png`` draws a 3x4 sheet like Fig. 4
+(:func:`jaxrace.trackplot.plot_sheet`); ``python -m tracks generate --bench`` measures throughput
+(:func:`benchmark`). Every config field is a flag.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import math
@@ -750,52 +750,6 @@ def make_batch_fn(cfg: TrackGenConfig, with_info: bool = True):
     return functools.partial(generate_batch, cfg=cfg, with_info=with_info)
 
 
-# --------------------------------------------------------------------------------------------------------
-# CLI: sample sheet and throughput
-# --------------------------------------------------------------------------------------------------------
-
-
-def track_edges(track: track_lib.Track):
-    """Left and right edges ``((xl, yl), (xr, yr))`` of a single track as NumPy arrays (n,) [m]."""
-    t = track.to_numpy()
-    nx, ny = -np.sin(t.psi), np.cos(t.psi)
-    return (t.x + t.w_left * nx, t.y + t.w_left * ny), (t.x - t.w_right * nx, t.y - t.w_right * ny)
-
-
-def plot_sheet(tracks, info, out: str, rows: int = 3, cols: int = 4):
-    """Draw ``rows * cols`` tracks of a batch (leaves (B, n)) with their edges, like the paper's Fig. 4."""
-    import os
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.8 * rows))
-    for i, ax in enumerate(np.ravel(axes)):
-        t = jax.tree_util.tree_map(lambda v, i=i: v[i], tracks)
-        (xl, yl), (xr, yr) = track_edges(t)
-        tn = t.to_numpy()
-        ax.fill(np.concatenate([xl, xr[::-1]]), np.concatenate([yl, yr[::-1]]), color="0.85", lw=0)
-        ax.plot(xl, yl, "k-", lw=0.8)
-        ax.plot(xr, yr, "k-", lw=0.8)
-        ax.plot(tn.x, tn.y, "--", color="tab:red", lw=0.5)
-        ax.plot(tn.x[0], tn.y[0], "o", color="tab:green", ms=4)
-        counts = np.asarray(info["primitive_counts"][i])
-        names = [f"{PRIMITIVES[k]}x{c}" if c > 1 else PRIMITIVES[k] for k, c in enumerate(counts) if c > 0]
-        tag = " [fallback]" if bool(info["fallback"][i]) else ""
-        half = (len(names) + 1) // 2
-        lines = [", ".join(names[:half]), ", ".join(names[half:])]
-        ax.set_title(",\n".join(line for line in lines if line) + tag, fontsize=8)
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=6)
-    fig.suptitle("Procedurally generated training tracks (green dot: start)", fontsize=11)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    fig.savefig(out, dpi=130)
-    plt.close(fig)
-
-
 def benchmark(cfg: TrackGenConfig, batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
     """Tracks per second of a jitted batch of ``batch`` keys after compilation (median of ``repeats``)."""
     fn = make_batch_fn(cfg)
@@ -821,52 +775,3 @@ def benchmark(cfg: TrackGenConfig, batch: int = 1024, repeats: int = 5, seed: in
         "fallback_rate": float(np.mean(np.asarray(out[1]["fallback"]))),
         "device": str(jax.devices()[0]),
     }
-
-
-def _add_config_flags(parser: argparse.ArgumentParser):
-    for f in dataclasses.fields(TrackGenConfig):
-        default = f.default
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, tuple):
-            parser.add_argument(flag, type=float, nargs=len(default), default=default, metavar="X")
-        else:
-            parser.add_argument(flag, type=type(default), default=default)
-
-
-def _config_from_args(args) -> TrackGenConfig:
-    kw = {}
-    for f in dataclasses.fields(TrackGenConfig):
-        v = getattr(args, f.name)
-        kw[f.name] = tuple(v) if isinstance(f.default, tuple) else v
-    return TrackGenConfig(**kw)
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m jaxrace.trackgen", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    p_sheet = sub.add_parser("sheet", help="draw a 3x4 sheet of sample tracks (the paper's Fig. 4)")
-    p_sheet.add_argument("--out", default="results/trackgen/sheet.png")
-    p_sheet.add_argument("--seed", type=int, default=0)
-    p_bench = sub.add_parser("bench", help="generation throughput (tracks/s) after compilation")
-    p_bench.add_argument("--batch", type=int, default=1024)
-    p_bench.add_argument("--repeats", type=int, default=5)
-    p_bench.add_argument("--seed", type=int, default=0)
-    for p in (p_sheet, p_bench):
-        _add_config_flags(p)
-    args = parser.parse_args(argv)
-    cfg = _config_from_args(args)
-    if args.cmd == "sheet":
-        tracks, info = make_batch_fn(cfg)(jax.random.split(jax.random.key(args.seed), 12))
-        plot_sheet(tracks, info, args.out)
-        print(f"wrote {args.out} (fallbacks: {int(np.sum(np.asarray(info['fallback'])))} of 12)")
-    else:
-        r = benchmark(cfg, args.batch, args.repeats, args.seed)
-        print(
-            f"trackgen: {r['tracks_per_s']:.0f} tracks/s (batch {r['batch']}, median {r['median_s'] * 1e3:.1f} ms "
-            f"wall / {r['median_cpu_s'] * 1e3:.1f} ms CPU of {args.repeats}, compile {r['compile_s']:.1f} s, "
-            f"fallback rate {r['fallback_rate']:.4f}, {r['device']})"
-        )
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,7 @@
 """Pictures and summary numbers of a track: the map with both edges and the segment starts, and kappa(s).
 
-Used by ``python -m tracks plot NAME`` and ``python -m tracks info NAME``. Matplotlib runs headless (Agg).
+Used by ``python -m tracks plot NAME``, ``python -m tracks info NAME`` and ``python -m tracks generate`` (a
+sheet of generated tracks, :func:`plot_sheet`). Matplotlib runs headless (Agg).
 """
 
 from __future__ import annotations
@@ -145,5 +146,43 @@ def plot_track(track, segments=None, out="track.png", title: str | None = None, 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def plot_sheet(tracks, info, out, rows: int = 3, cols: int = 4) -> Path:
+    """Draw ``rows * cols`` tracks of a generated batch (:func:`jaxrace.trackgen.generate_batch` with its info;
+    leaves (B, n)) with their edges and primitive counts, like the paper's Fig. 4."""
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxrace.trackgen import PRIMITIVES
+
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.8 * rows))
+    for i, ax in enumerate(np.ravel(axes)):
+        t = jax.tree_util.tree_map(lambda v, i=i: v[i], tracks)
+        (xl, yl), (xr, yr) = edges(t)
+        tn = t.to_numpy()
+        ax.fill(np.concatenate([xl, xr[::-1]]), np.concatenate([yl, yr[::-1]]), color="0.85", lw=0)
+        ax.plot(xl, yl, "k-", lw=0.8)
+        ax.plot(xr, yr, "k-", lw=0.8)
+        ax.plot(tn.x, tn.y, "--", color="tab:red", lw=0.5)
+        ax.plot(tn.x[0], tn.y[0], "o", color="tab:green", ms=4)
+        counts = np.asarray(info["primitive_counts"][i])
+        names = [f"{PRIMITIVES[k]}x{c}" if c > 1 else PRIMITIVES[k] for k, c in enumerate(counts) if c > 0]
+        tag = " [fallback]" if bool(info["fallback"][i]) else ""
+        half = (len(names) + 1) // 2
+        lines = [", ".join(names[:half]), ", ".join(names[half:])]
+        ax.set_title(",\n".join(line for line in lines if line) + tag, fontsize=8)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=6)
+    fig.suptitle("Procedurally generated training tracks (green dot: start)", fontsize=11)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
     plt.close(fig)
     return out

@@ -8,6 +8,8 @@ Examples::
     python -m tracks segments all --check  # every shipped circuit's file matches the rule
     python -m tracks info thunderhill_west
     python -m tracks plot thunderhill_west --out results/tracks/thunderhill_west.png
+    python -m tracks generate --out results/trackgen/sheet.png   # 12 procedural training tracks
+    python -m tracks generate --bench                            # the generator's throughput
 """
 
 from __future__ import annotations
@@ -83,6 +85,27 @@ def _plot(args) -> int:
     return 0
 
 
+def _generate(args) -> int:
+    import jax
+    import numpy as np
+
+    from jaxrace import cli, trackgen, trackplot
+
+    cfg = trackgen.TrackGenConfig(**cli.flag_values(trackgen.TrackGenConfig, args))
+    if args.bench:
+        r = trackgen.benchmark(cfg, args.batch, args.repeats, args.seed)
+        print(
+            f"trackgen: {r['tracks_per_s']:.0f} tracks/s (batch {r['batch']}, median {r['median_s'] * 1e3:.1f} ms "
+            f"wall / {r['median_cpu_s'] * 1e3:.1f} ms CPU of {args.repeats}, compile {r['compile_s']:.1f} s, "
+            f"fallback rate {r['fallback_rate']:.4f}, {r['device']})"
+        )
+        return 0
+    tracks, info = trackgen.make_batch_fn(cfg)(jax.random.split(jax.random.key(args.seed), 12))
+    path = trackplot.plot_sheet(tracks, info, args.out)
+    print(f"wrote {path} (fallbacks: {int(np.sum(np.asarray(info['fallback'])))} of 12)")
+    return 0
+
+
 def _list(args) -> int:
     from jaxrace import trackio
 
@@ -113,6 +136,21 @@ def main(argv=None) -> int:
         "--check", action="store_true", help="only compare the files with the rule (status 1 if not)"
     )
     p.set_defaults(func=_segments)
+    p = sub.add_parser(
+        "generate",
+        help="draw 12 procedurally generated training tracks (the paper's Fig. 4), or time the generator",
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("results") / "trackgen" / "sheet.png", help="PNG to write"
+    )
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the batch")
+    p.add_argument("--bench", action="store_true", help="measure tracks/s after compilation instead")
+    p.add_argument("--batch", type=int, default=1024, help="(--bench) tracks per jitted batch")
+    p.add_argument("--repeats", type=int, default=5, help="(--bench) timed batches (the median is reported)")
+    from jaxrace import cli, trackgen  # its config's fields are flags (this loads JAX)
+
+    cli.add_dataclass_flags(p, trackgen.TrackGenConfig)
+    p.set_defaults(func=_generate)
     args = parser.parse_args(argv)
     from jaxrace import trackio
 

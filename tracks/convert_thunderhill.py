@@ -42,9 +42,9 @@ import numpy as np
 from scipy import interpolate, sparse, spatial
 from scipy.sparse import linalg as sparse_linalg
 
+from jaxrace import cli, trackio
 from jaxrace import segments as segments_lib
 from jaxrace import track as track_lib
-from jaxrace import trackio
 
 DEFAULT_KML = (
     Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "thunderhill_west" / "myplaces.kml"
@@ -244,17 +244,6 @@ def build_centerline(edge_a, edge_b, travel, start, cfg: CenterlineConfig):
 # --------------------------------------------------------------------------------------------------------
 
 
-def _add_dataclass_args(parser, cls):
-    for f in dataclasses.fields(cls):
-        parser.add_argument(
-            "--" + f.name.replace("_", "-"), type=type(f.default), default=f.default, help=f.metadata["help"]
-        )
-
-
-def _from_args(cls, args):
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
-
-
 def convert(kml: Path, out: Path, cfg: CenterlineConfig, rule: segments_lib.SegmentRule) -> dict:
     """Read the KML, write ``out`` and ``<out stem>_segments.csv``; return statistics."""
     lines = parse_kml(kml)
@@ -302,14 +291,14 @@ def main(argv=None):
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help="centre-line CSV to write (default: %(default)s)"
     )
-    _add_dataclass_args(parser, CenterlineConfig)
-    _add_dataclass_args(parser, segments_lib.SegmentRule)
+    cli.add_dataclass_flags(parser, CenterlineConfig)
+    cli.add_dataclass_flags(parser, segments_lib.SegmentRule)
     args = parser.parse_args(argv)
     stats = convert(
         args.kml.resolve(),
         args.out,
-        _from_args(CenterlineConfig, args),
-        _from_args(segments_lib.SegmentRule, args),
+        CenterlineConfig(**cli.flag_values(CenterlineConfig, args)),
+        segments_lib.SegmentRule(**cli.flag_values(segments_lib.SegmentRule, args)),
     )
     for key, value in stats.items():
         if key != "segments":

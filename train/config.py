@@ -14,10 +14,8 @@ runs before JAX loads; ``python -m train.config`` regenerates that table from th
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import json
 import os
-import re
 import sys
 import types
 import typing
@@ -172,30 +170,7 @@ def build(preset_name: str, updates: dict) -> TrainConfig:
 # --------------------------------------------------------------------------------------------------------
 
 
-def attribute_docs(cls) -> dict[str, str]:
-    """Field help texts from the ``Attributes:`` section of a class docstring (Google style; entries
-    ``name: text`` or ``name_a, name_b: text``, continuation lines indented deeper)."""
-    doc = inspect.getdoc(cls) or ""
-    m = re.search(r"^Attributes:\s*$", doc, re.M)
-    if not m:
-        return {}
-    out, names, buf = {}, None, []
-    for line in doc[m.end() :].splitlines():
-        if line and not line.startswith(" "):
-            break
-        entry = re.match(r"^  ([A-Za-z_][\w, ]*):\s*(.*)$", line)
-        if entry:
-            if names:
-                for n in names:
-                    out[n] = " ".join(buf)
-            names = [n.strip() for n in entry.group(1).split(",")]
-            buf = [entry.group(2).strip()]
-        elif names and line.strip():
-            buf.append(line.strip())
-    if names:
-        for n in names:
-            out[n] = " ".join(buf)
-    return out
+attribute_docs = cli.attribute_docs
 
 
 def _scalar_type(tp) -> dict:
