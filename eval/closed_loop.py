@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import time
 
 import jax
@@ -89,6 +90,16 @@ class SimConfig:
     @property
     def steps(self) -> int:
         return int(round(self.duration_s / self.dt))
+
+    def check(self, *mpc_cfgs: mpc.MPCConfig) -> None:
+        """Raise ``ValueError`` unless every MPC plans with the control interval ``dt`` that the loop holds
+        its inputs for (the MPC's model and the plant would otherwise disagree about time)."""
+        for c in mpc_cfgs:
+            if not math.isclose(c.dt, self.dt, rel_tol=1e-9):
+                raise ValueError(
+                    f"SimConfig.dt={self.dt} s differs from the MPC's control interval MPCConfig.dt={c.dt} s; "
+                    "the closed loop holds each input for the MPC's interval"
+                )
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -243,6 +254,7 @@ def run_duel(
       ``iters_*`` (T,), ``fallback_*``, ``success_*``, ``partial_*`` (T,) bool, ``init_*`` (T,) bool (the
       initialisation solve of step 0), ``opp_choice`` (T,) (0 follow, +-1 passing side), ``status_*`` lists.
     """
+    sim.check(cars.cfg_ego, cars.cfg_opp)
     track = cars.track
     T = sim.steps
     N = cars.cfg_ego.horizon
@@ -469,6 +481,7 @@ def solo_lap(
     """
     vp, ocp = (cars.vp_ego, cars.ocp_ego) if which == "ego" else (cars.vp_opp, cars.ocp_opp)
     cfg = ocp.cfg
+    sim.check(cfg)
     planner = planner_lib.Planner(ocp, cars.track)
     other = np.zeros((cfg.horizon + 1, mpc.OTHER_DIM))
     ref = np.zeros((cfg.num_refs, mpc.REF_DIM))

@@ -334,3 +334,11 @@ def test_gate0_is_the_benchmark_bit_for_bit_and_zero_is_not():
     assert np.all(np.isnan(runs["gate0"]["ref_xy"]))  # no points reach the solver
     assert np.all(np.isfinite(runs["zero"]["ref_xy"]))
     assert not np.array_equal(runs["benchmark"]["u_ego"], runs["zero"]["u_ego"])
+
+
+def test_the_loop_refuses_an_mpc_planning_with_another_interval():
+    from jaxrace import mpc
+
+    closed_loop.SimConfig().check(mpc.ego_config(), mpc.opponent_config())
+    with pytest.raises(ValueError, match=r"SimConfig.dt=0.05 s differs .* MPCConfig.dt=0.1 s"):
+        closed_loop.SimConfig(dt=0.05).check(mpc.ego_config())
