@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from jaxrace import env as env_lib
-from jaxrace import mpc, solvers, vehicle
+from jaxrace import duel, mpc, solvers, vehicle
 from jaxrace import track as track_lib
 
 VP = vehicle.ego_params()
@@ -50,10 +50,10 @@ def circle_state(v):
 @pytest.fixture(scope="module")
 def circle_loop():
     """120 control steps on the circle from 20 m/s, warm-started as the env does (plan, frames and duals
-    shifted), the first solve from the neutral guess of :func:`jaxrace.env.initial_guess`."""
+    shifted), the first solve from the neutral guess of :func:`jaxrace.duel.initial_guess`."""
     track = circle_track()
     x = circle_state(20.0)
-    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    U, X, s_guess = duel.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     lam = jnp.zeros((N, solvers.core.num_multipliers(SOLVER)), jnp.float32)
     u_prev = jnp.zeros(2, jnp.float32)
     xs, sols, params = [], [], []
@@ -76,10 +76,10 @@ def circle_loop():
 
 def warm_starts(circle_loop, steps):
     """``(params, U_warm, lam)`` of the circle loop's problems: the cold first one from the neutral guess of
-    :func:`jaxrace.env.initial_guess` with zero duals, then those of ``steps``, warm-started as the loop did."""
+    :func:`jaxrace.duel.initial_guess` with zero duals, then those of ``steps``, warm-started as the loop did."""
     track, _, sols, params = circle_loop
     x = circle_state(20.0)
-    U0, _, _ = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    U0, _, _ = duel.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     starts = [(params[0], U0, jnp.zeros((N, solvers.core.NUM_DUALS)))]
     return starts + [
         (params[i], mpc.shift(sols[i - 1].U), env_lib.next_multipliers(sols[i - 1])) for i in steps
@@ -394,7 +394,7 @@ def test_circle_runs_at_the_friction_limited_speed_on_the_track(circle_loop):
 def test_non_finite_state_is_contained():
     track = circle_track()
     x = circle_state(20.0)
-    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    U, X, s_guess = duel.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     p = make_params(track, x, jnp.zeros(2), X, s_guess)
     # Duals as the circle loop passes them: its compiled solve.
     lam = jnp.zeros((N, solvers.core.NUM_DUALS), jnp.float32)
@@ -409,7 +409,7 @@ def test_non_finite_state_is_contained():
 def test_wrong_multiplier_shape_and_bad_config_are_refused():
     track = circle_track()
     x = circle_state(20.0)
-    U, X, s_guess = env_lib.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
+    U, X, s_guess = duel.initial_guess(track, x, track_lib.frenet_state(track, x), N, CFG.dt)
     p = make_params(track, x, jnp.zeros(2), X, s_guess)
     with pytest.raises(ValueError, match="NUM_DUALS"):
         solvers.sqp.solve(p, U, VP, CFG, SOLVER, jnp.zeros((N, solvers.core.NUM_CONSTRAINTS)))
