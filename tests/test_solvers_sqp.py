@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrace import env as env_lib
 from jaxrace import duel, mpc, solvers, vehicle
+from jaxrace import env as env_lib
 from jaxrace import track as track_lib
 
 VP = vehicle.ego_params()
