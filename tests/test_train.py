@@ -402,6 +402,13 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
             r["eval/episodes"] == 2 and r["eval/ot_ratio_lo"] <= r["eval/ot_ratio"] <= r["eval/ot_ratio_hi"]
         )
         assert r["eval/benchmark_overtake_time_s"] > 0
+    # The best held-out policy so far is kept beside the last one.
+    best = policy_lib.load(os.path.join(out, layout.BEST_POLICY))
+    best_ratio = max(r["eval/ot_ratio"] for r in scored)
+    assert best.meta["training"]["best_held_out"]["held_out_ot_ratio"] == best_ratio
+    assert best.meta["training"]["best_held_out"]["step"] == next(
+        r["step"] for r in scored if r["eval/ot_ratio"] == best_ratio
+    )
     assert layout.read_record(out)["step"] == 768
     # The full state was restored: SGD continued from the interrupted run's count.
     assert rows[-1]["training/gradient_steps"] > rows[1]["training/gradient_steps"]

@@ -9,6 +9,7 @@ Layout of ``out_dir``::
     checkpoints/step_000000050048.npz   the full training state (train.sac.save_state), last two kept
     checkpoint.json       the record of the latest complete checkpoint: {"path", "step", "config", "wall_s"}
     policy.npz            the exported policy (jaxrace.policy)
+    policy_best.npz       the policy of the best held-out score so far (train.run)
     summary.json          steps, wall time, throughput, final metrics
 
 What the command does with the folder it is given (:func:`check`, then :func:`prepare`):
@@ -52,9 +53,10 @@ CHECKPOINTS = "checkpoints"
 METRICS = "metrics.jsonl"
 CURVE = "learning_curve.png"
 POLICY = "policy.npz"
+BEST_POLICY = "policy_best.npz"  # the policy of the best held-out score so far
 SUMMARY = "summary.json"
 # Everything training writes in out_dir (and the temporary name the learning curve is drawn under).
-OWN = (CHECKPOINTS, RECORD, METRICS, CURVE, POLICY, SUMMARY, CURVE + ".tmp.png")
+OWN = (CHECKPOINTS, RECORD, METRICS, CURVE, POLICY, BEST_POLICY, SUMMARY, CURVE + ".tmp.png")
 TMP_PREFIX = ".tmp-"  # jaxrace.cli.atomic_write's temporary files
 KEEP_CHECKPOINTS = 2
 

@@ -10,11 +10,17 @@ atomically; a stop at any moment leaves the record naming a complete checkpoint,
 at most one checkpoint interval. ``--resume`` loads it and continues; with the replay buffer stored, the
 resumed run is the uninterrupted one up to the PRNG stream and the metric lines of the lost interval, which
 are dropped from ``metrics.jsonl``.
+
+**Held-out scorings** (``eval_every``) write ``eval/*`` entries into the metrics rows; whenever the paired ratio
+of overtake times beats every earlier scoring of the run, that policy is also written to ``policy_best.npz``
+(its ``training.best_held_out`` names the step and the ratio), so the best policy of a run that later falls back
+is not lost with its checkpoint.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -129,6 +135,17 @@ def run(
         )
 
     eval_every = eval_interval(cfg)
+    # A resumed run's best held-out ratio so far (its policy_best.npz is that policy).
+    best_ratio = max(
+        [
+            r["eval/ot_ratio"]
+            for r in plot_lib.read_jsonl(metrics_path)
+            if "eval/ot_ratio" in r and r["step"] <= step
+        ]
+        if record is not None
+        else [],
+        default=-math.inf,
+    )
     next_eval = (step // eval_every + 1) * eval_every if eval_every else None
     held_out = HeldOut(env, trainer, cfg) if eval_every else None
 
@@ -157,6 +174,13 @@ def run(
             bar.set_description("scoring the policy (held-out episodes)")
             row.update(held_out.score(trainer.params(carry)))
             next_eval = (step // eval_every + 1) * eval_every
+            if row["eval/ot_ratio"] > best_ratio:  # the best held-out policy so far, kept beside the last
+                best_ratio = row["eval/ot_ratio"]
+                best = {"step": step, "held_out_ot_ratio": best_ratio, "command": command}
+                policy_lib.save(
+                    os.path.join(out_dir, layout.BEST_POLICY), trainer.params(carry), cfg.env,
+                    cfg.hidden_layer_sizes, training={"best_held_out": best, "config": cfg_dict},
+                )  # fmt: skip
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         last = row
