@@ -185,8 +185,9 @@ class Proposed:
         if self.force_gate is not None:
             if self.force_gate == 0:
                 return None  # a closed gate: no J_ref, the benchmark's problem
-            if self.ref_cfg.gated:
-                action[-1] = self.force_gate
+            if self.ref_cfg.gated:  # the raw action whose gate is force_gate (references.gate)
+                tau = self.ref_cfg.gate_threshold
+                action[-1] = tau + self.force_gate * (1.0 - tau)
         X, s = plan
         out = _np_refs(
             self._refs(jnp.asarray(action), fr_ego, self.track, X, s, self.cfg, self.ref_cfg, self.vp)

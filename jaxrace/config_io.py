@@ -124,13 +124,29 @@ def diff(a, b, prefix: str = "") -> list[str]:
     return [f"{prefix}{k}: {va!r} vs {vb!r}" for k, va, vb in differences(a, b)]
 
 
+# What a field added since a policy file or checkpoint record was written meant when it was written: records
+# without ``refs.mapping`` were trained with the paper's mapping, without ``reward.kind`` with its reward,
+# without ``reward.opp_contact_penalty`` they blamed the ego for every contact, and without
+# ``refs.gate_threshold`` the gate opened from a raw action of 0.
+LEGACY_VALUES = {
+    ("refs", "mapping"): "paper",
+    ("reward", "kind"): "paper",
+    ("reward", "opp_contact_penalty"): 20.0,
+    ("refs", "gate_threshold"): 0.0,
+}
+
+
 def upgrade_env(env: dict) -> dict:
     """An ``EnvConfig`` dict (a policy file's or a checkpoint record's) in today's layout: files written before
     the opponent's settings became one :class:`jaxrace.duel.OpponentConfig` (``EnvConfig.opponent``) had
-    ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level. Returns a new dict; one
-    already in today's layout comes back equal."""
+    ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level; a field of
+    :data:`LEGACY_VALUES` that a record lacks gets the value it had when the record was written. Returns a new
+    dict; one already in today's layout comes back equal."""
+    if not isinstance(env, dict):
+        return env
+    env = _legacy_fields(env)
     old = ("opp_preview_s", "opp_attack", "opp_choose", "passing")
-    if not isinstance(env, dict) or not any(k in env for k in old):
+    if not any(k in env for k in old):
         return env
     out = {k: v for k, v in env.items() if k not in old}
     attack, choose = env.get("opp_attack", True), env.get("opp_choose", True)
@@ -140,4 +156,14 @@ def upgrade_env(env: dict) -> dict:
     if "passing" in env:
         opponent.setdefault("passing", env["passing"])
     out["opponent"] = opponent
+    return out
+
+
+def _legacy_fields(env: dict) -> dict:
+    """``env`` with every :data:`LEGACY_VALUES` field it lacks (in a section it has) set to its old meaning."""
+    out = dict(env)
+    for (section, field), value in LEGACY_VALUES.items():
+        sub = out.get(section)
+        if isinstance(sub, dict) and field not in sub:
+            out[section] = {**sub, field: value}
     return out

@@ -223,12 +223,9 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
 MPC_NUMERICS = ("frame_window", "frame_step_factor")
 # What a field added since a file was written meant when it was written: files without
 # ``refs.mapping`` were trained with the paper's mapping, files without ``reward.kind`` with its reward, files
-# without ``reward.opp_contact_penalty`` blamed the ego for every contact.
-LEGACY_VALUES = {
-    ("refs", "mapping"): "paper",
-    ("reward", "kind"): "paper",
-    ("reward", "opp_contact_penalty"): 20.0,
-}
+# without ``reward.opp_contact_penalty`` blamed the ego for every contact, files without
+# ``refs.gate_threshold`` opened the gate from a raw action of 0 (config_io.LEGACY_VALUES).
+LEGACY_VALUES = config_io.LEGACY_VALUES
 _ARRAYS = ("meta", "normalizer/mean", "normalizer/std")
 
 
@@ -352,10 +349,6 @@ def load(path: str, obs_cfg=None, ref_cfg=None, mpc_cfg=None, env_cfg=None) -> P
     arrays = _read_arrays(path)
     meta = _read_meta(path, arrays)
     meta["env"] = config_io.upgrade_env(meta["env"])
-    for (section, field), value in LEGACY_VALUES.items():
-        sub = meta["env"].get(section)
-        if isinstance(sub, dict) and field not in sub:
-            sub[field] = value
     try:
         trained_env = config_from_dict(env_lib.EnvConfig, meta["env"], "env")
     except TypeError as e:

@@ -10,13 +10,18 @@ One mapping, used by the training env and by ``eval``'s policy controllers alike
     s_i = s_bar_i + 0.5 accel_max t_i^2 ds_i,   t_i = k_i dt                        (at most accel_max of
                                                                                       extra braking/driving)
     d_i = clip(d_bar_i + dd_max dd_i, track limits)
-    g   = clip(g_raw, 0, 1)                                                         (the gate)
+    g   = clip((g_raw - tau) / (1 - tau), 0, 1)                                     (the gate, tau =
+                                                                                      gate_threshold)
     R   = {(s_i, d_i, w_i g)}
 
 ``mu = 0`` with ``g = 1`` asks for the plan the MPC already holds; ``g = 0`` switches J_ref off, which is the
 benchmark problem exactly (``eval`` then solves with ``lambda_ref = 0`` and no points; the env multiplies
-every reference weight by 0). The gate is a hinge, so half of the initial policy's actions are the benchmark
-and the policy can output it exactly. The longitudinal shift grows with ``t_i^2``: at the default
+every reference weight by 0). The gate is a hinge with its knee at ``gate_threshold`` (default 0.5): every
+action with ``g_raw <= tau`` is the benchmark exactly, the deterministic initial policy (``g_raw`` near 0)
+among them, and SAC's exploration opens the gate on the part of its samples that lie above ``tau``. So
+training starts from the benchmark and must learn to open the gate where a reference helps; with ``tau = 0``
+(the policies trained before the threshold) the deterministic initial policy sits on the knee and half of
+the exploratory actions pull the MPC towards its previous plan, which slows it. The longitudinal shift grows with ``t_i^2``: at the default
 ``accel_max = 10 m/s^2`` the last point of a 3 s horizon moves up to 45 m, the braking a hairpin after a
 straight needs (the paper's mapping's fixed +-25 m allowed 5.6 m/s^2 at 3 s).
 
@@ -60,6 +65,8 @@ class ReferenceConfig:
       edge_margin: clearance between the body's side and the track edge kept by every point [m].
       min_ahead: smallest distance of a reference point ahead of the ego [m] (at least ``v_min t_i``).
       pace_floor: (paper) smallest speed of the nominal nodes ``s_bar_i`` [m/s].
+      gate_threshold: (residual) the gate's knee ``tau`` in [0, 1): the raw gate action at and below which
+        J_ref is off (module docstring).
     """
 
     mapping: str = "residual"
@@ -69,6 +76,7 @@ class ReferenceConfig:
     edge_margin: float = 0.3
     min_ahead: float = 2.0
     pace_floor: float = 10.0
+    gate_threshold: float = 0.5
 
     def __post_init__(self):
         if self.mapping not in MAPPINGS:
@@ -82,6 +90,8 @@ class ReferenceConfig:
                 raise ValueError(f"ReferenceConfig.{name} must be > 0 m, got {getattr(self, name)}")
         if self.edge_margin < 0 or self.min_ahead < 0:
             raise ValueError("ReferenceConfig.edge_margin and min_ahead must be >= 0 m")
+        if not 0.0 <= self.gate_threshold < 1.0:
+            raise ValueError(f"ReferenceConfig.gate_threshold must be in [0, 1), got {self.gate_threshold}")
         if self.pace_floor < 0:
             raise ValueError(f"ReferenceConfig.pace_floor must be >= 0 m/s, got {self.pace_floor}")
 
@@ -102,7 +112,8 @@ def gate(action, mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig):
     a = jnp.asarray(action)
     if not ref_cfg.gated:
         return jnp.ones(a.shape[:-1], a.dtype)
-    return jnp.clip(a[..., 2 * mpc_cfg.num_refs], 0.0, 1.0)
+    tau = ref_cfg.gate_threshold
+    return jnp.clip((a[..., 2 * mpc_cfg.num_refs] - tau) / (1.0 - tau), 0.0, 1.0)
 
 
 def plan_nominal(track: track_lib.Track, X_plan, s_plan, ego_s, mpc_cfg: mpc.MPCConfig) -> dict:

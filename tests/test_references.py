@@ -1,6 +1,8 @@
 """The policy action -> reference point mapping (``jaxrace.references``), both mappings, on a straight and
 across a closed track's finish line, where every point's arc length and offset is known in closed form."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -115,12 +117,22 @@ def test_residual_longitudinal_authority_grows_with_t_squared():
 
 
 def test_residual_gate_is_a_hinge_and_zero_closes_j_ref():
-    for raw, g in ((-0.5, 0.0), (0.0, 0.0), (0.7, 0.7), (1.0, 1.0)):
+    # The default knee tau = 0.5: g = clip((raw - tau) / (1 - tau), 0, 1).
+    assert RESIDUAL.gate_threshold == 0.5
+    for raw, g in ((-0.5, 0.0), (0.0, 0.0), (0.5, 0.0), (0.7, 0.4), (1.0, 1.0)):
         a = np.zeros(7)
         a[-1] = raw
         out = _residual(a)
-        assert float(out["g"]) == pytest.approx(g)
-        np.testing.assert_allclose(out["ref"][:, 3], g)
+        assert float(out["g"]) == pytest.approx(g, abs=1e-6)
+        np.testing.assert_allclose(out["ref"][:, 3], g, atol=1e-6)
+    # tau = 0, the mapping of the policies trained before the knee moved: g = clip(raw, 0, 1).
+    legacy = dataclasses.replace(RESIDUAL, gate_threshold=0.0)
+    for raw, g in ((-0.5, 0.0), (0.0, 0.0), (0.7, 0.7), (1.0, 1.0)):
+        a = np.zeros(7)
+        a[-1] = raw
+        assert float(references.gate(a, CFG, legacy)) == pytest.approx(g, abs=1e-6)
+    with pytest.raises(ValueError, match="gate_threshold"):
+        references.ReferenceConfig(gate_threshold=1.0)
     assert references.action_dim(CFG, RESIDUAL) == 7 and references.action_dim(CFG, REFS) == 6
 
 

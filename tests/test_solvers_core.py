@@ -114,3 +114,32 @@ def test_rk4_jacobian_matches_finite_differences_of_rk4_step():
         # The stage-point integrator is vehicle.rk4_step.
         np.testing.assert_allclose(stages(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)),
                                    step(w), rtol=1e-5, atol=1e-4)  # fmt: skip
+
+
+def test_filter_acceptance_never_trades_feasibility_for_merit():
+    """``acceptance="filter"``: a candidate that lowers the merit by raising the violation above
+    ``max(theta, filter_tol)`` is refused where ``"merit"`` takes it; a restoration step is taken when no
+    candidate lowers the merit within the filter; a non-finite candidate never wins."""
+    f = solvers.core.SolverConfig(method="sqp", acceptance="filter", filter_tol=0.01)
+    X = jnp.zeros((3, 4, 8))
+    V = jnp.zeros((3, 3, 2))
+    # The iterate: J = 10, P = 0, theta = 0. Candidate 0 trades: merit 8 at theta 0.5; candidate 1 merit 9.5,
+    # theta 0.005 (inside the tolerance); candidate 2 no better than the iterate.
+    Jc, Pc, Tc = jnp.array([3.0, 9.0, 10.0]), jnp.array([5.0, 0.5, 0.5]), jnp.array([0.5, 0.005, 0.0])
+    best, ok = solvers.core.choose(X, V, Jc, Pc, 10.0, 0.0)
+    assert (int(best), bool(ok)) == (0, True)
+    best, ok = solvers.core.filter_choose(X, V, Jc, Pc, Tc, 10.0, 0.0, 0.0, f)
+    assert (int(best), bool(ok)) == (1, True)
+    # Infeasible iterate (theta 2): nothing lowers the merit, candidate 2 restores (theta 1.5 < 0.9 * 2).
+    Jc, Pc, Tc = jnp.array([30.0, 31.0, 32.0]), jnp.array([5.0, 4.0, 3.0]), jnp.array([2.5, 1.9, 1.5])
+    best, ok = solvers.core.filter_choose(X, V, Jc, Pc, Tc, 10.0, 20.0, 2.0, f)
+    assert (int(best), bool(ok)) == (2, True)
+    # Neither lowers the merit nor restores by a tenth: the iterate stays.
+    Tc = jnp.array([2.5, 1.9, 1.85])
+    assert not bool(solvers.core.filter_choose(X, V, Jc, Pc, Tc, 10.0, 20.0, 2.0, f)[1])
+    # A non-finite candidate is never taken, however low its merit.
+    Xn = X.at[0, 1, 0].set(jnp.nan)
+    Jc, Pc, Tc = jnp.array([1.0, 9.0, 10.0]), jnp.zeros(3), jnp.zeros(3)
+    assert int(solvers.core.filter_choose(Xn, V, Jc, Pc, Tc, 10.0, 0.0, 0.0, f)[0]) == 1
+    with pytest.raises(ValueError, match="acceptance"):
+        solvers.core.SolverConfig(acceptance="armijo")

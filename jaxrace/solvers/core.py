@@ -52,6 +52,7 @@ NUM_CONSTRAINTS = mpc.NUM_PATH_CONSTRAINTS + 6
 NUM_FRICTION = 6  # the first rows of mpc.path_constraints: 4 slip angle, 2 Fx
 # The SQP's duals per node: the constraint rows, then the two input-box rows.
 NUM_DUALS = NUM_CONSTRAINTS + vehicle.INPUT_DIM
+ACCEPTANCE = ("merit", "filter")  # SolverConfig.acceptance
 
 METHODS = ("ilqr", "sqp")
 
@@ -111,6 +112,15 @@ class SolverConfig:
         ``ipm_iterations`` interior point iterations with one Cholesky factor each, no warm start, to the
         QP's optimum).
       ipm_iterations: interior point iterations per QP (fixed).
+      acceptance: how the SQP takes a step among its line-search candidates. ``"merit"``: the candidate of
+        lowest merit ``J + P`` if it lowers the iterate's (:func:`choose`). ``"filter"``
+        (:func:`filter_choose`): the same, but only among candidates whose constraint violation ``theta``
+        (the weighted l1 violation ``sum max(0, w_j g_j)`` over nodes 1..N) stays at most
+        ``max(theta, filter_tol)``; when none lowers the merit so, the one that lowers ``theta`` most (by at
+        least a tenth) is taken, a restoration step. A step can then never buy progress with a violation
+        the plan did not have; the merit alone can, wherever a row's multiplier exceeds ``l1_weight``.
+      filter_tol: the violation ``theta`` [-] (normalised row units, summed) below which ``"filter"`` lets a
+        step raise the violation: the plan's linearisation error that a full step may leave.
     """
 
     iterations: int = 3
@@ -136,6 +146,8 @@ class SolverConfig:
     trust_scales: tuple[float, ...] = (1.0,)
     qp_solver: str = "admm"
     ipm_iterations: int = 20
+    acceptance: str = "merit"
+    filter_tol: float = 0.01
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -157,6 +169,10 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.method must be one of {METHODS}, got {self.method!r}")
         if self.qp_solver not in ("admm", "ipm"):
             raise ValueError(f"SolverConfig.qp_solver must be 'admm' or 'ipm', got {self.qp_solver!r}")
+        if self.acceptance not in ACCEPTANCE:
+            raise ValueError(f"SolverConfig.acceptance must be one of {ACCEPTANCE}, got {self.acceptance!r}")
+        if not self.filter_tol >= 0:
+            raise ValueError(f"SolverConfig.filter_tol must be >= 0, got {self.filter_tol}")
         if self.ipm_iterations < 1:
             raise ValueError(f"SolverConfig.ipm_iterations must be >= 1, got {self.ipm_iterations}")
         if self.qp_iterations < 1:
@@ -629,6 +645,31 @@ def choose(Xc, Vc, Jc, Pc, J, P):
     Mc = jnp.where(good, Mc, jnp.asarray(jnp.inf, Mc.dtype))
     best = jnp.argmin(Mc)
     return best, Mc[best] < J + P
+
+
+FILTER_RESTORE = 0.9  # a restoration step must bring the violation below this fraction of the iterate's
+
+
+def filter_choose(Xc, Vc, Jc, Pc, Tc, J, P, T, solver: SolverConfig):
+    """:func:`choose` with the feasibility filter of ``SolverConfig(acceptance="filter")``: ``(best,
+    accept)`` among the candidates (violations ``Tc`` (m,)) given the iterate's merit terms ``J, P`` and
+    violation ``T``. First choice: the candidate of lowest merit among the finite ones that lower the merit and
+    keep ``Tc <= max(T, filter_tol)``; else the one of lowest ``Tc`` if ``Tc < FILTER_RESTORE * T``
+    (restoration); else none (the iterate stays)."""
+    inf = jnp.asarray(jnp.inf, Jc.dtype)
+    Mc = Jc + Pc
+    good = (
+        jnp.isfinite(Mc)
+        & jnp.isfinite(Tc)
+        & jnp.all(jnp.isfinite(Xc), axis=(1, 2))
+        & jnp.all(jnp.isfinite(Vc), axis=(1, 2))
+    )
+    ok = good & (Mc < J + P) & (Tc <= jnp.maximum(T, solver.filter_tol))
+    restore = good & (Tc < FILTER_RESTORE * T)
+    best_ok = jnp.argmin(jnp.where(ok, Mc, inf))
+    best_rs = jnp.argmin(jnp.where(restore, Tc, inf))
+    any_ok = jnp.any(ok)
+    return jnp.where(any_ok, best_ok, best_rs), any_ok | jnp.any(restore)
 
 
 def package(

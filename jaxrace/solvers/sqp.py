@@ -38,7 +38,8 @@ prices the constraints by a penalty, each SQP iteration here solves a QP that ho
   :attr:`~jaxrace.solvers.core.SolverConfig.line_search` and rolled out through the nonlinear RK4 model
   (inputs clipped to :func:`jaxrace.solvers.core.input_box`, :func:`jaxrace.solvers.core.clipped_rollout`);
   the candidate with the lowest merit ``J + sum phi(c)`` wins if it lowers the merit
-  (:func:`jaxrace.solvers.core.choose`), otherwise the iterate stays. With several
+  (:func:`jaxrace.solvers.core.choose`), otherwise the iterate stays; with ``acceptance="filter"`` only among
+  the candidates that do not raise the constraint violation (:func:`jaxrace.solvers.core.filter_choose`). With several
   :attr:`~jaxrace.solvers.core.SolverConfig.trust_scales` the QP is solved once per scale of the
   Levenberg-Marquardt term (``vmap``) and the candidates of all of them compete. ``iterations`` SQP
   iterations per call (1 is the classical real-time iteration).
@@ -61,12 +62,18 @@ def exact_penalty(c, solver: core.SolverConfig):
     return solver.l1_weight * viol + 0.5 * solver.w_penalty * viol * viol
 
 
-def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig):
-    """``(J, P)``: :func:`jaxrace.solvers.core.objective` and the exact penalty ``sum phi(w_j g_j)`` over
-    nodes 1..N. ``X`` (N+1, 8), ``V`` (N, 2) scaled inputs."""
+def merit_parts(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig):
+    """``(J, P, theta)``: :func:`jaxrace.solvers.core.objective`, the exact penalty ``sum phi(w_j g_j)`` and
+    the weighted l1 violation ``theta = sum max(0, w_j g_j)``, over nodes 1..N. ``X`` (N+1, 8), ``V`` (N, 2)
+    scaled inputs."""
     J = core.objective(X, V, params, vp, cfg)
     c = core.row_weights(solver, X.dtype) * core.node_constraints(X, params, vp, cfg)
-    return J, jnp.sum(exact_penalty(c, solver))
+    return J, jnp.sum(exact_penalty(c, solver)), jnp.sum(jnp.maximum(c, 0.0))
+
+
+def merit_terms(X, V, params: mpc.MPCParams, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig):
+    """``(J, P)`` of :func:`merit_parts`: the objective and the exact penalty, the merit ``J + P``."""
+    return merit_parts(X, V, params, vp, cfg, solver)[:2]
 
 
 def psd2(h):
@@ -325,7 +332,7 @@ def solve(
         scale, v_prev, X0, V0 = core.warm_start(params, U_warm, vp, cfg)
         dtype = params.x0.dtype
         x0 = params.x0
-        J0, P0 = merit_terms(X0, V0, params, vp, cfg, solver)
+        J0, P0, T0 = merit_parts(X0, V0, params, vp, cfg, solver)
         shape = (N, core.NUM_DUALS)
         if lam is None:
             lam = jnp.zeros(shape, dtype)
@@ -338,7 +345,7 @@ def solve(
         ncon = core.NUM_CONSTRAINTS
 
         def iteration(carry, _):
-            X, V, J, P, lam, n_acc, _, res = carry
+            X, V, J, P, T, lam, n_acc, _, res = carry
             H, g, Ca, c = linearise(X, V, params, scale, vp, cfg, solver)
             eye = jnp.eye(H.shape[0], dtype=dtype)
             reg = solver.sqp_reg * eye + solver.sqp_reg_rel * jnp.diag(jnp.diag(H))
@@ -366,8 +373,11 @@ def solve(
             # Candidates (trust scale, step length), flattened trust-major, in one vmap.
             na = alphas.shape[0]
             Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
-            Jc, Pc = jax.vmap(lambda Xa, Va: merit_terms(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
-            best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
+            Jc, Pc, Tc = jax.vmap(lambda Xa, Va: merit_parts(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+            if solver.acceptance == "filter":
+                best, accept = core.filter_choose(Xc, Vc, Jc, Pc, Tc, J, P, T, solver)
+            else:
+                best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
             q = best // na  # the winning candidate's QP
             dv, yr, yb = dvs[q], yrs[q], ybs[q]
             lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
@@ -378,6 +388,7 @@ def solve(
                 jnp.where(accept, Vc[best], V),
                 jnp.where(accept, Jc[best], J),
                 jnp.where(accept, Pc[best], P),
+                jnp.where(accept, Tc[best], T),
                 jnp.where(jnp.isfinite(lam_new), lam_new, 0.0),
                 n_acc + accept.astype(jnp.int32),
                 jnp.where(jnp.isfinite(pred), -pred, inf),
@@ -385,8 +396,8 @@ def solve(
             )
             return carry, carry[2] + carry[3]
 
-        init = (X0, V0, J0, P0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
-        (X, V, J, P, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
+        init = (X0, V0, J0, P0, T0, lam, jnp.zeros((), jnp.int32), inf, jnp.zeros((), dtype))
+        (X, V, J, P, _, lam_out, n_acc, expected, qp_res), merits = jax.lax.scan(
             iteration, init, None, length=solver.iterations, unroll=solver.iterations == 1
         )
         g_sol = core.node_constraints(X, params, vp, cfg)
