@@ -593,7 +593,8 @@ def test_shared_wiring_matches_references_module(env):
     nominal = references.plan_nominal(tr, race.ego.X_warm, race.ego.s_warm, fr_e["s"], cfg.ego_mpc)
     direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle, nominal)
     np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(params.ref[:, 3]), 0.6, rtol=1e-6)  # the gate weighs every point
+    # The gate weighs every point: raw 0.6 above the knee 0.5 -> g = 0.1 / 0.5.
+    np.testing.assert_allclose(np.asarray(params.ref[:, 3]), 0.2, rtol=1e-5)
     assert params.lin.shape == (cfg.ego_mpc.horizon + 1, mpc.LIN_DIM)
     # The frames and the terminal speed limit are eval's: jaxrace.mpc.problem_frames (eval.planner.Planner).
     lin, v_term = mpc.problem_frames(tr, race.ego.X_warm, race.ego.s_warm, cfg.ego_vehicle, cfg.ego_mpc)
