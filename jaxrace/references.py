@@ -21,9 +21,9 @@ action with ``g_raw <= tau`` is the benchmark exactly, the deterministic initial
 among them, and SAC's exploration opens the gate on the part of its samples that lie above ``tau``. So
 training starts from the benchmark and must learn to open the gate where a reference helps; with ``tau = 0``
 (the policies trained before the threshold) the deterministic initial policy sits on the knee and half of
-the exploratory actions pull the MPC towards its previous plan, which slows it. The longitudinal shift grows with ``t_i^2``: at the default
-``accel_max = 10 m/s^2`` the last point of a 3 s horizon moves up to 45 m, the braking a hairpin after a
-straight needs (the paper's mapping's fixed +-25 m allowed 5.6 m/s^2 at 3 s).
+the exploratory actions pull the MPC towards its previous plan, which slows it. The longitudinal shift grows
+with ``t_i^2``: at the default ``accel_max = 10 m/s^2`` the last point of a 3 s horizon moves up to 45 m, the
+braking a hairpin after a straight needs (the paper's mapping's fixed +-25 m allowed 5.6 m/s^2 at 3 s).
 
 **``paper``**: the points are offsets from the ego's current state at a nominal pace::
 

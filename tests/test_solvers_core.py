@@ -142,4 +142,6 @@ def test_filter_acceptance_never_trades_feasibility_for_merit():
     Jc, Pc, Tc = jnp.array([1.0, 9.0, 10.0]), jnp.zeros(3), jnp.zeros(3)
     assert int(solvers.core.filter_choose(Xn, V, Jc, Pc, Tc, 10.0, 0.0, 0.0, f)[0]) == 1
     with pytest.raises(ValueError, match="acceptance"):
-        solvers.core.SolverConfig(acceptance="armijo")
+        solvers.core.SolverConfig(method="sqp", acceptance="armijo")
+    with pytest.raises(ValueError, match="needs method='sqp'"):
+        solvers.core.SolverConfig(method="ilqr", acceptance="filter")

@@ -171,6 +171,10 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.qp_solver must be 'admm' or 'ipm', got {self.qp_solver!r}")
         if self.acceptance not in ACCEPTANCE:
             raise ValueError(f"SolverConfig.acceptance must be one of {ACCEPTANCE}, got {self.acceptance!r}")
+        if self.acceptance == "filter" and self.method != "sqp":
+            raise ValueError(
+                f"SolverConfig.acceptance='filter' needs method='sqp', got method={self.method!r}"
+            )
         if not self.filter_tol >= 0:
             raise ValueError(f"SolverConfig.filter_tol must be >= 0, got {self.filter_tol}")
         if self.ipm_iterations < 1:
