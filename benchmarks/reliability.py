@@ -16,8 +16,8 @@
   as a fallback. Targets: the ego on track (0 off-track steps) and every failure counted, at every rate.
 * **Soak.** The training env (:class:`jaxrace.env.RaceEnv` wrapped by
   :func:`jaxrace.wrappers.wrap_for_training`: episodes end and restart on fresh generated tracks) driven by
-  uniformly random actions for ``soak_steps`` env steps at ``soak_envs`` lanes, in one jitted ``lax.scan``
-  (:func:`soak_env`). Counted: the non-finite values among what leaves the env (observations, rewards,
+  uniformly random actions for ``soak_steps`` env steps at ``soak_envs`` lanes, in jitted ``lax.scan`` chunks
+  with a progress bar (:func:`soak_env`). Counted: the non-finite values among what leaves the env (observations, rewards,
   done flags, the step metrics and brax's episode metrics; target 0), the episodes, and the episodes ended
   by a fault (the env's ``metrics["nan"]``: a step whose state went non-finite; target 0). In stand-in mode
   the env is :class:`benchmarks.standin.ToyEnv`.
@@ -179,9 +179,17 @@ def _emitted(state):
     return (state.obs, state.reward, state.done, state.metrics, state.info.get("episode_metrics", {}))
 
 
-def soak_env(wrapped, action_size: int, num_envs: int, vector_steps: int, seed: int) -> dict:
+SOAK_CHUNK = 4
+"""Vectorised steps per compiled call of the soak: short enough that a progress bar moves and Ctrl-C is seen
+within seconds at training's 256 lanes; the scan body is compiled once whatever the chunk's length."""
+
+
+def soak_env(
+    wrapped, action_size: int, num_envs: int, vector_steps: int, seed: int, progress: bool = False
+) -> dict:
     """Drive the batched training env ``wrapped`` (:func:`jaxrace.wrappers.wrap_for_training`) with uniform random
-    actions in [-1, 1] for ``vector_steps`` steps of ``num_envs`` lanes in one jitted ``lax.scan``.
+    actions in [-1, 1] for ``vector_steps`` steps of ``num_envs`` lanes (rounded up to whole chunks of
+    :data:`SOAK_CHUNK`), a jitted ``lax.scan`` per chunk that carries the env state and the counts.
 
     Returns:
       ``{"steps", "envs", "episodes", "nonfinite_values", "fault_episodes", "steps_per_s", "details"}``:
@@ -208,29 +216,37 @@ def soak_env(wrapped, action_size: int, num_envs: int, vector_steps: int, seed: 
         out.update({f"end_{k}": count(done & (m[k] > 0)) for k in EPISODE_ENDS})
         return out
 
-    def rollout(state, key):
+    def rollout(state, acc, keys):
         def body(carry, k):
             s, acc = carry
             a = jax.random.uniform(k, (num_envs, action_size), minval=-1.0, maxval=1.0)
             s = wrapped.step(s, a)
             return (s, jax.tree_util.tree_map(jnp.add, acc, step_counts(s))), None
 
-        zero = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(step_counts, state))
-        (state, acc), _ = jax.lax.scan(body, (state, zero), jax.random.split(key, vector_steps))
-        return acc
+        (state, acc), _ = jax.lax.scan(body, (state, acc), keys)
+        return state, acc
 
+    chunk = min(SOAK_CHUNK, vector_steps)
+    vector_steps = -(-vector_steps // chunk) * chunk
     reset = jax.jit(wrapped.reset)
     keys = jax.random.split(jax.random.PRNGKey(seed), num_envs)
     t0 = time.perf_counter()
     state = jax.block_until_ready(reset(keys))
     reset_s = time.perf_counter() - t0
     at_reset = int(count_nonfinite(_emitted(state)))
+    acc = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(step_counts, state))
+    step_keys = jax.random.split(jax.random.PRNGKey(seed + 1), vector_steps).reshape(-1, chunk, 2)
     t0 = time.perf_counter()
-    compiled = jax.jit(rollout).lower(state, jax.random.PRNGKey(seed + 1)).compile()
+    compiled = jax.jit(rollout).lower(state, acc, step_keys[0]).compile()
     compile_s = time.perf_counter() - t0
+    bar = tqdm(total=num_envs * vector_steps, desc="soak", unit="step", unit_scale=True, disable=not progress)
     t0 = time.perf_counter()
-    acc = jax.block_until_ready(compiled(state, jax.random.PRNGKey(seed + 1)))
+    for keys in step_keys:
+        state, acc = compiled(state, acc, keys)
+        jax.block_until_ready(acc)
+        bar.update(num_envs * chunk)
     run_s = time.perf_counter() - t0
+    bar.close()
     acc = {k: int(v) for k, v in jax.device_get(acc).items()}
     steps = num_envs * vector_steps
     return {
@@ -242,6 +258,7 @@ def soak_env(wrapped, action_size: int, num_envs: int, vector_steps: int, seed: 
         "steps_per_s": steps / run_s,
         "details": {
             "vector_steps": vector_steps,
+            "chunk_vector_steps": chunk,
             "run_s": round(run_s, 2),
             "compile_s": round(compile_s, 2),
             "reset_compile_and_run_s": round(reset_s, 2),
@@ -272,7 +289,7 @@ def soak(cfg: BenchConfig) -> dict:
             resets_per_step=tcfg.resets_per_step or None,
             num_envs=n,
         )
-        out = soak_env(wrapped, env.action_size, n, -(-cfg.soak_steps // n), cfg.seed)
+        out = soak_env(wrapped, env.action_size, n, -(-cfg.soak_steps // n), cfg.seed, progress=cfg.progress)
     out["details"]["standin"] = cfg.standin
     out["details"]["episode_steps"] = tcfg.env.episode_steps
     return out

@@ -108,6 +108,16 @@ class SolverOptions:
         automatic derivatives of the mapped graph. The same matrices (a test compares them); measured on
         8 s of the segment-1 duel, compiled: 0.29 instead of 0.62 ms per Hessian, 0.19 instead of 0.32 ms
         per Jacobian, 1.72 instead of 2.18 ms per IPOPT iteration in all.
+      penalty_hessian: how the squared-penalty state terms ``J_safe`` and ``J_avoid`` (``sum_j r_j^2``,
+        :func:`jaxrace.mpc.node_residuals`) enter the Hessian of the Lagrangian: ``"gauss-newton"`` keeps
+        their Gauss-Newton part ``2 J_r' J_r`` (positive semidefinite) and drops ``2 r_j Hess(r_j)``;
+        ``"exact"`` keeps both. The objective, its gradient and the constraints are exact either way, so
+        IPOPT's KKT points, and its optimum, are the same; only the Newton model differs. The dropped part is
+        the negative curvature of the avoidance ellipse's hill (``Hess(1 - e)`` is negative definite), which
+        made IPOPT correct the Hessian's inertia on about a third of its iterations wherever the other car's
+        prediction crosses the plan, and those were the solves that ran out of the 100 ms budget. Measured on
+        495 recorded ego problems of five Thunderhill duels (docs/notes.md, "Gauss-Newton penalty
+        Hessian"). Needs ``structured_derivatives``.
       ipopt_extra: further IPOPT options as ``(name, value)`` pairs (they override the ones above).
       iterate_max_violation: when a real-time solve runs out of its budget (:data:`OUT_OF_BUDGET_STATUSES`),
         apply IPOPT's last iterate instead of the shifted previous plan if it is finite and no constraint
@@ -141,6 +151,7 @@ class SolverOptions:
     )
     fail_solves: tuple[int, ...] = ()
     structured_derivatives: bool = True
+    penalty_hessian: str = "gauss-newton"
     ipopt_extra: tuple[tuple[str, object], ...] = ()
     iterate_max_violation: float | None = 0.1
 
@@ -158,8 +169,20 @@ class SolverOptions:
             raise ValueError(
                 f"SolverOptions.mu_strategy must be 'adaptive' or 'monotone', got {self.mu_strategy!r}"
             )
+        if self.penalty_hessian not in PENALTY_HESSIANS:
+            raise ValueError(
+                f"SolverOptions.penalty_hessian must be one of {PENALTY_HESSIANS}, got {self.penalty_hessian!r}"
+            )
+        if self.penalty_hessian == "gauss-newton" and not self.structured_derivatives:
+            raise ValueError(
+                "SolverOptions.penalty_hessian='gauss-newton' needs structured_derivatives=True (the "
+                "Gauss-Newton blocks are assembled per interval); use penalty_hessian='exact' without them"
+            )
         if self.max_iter < 1:
             raise ValueError(f"SolverOptions.max_iter must be >= 1, got {self.max_iter}")
+
+
+PENALTY_HESSIANS = ("gauss-newton", "exact")
 
 
 @dataclasses.dataclass
@@ -456,23 +479,32 @@ def neutral_input(x0, vp: vehicle.VehicleParams, dt: float, n: int) -> np.ndarra
 def _stage_function(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig) -> ca.Function:
     """One interval of the NLP as an SX Function (so the NLP is N calls of it, mapped):
 
-    ``(x_k, u_k, x_{k+1}, u_{k-1}, lin_{k+1}, other_{k+1}) -> (gap (8,), h(x_{k+1}) (8,), cost)`` with
-    ``gap = x_{k+1} - RK4(x_k, u_k)`` (``cfg.substeps`` sub-steps of eq. (3)), ``h`` the path
-    constraints (friction, track edges) and ``cost = (J_input + J_smooth)(u_k) + (J_safe + J_avoid)(x_{k+1})``.
+    ``(x_k, u_k, x_{k+1}, u_{k-1}, lin_{k+1}, other_{k+1}) -> (gap (8,), h(x_{k+1}) (8,), cost, cost_u, r)``
+    with ``gap = x_{k+1} - RK4(x_k, u_k)`` (``cfg.substeps`` sub-steps of eq. (3)), ``h`` the path
+    constraints (friction, track edges), ``cost = (J_input + J_smooth)(u_k) + (J_safe + J_avoid)(x_{k+1})``,
+    ``cost_u = (J_input + J_smooth)(u_k)`` and ``r`` the weighted residuals of the state penalties
+    (:func:`jaxrace.mpc.node_residuals`), ``cost = cost_u + r'r``; the last two serve the Gauss-Newton
+    Hessian (:func:`_stage_derivatives`).
     """
     xp = backend.CASADI
     x, u, xn = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("xn", NX)
     ul, ln, on = ca.SX.sym("ul", NU), ca.SX.sym("lin", mpc.LIN_DIM), ca.SX.sym("other", mpc.OTHER_DIM)
     gap = xn - vehicle.rk4_step(x, u, vp, cfg.dt, cfg.substeps, xp)  # multiple-shooting gap
     h = ca.vertcat(*mpc.path_constraints(xn, ln, vp, cfg, xp))  # friction and track edges (eq. (16))
-    cost = mpc.input_cost(u, ul, vp, cfg, xp) + mpc.node_cost(xn, ln, on, vp, cfg, xp, True)
-    return ca.Function("stage", [x, u, xn, ul, ln, on], [gap, h, cost])
+    cost_u = mpc.input_cost(u, ul, vp, cfg, xp)
+    cost = cost_u + mpc.node_cost(xn, ln, on, vp, cfg, xp, True)
+    r = ca.vertcat(*mpc.node_residuals(xn, ln, on, vp, cfg, xp, True))
+    return ca.Function("stage", [x, u, xn, ul, ln, on], [gap, h, cost, cost_u, r])
 
 
-def _stage_derivatives(stage: ca.Function) -> tuple[ca.Function, tuple, ca.Function, tuple]:
+def _stage_derivatives(
+    stage: ca.Function, penalty_hessian: str = "exact"
+) -> tuple[ca.Function, tuple, ca.Function, tuple]:
     """Symbolic (SX) derivatives of one interval with respect to its variables ``z = (x_k, u_k, x_{k+1},
     u_{k-1})``: the Jacobian of its constraints ``(gap, h)`` and the Hessian of its Lagrangian
-    ``lam_f cost + lam_gap' gap + lam_h' h``.
+    ``lam_f cost + lam_gap' gap + lam_h' h``; with ``penalty_hessian="gauss-newton"`` the state penalties'
+    part ``lam_f Hess(r'r)`` is replaced by its Gauss-Newton part ``2 lam_f J_r' J_r``
+    (:attr:`SolverOptions.penalty_hessian`).
 
     Each is returned as a Function of the interval's inputs giving the block's structural non-zeros as one
     column, with the block's (row, column) pattern. IPOPT's exact derivatives of the whole NLP are these blocks
@@ -482,10 +514,15 @@ def _stage_derivatives(stage: ca.Function) -> tuple[ca.Function, tuple, ca.Funct
     x, u, xn, ul = (ca.SX.sym(n, stage.size1_in(i)) for i, n in enumerate(("x", "u", "xn", "ul")))
     ln, on = ca.SX.sym("lin", stage.size1_in(4)), ca.SX.sym("other", stage.size1_in(5))
     lf, lgap, lh = ca.SX.sym("lf"), ca.SX.sym("lgap", NX), ca.SX.sym("lh", NH)
-    gap, h, cost = stage(x, u, xn, ul, ln, on)
+    gap, h, cost, cost_u, r = stage(x, u, xn, ul, ln, on)
     z = ca.vertcat(x, u, xn, ul)
     jac = ca.jacobian(ca.vertcat(gap, h), z)
-    hess = ca.hessian(lf * cost + ca.dot(lgap, gap) + ca.dot(lh, h), z)[0]
+    constraints = ca.dot(lgap, gap) + ca.dot(lh, h)
+    if penalty_hessian == "gauss-newton":
+        J_r = ca.jacobian(r, z)
+        hess = ca.hessian(lf * cost_u + constraints, z)[0] + 2.0 * lf * ca.mtimes(J_r.T, J_r)
+    else:
+        hess = ca.hessian(lf * cost + constraints, z)[0]
     inputs = [x, u, xn, ul, ln, on]
     jac_fn = ca.Function("stage_jac", inputs, [ca.vertcat(*jac.nonzeros())])
     hess_fn = ca.Function("stage_hess", [*inputs, lf, lgap, lh], [ca.vertcat(*hess.nonzeros())])
@@ -597,7 +634,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     # ---- the N intervals: gaps, path constraints (friction, track edges), J_input + J_smooth + J_safe + J_avoid ----
     u_last = ca.horzcat(u_prev, U[:, : N - 1])
     stage_fn = _stage_function(vp, cfg)
-    gaps, hs, costs = stage_fn.map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
+    gaps, hs, costs, _, _ = stage_fn.map(N)(X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
     J_stages = ca.sum2(costs)
     J = J_stages
     if n_soft:
@@ -651,7 +688,16 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
         slack_part = ca.horzcat(-slack, ca.MX(NH, N - n_soft)) if n_soft else ca.MX(NH, N)
         g_rest = ca.vertcat(X[:, 0] - x_init, ca.vec(ca.vertcat(ca.MX(NX, N), slack_part)))
         solver_extra = _structured_derivatives(
-            w, P, g, g_rest, J - J_stages, stage_fn, (X, U, u_last, lin, other_next), x_idx, u_idx
+            w,
+            P,
+            g,
+            g_rest,
+            J - J_stages,
+            stage_fn,
+            (X, U, u_last, lin, other_next),
+            x_idx,
+            u_idx,
+            opts.penalty_hessian,
         )
     tag = f"mpc_{_fingerprint(vp, cfg)}"
     lib = _compiled_library(nlp, tag, opts, solver_extra) if opts.codegen else None
@@ -679,18 +725,22 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     return o
 
 
-def _structured_derivatives(w, P, g, g_rest, J_rest, stage_fn, nodes, x_idx, u_idx) -> dict:
+def _structured_derivatives(
+    w, P, g, g_rest, J_rest, stage_fn, nodes, x_idx, u_idx, penalty_hessian: str = "exact"
+) -> dict:
     """IPOPT's ``jac_g`` ``(w, p) -> (g, dg/dw)`` and ``hess_lag`` ``(w, p, lam_f, lam_g) -> triu(Hessian of
     the Lagrangian)``, assembled from the interval blocks of :func:`_stage_derivatives` plus the MX
     derivatives of ``g_rest`` (the constraints' parts outside the intervals: the initial-state equality and
     the slacks, both linear) and ``J_rest`` (the objective terms outside them: progress, J_ref, terminal,
-    slacks). The same derivatives as CasADi's automatic ones (a test compares them), with less work per call.
+    slacks). With ``penalty_hessian="exact"`` the same derivatives as CasADi's automatic ones (a test compares
+    them), with less work per call; with ``"gauss-newton"`` the intervals' state penalties enter the Hessian by
+    their Gauss-Newton part (:func:`_stage_derivatives`).
     """
     X, U, u_last, lin, other_next = nodes
     N = U.shape[1]
     n_w, n_g = w.shape[0], g.shape[0]
     args = (X[:, :N], U, X[:, 1:], u_last, lin[:, 1:], other_next)
-    jac_fn, jac_pat, hess_fn, hess_pat = _stage_derivatives(stage_fn)
+    jac_fn, jac_pat, hess_fn, hess_pat = _stage_derivatives(stage_fn, penalty_hessian)
 
     def var(k, i):  # interval k's local variable i -> index in w (-1: u_{-1} is the parameter u_prev)
         if i < NX + NU:

@@ -239,13 +239,18 @@ def tube_violation(d, lin_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):
     return left, right
 
 
-def avoidance_penalty(px, py, other_k, cfg: MPCConfig, xp):
-    """``max(0, 1 - e)^2`` with ``e = (a/A)^2 + (b/B)^2`` the elliptic distance in the other car's frame."""
+def avoidance_residual(px, py, other_k, cfg: MPCConfig, xp):
+    """``max(0, 1 - e)`` with ``e = (a/A)^2 + (b/B)^2`` the elliptic distance in the other car's frame."""
     ex, ey = px - other_k[0], py - other_k[1]
     c, s = xp.cos(other_k[2]), xp.sin(other_k[2])
     a = (ex * c + ey * s) / cfg.avoid_long
     b = (-ex * s + ey * c) / cfg.avoid_lat
-    return other_k[3] * xp.fmax(1.0 - a * a - b * b, 0.0) ** 2
+    return xp.fmax(1.0 - a * a - b * b, 0.0)
+
+
+def avoidance_penalty(px, py, other_k, cfg: MPCConfig, xp):
+    """``a max(0, 1 - e)^2`` (:func:`avoidance_residual`) with ``a = other_k[3]`` the other car's activity."""
+    return other_k[3] * avoidance_residual(px, py, other_k, cfg, xp) ** 2
 
 
 def input_cost(u_k, u_prev, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):
@@ -264,6 +269,26 @@ def node_cost(x_k, lin_k, other_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp
     if avoid:
         cost = cost + cfg.w_avoid * avoidance_penalty(x_k[0], x_k[1], other_k, cfg, xp)
     return cost
+
+
+def node_residuals(
+    x_k, lin_k, other_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp, avoid: bool = True
+) -> list:
+    """The weighted residuals ``r`` of :func:`node_cost`'s squared penalties, ``node_cost == sum(r_j^2)``:
+    ``sqrt(w_tube)`` times the left and right tube violations and ``sqrt(w_avoid a)`` times the avoidance
+    residual ``max(0, 1 - e)`` (``a`` the other car's activity, ``other_k[3] >= 0``; the residual is 0 where
+    ``avoid`` is off). The exact MPC builds the Gauss-Newton part ``2 J_r' J_r`` of these terms' Hessian
+    from them (:attr:`eval.ocp.SolverOptions.penalty_hessian`)."""
+    _, d = local_frenet(x_k[0], x_k[1], lin_k, xp)
+    left, right = tube_violation(d, lin_k, vp, cfg, xp)
+    w = math.sqrt(cfg.w_tube)
+    out = [w * left, w * right]
+    if avoid:
+        r = avoidance_residual(x_k[0], x_k[1], other_k, cfg, xp)
+        out.append(xp.sqrt(cfg.w_avoid * xp.fmax(other_k[3], 0.0)) * r)
+    else:
+        out.append(0.0 * left)
+    return out
 
 
 def progress_cost(x_N, lin_N, x_0, lin_0, cfg: MPCConfig, xp):

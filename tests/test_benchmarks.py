@@ -352,13 +352,14 @@ class _FaultyToyEnv(standin.ToyEnv):
 
 
 def test_soak_counts_match_a_python_loop():
-    """The scan's counts against the same steps taken one at a time in Python and counted in NumPy."""
+    """The chunked scan's counts against the same steps taken one at a time in Python and counted in NumPy."""
     from jaxrace import wrappers
 
-    n, steps, seed = 4, 30, 0
+    n, asked, seed = 4, 30, 0
+    steps = -(-asked // reliability.SOAK_CHUNK) * reliability.SOAK_CHUNK  # whole chunks
     base = _FaultyToyEnv(standin.env_config())
     wrapped = wrappers.wrap_for_training(base, 20, num_envs=n)
-    got = reliability.soak_env(wrapped, base.action_size, n, steps, seed)
+    got = reliability.soak_env(wrapped, base.action_size, n, asked, seed)
 
     state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(seed), n))
     step = jax.jit(wrapped.step)

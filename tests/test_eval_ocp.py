@@ -80,13 +80,13 @@ def test_solution_satisfies_every_constraint_and_matches_the_shared_cost(setup):
         assert res["state_bounds"].max() < 1e-6
         assert res["input_bounds"].max() < 1e-6
         # The NLP's objective is jaxrace.mpc.total_cost (NumPy backend) of the same trajectory: exactly, with
-        # the slacks of the soft first nodes at 0, and up to their exact penalty (slacks ~ 1e-7 at IPOPT's
-        # interior-point solution, weight 1e3) for the reported cost.
+        # the slacks of the soft nodes at 0, and up to their exact penalty for the reported cost (240 slacks of
+        # order 1e-8 at IPOPT's interior-point solution, weight 1e3: a few 1e-3 in all).
         cfg0 = dataclasses.replace(CFG, lambda_ref=0.0)
         ref_cost = float(mpc.total_cost(sol.X, sol.U, params, VP, cfg0, backend.NUMPY))
         p = ocp.flatten_params(params, 0.0, CFG)
         assert float(o.cost_fn(o.pack(sol.X, sol.U), p)) == pytest.approx(ref_cost, rel=1e-12, abs=1e-9)
-        assert sol.cost == pytest.approx(ref_cost, abs=1e-3)
+        assert sol.cost == pytest.approx(ref_cost, abs=5e-3)
         # The plan respects the car ahead: never inside its avoidance ellipse by more than a sliver.
         pen = [
             float(mpc.avoidance_penalty(sol.X[k, 0], sol.X[k, 1], other[k], CFG, backend.NUMPY))
@@ -262,12 +262,14 @@ def test_nan_parameters_are_rejected_at_the_boundary(setup):
 
 
 def test_structured_derivatives_equal_casadis_automatic_ones(setup):
-    """The interval-block Jacobian and Hessian handed to IPOPT (``structured_derivatives``) equal CasADi's
-    automatic derivatives of the same NLP: same sparsity, same values at the solution and at random points
-    (including the J_ref and slack terms outside the intervals)."""
+    """The interval-block Jacobian and Hessian handed to IPOPT (``structured_derivatives``, with the exact
+    penalty Hessian) equal CasADi's automatic derivatives of the same NLP: same sparsity, same values at the
+    solution and at random points (including the J_ref and slack terms outside the intervals)."""
     with jax.enable_x64(True):
-        track, o = setup
-        auto = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, structured_derivatives=False))
+        track, _ = setup
+        exact = dataclasses.replace(OPTS, penalty_hessian="exact")
+        o = ocp.build_ocp(VP, CFG, exact)
+        auto = ocp.build_ocp(VP, CFG, dataclasses.replace(exact, structured_derivatives=False))
         x0, other = _problem(track, o, other_s=25.0)
         sol = planner_lib.Planner(o, track).step(
             x0, np.zeros(2), other, np.zeros((CFG.num_refs, mpc.REF_DIM)), 0.0
@@ -299,3 +301,61 @@ def test_structured_derivatives_equal_casadis_automatic_ones(setup):
             np.testing.assert_allclose(np.asarray(J_b.full()), np.asarray(J_a.full()), rtol=1e-12, atol=1e-10)
             H_a, H_b = ha(w, p, lam_f, lam_g).full(), hb(w, p, lam_f, lam_g).full()
             np.testing.assert_allclose(H_b, H_a, rtol=1e-10, atol=1e-9 * np.abs(H_a).max())
+
+
+def test_gauss_newton_penalty_hessian_drops_only_the_penalties_curvature(setup):
+    """``penalty_hessian="gauss-newton"`` (the default) differs from the exact Hessian of the Lagrangian by
+    exactly ``lam_f sum_k sum_j 2 r_j Hess(r_j)`` over the state penalties' residuals of every node (computed
+    here node by node from :func:`jaxrace.mpc.node_residuals`), on a plan driven into the other car's
+    ellipse and over the track's edge; and both Hessians lead IPOPT to the same optimum."""
+    import casadi as ca
+
+    with jax.enable_x64(True):
+        track, o = setup
+        exact = ocp.build_ocp(VP, CFG, dataclasses.replace(OPTS, penalty_hessian="exact"))
+        x0, other = _problem(track, o, other_s=12.0)
+        planner = planner_lib.Planner(o, track)
+        refs = np.zeros((CFG.num_refs, mpc.REF_DIM))
+        sol = planner.step(x0, np.zeros(2), other, refs, 0.0)
+        assert sol.success, sol.status
+        # A plan through the other car's predicted positions (0.8 m beside them) and one 1 m past the edge.
+        X = np.array(sol.X)
+        X[1:, 0], X[1:, 1] = other[1:, 0] + 0.3, other[1:, 1] + 0.8
+        X[5, :2] += 7.0 * np.array([-np.sin(sol.lin[5, 2]), np.cos(sol.lin[5, 2])])
+        real = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=sol.lin, other=other, ref=refs, v_term=20.0)
+        w, p = o.pack(X, sol.U), ocp.flatten_params(real, 0.0, CFG)
+        rng = np.random.default_rng(5)
+        lam_f, lam_g = 0.7, rng.normal(size=o.n_g)
+        h_gn = o.solver.get_function("nlp_hess_l")(w, p, lam_f, lam_g).full()
+        h_ex = exact.solver.get_function("nlp_hess_l")(w, p, lam_f, lam_g).full()
+
+        px, py = ca.SX.sym("px"), ca.SX.sym("py")
+        want = np.zeros_like(h_ex)
+        active = 0
+        for k in range(1, CFG.horizon + 1):
+            xk = ca.vertcat(px, py, ca.SX.zeros(6))
+            rs = mpc.node_residuals(xk, ca.DM(sol.lin[k]), ca.DM(other[k]), VP, CFG, backend.CASADI)
+            curv = sum(2.0 * r * ca.hessian(r, ca.vertcat(px, py))[0] for r in rs)
+            f = ca.Function("c", [px, py], [curv, ca.vertcat(*rs)])
+            c, r_val = f(X[k, 0], X[k, 1])
+            active += int(np.any(np.asarray(r_val) > 0))
+            i = o.x_idx[k][:2]
+            want[np.ix_(i, i)] += lam_f * np.asarray(c.full())
+        assert active >= 10  # the avoidance (and the tube at node 5) is active along the plan
+        np.testing.assert_allclose(np.triu(h_ex - h_gn), np.triu(want), atol=1e-9 * np.abs(h_ex).max())
+        assert np.abs(want).max() > 1.0  # the dropped curvature is not negligible here
+
+        # Same KKT points: both reach the same optimum from the same warm start.
+        costs = []
+        for solver in (o, exact):
+            res = planner_lib.Planner(solver, track).step(x0, np.zeros(2), other, refs, 0.0)
+            assert res.success, res.status
+            costs.append(res.cost)
+        assert costs[0] == pytest.approx(costs[1], rel=1e-4, abs=1e-3)
+
+
+def test_gauss_newton_needs_the_structured_derivatives():
+    with pytest.raises(ValueError, match="structured_derivatives=True"):
+        ocp.SolverOptions(structured_derivatives=False)
+    with pytest.raises(ValueError, match="penalty_hessian must be one of"):
+        ocp.SolverOptions(penalty_hessian="bfgs")
