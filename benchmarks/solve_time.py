@@ -14,11 +14,19 @@ no expand, cold start from the roll-forward guess) on every ``naive_every``-th p
 ``fatrop_every``-th problem from the tuned warm start's primal point. ``ratio_naive_over_tuned`` is the
 median naive time over the median tuned replay time on the same problems. A solver "reaches the same optimum"
 where it succeeds with an objective within ``cost_rtol`` (relative) of the tuned one.
+
+On the problems replayed for FATROP, two more solves each (``hessian``): the tuned solver with the exact
+penalty Hessian (:attr:`eval.ocp.SolverOptions.penalty_hessian` ``"exact"``, same budget), and a converged
+reference (exact Hessian, tolerance 1e-8, 10 s, 3,000 iterations). Reported per variant: the CPU time and
+iterations, the time in the NLP's function evaluations (the generated C) against the rest (IPOPT with
+MUMPS), the iterations whose Hessian IPOPT had to regularise (inertia correction), and the fraction of
+problems within ``cost_rtol`` of the reference.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
 
 import numpy as np
@@ -71,6 +79,63 @@ class Thunderhill:
         return self._duel
 
 
+REFERENCE_MAX_ITER = 3000
+
+
+def _split(sol: ocp_lib.Solution, o: ocp_lib.Ocp) -> dict:
+    """One replayed solve's figures: CPU time, iterations, the time in the NLP's function evaluations and in
+    the rest of IPOPT, the iterations with a regularised Hessian, success and cost."""
+    st = o.solver.stats()
+    fn_ms = 1e3 * sum(st.get(f"t_proc_{k}", 0.0) for k in NLP_FUNCTIONS)
+    reg = st.get("iterations", {}).get("regularization_size", [])
+    return {
+        "cpu_ms": sol.cpu_ms,
+        "iters": sol.iters,
+        "functions_ms": fn_ms,
+        "ipopt_ms": sol.cpu_ms - fn_ms,
+        "regularised_iters": int(sum(1 for v in reg if v > 0)),
+        "success": bool(sol.success),
+        "cost": sol.cost,
+    }
+
+
+NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+
+
+def _hessian_block(rows: list[dict], rtol: float) -> dict:
+    """``solve_time.hessian``: per Hessian variant, means over the replayed problems and the fraction within
+    ``rtol`` of the converged reference (where the reference converged)."""
+    out = {"problems": len(rows), "cost_rtol": rtol}
+    ok = [r for r in rows if r["reference"]["success"]]
+    out["reference_converged"] = len(ok)
+    for name in ("gauss-newton", "exact", "reference"):
+        v = [r[name] for r in rows]
+        if not v:
+            continue
+        block = {
+            k: float(np.mean([x[k] for x in v]))
+            for k in ("cpu_ms", "iters", "functions_ms", "ipopt_ms", "regularised_iters")
+        }
+        block["median_cpu_ms"] = float(np.median([x["cpu_ms"] for x in v]))
+        block["p99_cpu_ms"] = float(np.percentile([x["cpu_ms"] for x in v], 99))
+        block["successes"] = int(sum(x["success"] for x in v))
+        if name != "reference" and ok:
+            same = [
+                bool(
+                    r[name]["success"]
+                    and common.relative_gap(r[name]["cost"], r["reference"]["cost"]) <= rtol
+                )
+                for r in ok
+            ]
+            block["same_optimum_as_reference_fraction"] = float(np.mean(same))
+        out[name] = block
+    if rows:
+        out["paired_median_cpu_ratio_gauss_newton_over_exact"] = float(
+            np.median([r["gauss-newton"]["cpu_ms"] / max(r["exact"]["cpu_ms"], 1e-9) for r in rows])
+        )
+    return out
+
+
 def _same(result_success: bool, cost: float, ref: ocp_lib.Solution, rtol: float) -> bool | None:
     """Whether a solve reached the tuned optimum ``ref`` (None where the tuned solve itself failed)."""
     if not ref.success:
@@ -107,6 +172,24 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         except Exception as e:  # an interface error names the structure it saw; report it, do not stop
             fatrop, fatrop_error = None, f"{type(e).__name__}: {e}"
 
+    with common.x64():
+        exact = ocp_lib.build_ocp(
+            cars.vp_ego, cars.cfg_ego, dataclasses.replace(th.opts, penalty_hessian="exact")
+        )
+        reference = ocp_lib.build_ocp(
+            cars.vp_ego,
+            cars.cfg_ego,
+            dataclasses.replace(
+                th.opts,
+                penalty_hessian="exact",
+                tol=1e-8,
+                acceptable_tol=1e-8,
+                max_wall_time_s=10.0,
+                max_iter=REFERENCE_MAX_ITER,
+                iterate_max_violation=None,
+            ),
+        )
+
     # The first solve of an Opti problem also builds the solver and its derivative functions: do one untimed
     # solve of the first problem with each (their build time is reported apart).
     setup_s = {}
@@ -138,6 +221,10 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
                 rep.solve_ms,
                 _same(rep.success, rep.cost, r.sol, 1e-6),
             )
+            if i in fatrop_idx:
+                row["hessian"] = {"gauss-newton": _split(rep, cars.ocp_ego)}
+                for name, o in (("exact", exact), ("reference", reference)):
+                    row["hessian"][name] = _split(o.solve(r.params, r.warm, r.lambda_ref), o)
             if i in naive_idx:
                 g = planner_lib.roll_forward_guess(
                     th.track, r.params.x0, cars.vp_ego, cars.cfg_ego, s0=r.params.lin[0, 4]
@@ -201,6 +288,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         "tuned": tuned,
         "naive": naive_block,
         "fatrop": fatrop_block,
+        "hessian": _hessian_block([row["hessian"] for row in rows if "hessian" in row], cfg.cost_rtol),
         "ratio_naive_over_tuned": float(np.median(n_ms) / np.median(n_tuned)) if n_ms else float("nan"),
         "details": {
             "closed_loop": f"duel on {cfg.track} from segment {cfg.segment} (s = {th.segment.start_s} m), "

@@ -699,7 +699,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
             u_idx,
             opts.penalty_hessian,
         )
-    tag = f"mpc_{_fingerprint(vp, cfg)}"
+    tag = f"mpc_{_fingerprint(vp, cfg)}_{'gn' if opts.penalty_hessian == 'gauss-newton' else 'exact'}"
     lib = _compiled_library(nlp, tag, opts, solver_extra) if opts.codegen else None
 
     def make(name, limit_s, iters, warm_start):

@@ -482,6 +482,13 @@ def _check_run(out_dir, mode):
     tuned = summary["solve_time"]["tuned"]
     assert sum(tuned["fallback_status"].values()) == tuned["fallbacks"]  # every fallback has its reason
     assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
+    hess = summary["solve_time"]["hessian"]
+    assert hess["problems"] >= 1 and 0 <= hess["reference_converged"] <= hess["problems"]
+    for name in ("gauss-newton", "exact", "reference"):
+        b = hess[name]
+        assert b["cpu_ms"] > 0 and b["iters"] >= 0 and 0 <= b["regularised_iters"] <= b["iters"]
+        assert b["functions_ms"] > 0 and b["functions_ms"] + b["ipopt_ms"] == pytest.approx(b["cpu_ms"])
+    assert "| replay, Gauss-Newton at the converged optimum |" in (out_dir / "table.md").read_text()
     assert summary["memory"]["train_peak_rss_mb"] > 0
     assert "| training peak RSS |" in (out_dir / "table.md").read_text()
     assert set(summary["run"]["section_wall_s"]) == {
