@@ -195,8 +195,10 @@ def soak_env(
       ``{"steps", "envs", "episodes", "nonfinite_values", "fault_episodes", "steps_per_s", "details"}``:
       the env steps, the episodes ended (done flags), the non-finite values among the reset's and every
       step's observations, rewards, done flags and metrics, the episodes ended by a fault (done with
-      ``metrics["nan"]``) and the env steps per second of the compiled scan (compilation apart, in
-      ``details``, with the episodes per end kind; a step may end an episode for several reasons).
+      ``metrics["nan"]``) and the env steps per second of the compiled scan at its median chunk (robust to
+      what else runs on the machine for part of a long soak; ``details.wall_steps_per_s`` is over the whole
+      run, compilation apart, in ``details`` with the episodes per end kind; a step may end an episode for
+      several reasons).
     """
 
     def step_counts(state):
@@ -241,9 +243,12 @@ def soak_env(
     compile_s = time.perf_counter() - t0
     bar = tqdm(total=num_envs * vector_steps, desc="soak", unit="step", unit_scale=True, disable=not progress)
     t0 = time.perf_counter()
+    chunk_s = []
     for keys in step_keys:
+        t1 = time.perf_counter()
         state, acc = compiled(state, acc, keys)
         jax.block_until_ready(acc)
+        chunk_s.append(time.perf_counter() - t1)
         bar.update(num_envs * chunk)
     run_s = time.perf_counter() - t0
     bar.close()
@@ -255,11 +260,12 @@ def soak_env(
         "episodes": acc["episodes"],
         "nonfinite_values": acc["nonfinite_values"] + at_reset,
         "fault_episodes": acc["fault_episodes"],
-        "steps_per_s": steps / run_s,
+        "steps_per_s": num_envs * chunk / float(np.median(chunk_s)),
         "details": {
             "vector_steps": vector_steps,
             "chunk_vector_steps": chunk,
             "run_s": round(run_s, 2),
+            "wall_steps_per_s": steps / run_s,
             "compile_s": round(compile_s, 2),
             "reset_compile_and_run_s": round(reset_s, 2),
             "episode_ends": {
