@@ -23,8 +23,8 @@ that soften the path constraints (friction, track edges) of the first ``SolverOp
 the stage-ordered block). ``lambda_ref`` is a parameter, so the
 benchmark (0) and the proposed controller share one compiled solver.
 
-Derivatives: IPOPT gets the exact gradient and constraint Jacobian, assembled per interval, and the Hessian of
-the Lagrangian with the squared state penalties (J_safe, J_avoid) by their Gauss-Newton part
+Derivatives: IPOPT gets the exact objective gradient, the exact constraint Jacobian assembled per interval
+(``SolverOptions.structured_derivatives``), and the Hessian of the Lagrangian, also per interval, with the squared state penalties (J_safe, J_avoid) by their Gauss-Newton part
 (``SolverOptions.penalty_hessian``): the same KKT points, without the avoidance term's negative curvature.
 
 Real-time rules (the paper's Sec. IV-A): every solve is warm-started from the shifted previous solution (primal and
