@@ -174,6 +174,17 @@ def count_nonfinite(tree) -> jax.Array:
     return sum(counts, jnp.zeros((), jnp.int32))
 
 
+def nonfinite_by_leaf(tree) -> dict:
+    """``{path: number of NaN / inf entries}`` per floating-point leaf of ``tree`` (paths as
+    :func:`jax.tree_util.keystr` writes them), to name what a soak found non-finite."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {
+        jax.tree_util.keystr(path): jnp.sum(~jnp.isfinite(v)).astype(jnp.int32)
+        for path, v in flat
+        if jnp.issubdtype(jnp.asarray(v).dtype, jnp.inexact)
+    }
+
+
 def _emitted(state):
     """What a step hands to its caller: observations, rewards, done flags, step and episode metrics."""
     return (state.obs, state.reward, state.done, state.metrics, state.info.get("episode_metrics", {}))
@@ -194,7 +205,8 @@ def soak_env(
     Returns:
       ``{"steps", "envs", "episodes", "nonfinite_values", "fault_episodes", "steps_per_s", "details"}``:
       the env steps, the episodes ended (done flags), the non-finite values among the reset's and every
-      step's observations, rewards, done flags and metrics, the episodes ended by a fault (done with
+      step's observations, rewards, done flags and metrics (the steps' per leaf, non-zero ones, in
+      ``details.nonfinite_by_leaf``), the episodes ended by a fault (done with
       ``metrics["nan"]``) and the env steps per second of the compiled scan at its median chunk (robust to
       what else runs on the machine for part of a long soak; ``details.wall_steps_per_s`` is over the whole
       run, compilation apart, in ``details`` with the episodes per end kind; a step may end an episode for
@@ -208,6 +220,7 @@ def soak_env(
         fault = done & (m["nan"] > 0)
         out = {
             "nonfinite_values": count_nonfinite(_emitted(state)),
+            "nonfinite_by_leaf": nonfinite_by_leaf(_emitted(state)),
             "episodes": count(done),
             "fault_episodes": count(fault),
             "truncated": count(done & (state.info["truncation"] > 0) & ~fault),
@@ -252,7 +265,9 @@ def soak_env(
         bar.update(num_envs * chunk)
     run_s = time.perf_counter() - t0
     bar.close()
-    acc = {k: int(v) for k, v in jax.device_get(acc).items()}
+    acc = jax.device_get(acc)
+    by_leaf = {k: int(v) for k, v in acc.pop("nonfinite_by_leaf").items() if int(v)}
+    acc = {k: int(v) for k, v in acc.items()}
     steps = num_envs * vector_steps
     return {
         "steps": steps,
@@ -273,6 +288,7 @@ def soak_env(
                 "fault": acc["fault_episodes"],
                 "truncated": acc["truncated"],
             },
+            "nonfinite_by_leaf": by_leaf,
             "stale_resets": acc["stale_resets"],
             "mpc_fail_ego_steps": acc["mpc_fail_ego_steps"],
             "mpc_fail_opp_steps": acc["mpc_fail_opp_steps"],

@@ -462,6 +462,12 @@ def reliability_block(block) -> list[str]:
         ):
             v = soak.get(key)
             lines.append(f"| {label} | {_fmt(v)} | 0 | {_yes_no(v == 0 if _is_finite_number(v) else None)} |")
+        by_leaf = _get(soak, "details.nonfinite_by_leaf") or {}
+        if by_leaf:
+            lines += [
+                "",
+                "Non-finite values by leaf: " + ", ".join(f"`{k}` {_fmt(v)}" for k, v in by_leaf.items()),
+            ]
     return lines
 
 

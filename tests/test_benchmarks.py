@@ -376,6 +376,8 @@ def test_soak_counts_match_a_python_loop():
     assert (got["steps"], got["envs"]) == (n * steps, n)
     assert (got["episodes"], got["fault_episodes"], got["nonfinite_values"]) == (episodes, faults, nonfinite)
     assert got["details"]["episode_ends"]["fault"] == faults and got["steps_per_s"] > 0
+    assert sum(got["details"]["nonfinite_by_leaf"].values()) == nonfinite  # named leaf by leaf
+    assert any("reward" in k or k.startswith("[1]") for k in got["details"]["nonfinite_by_leaf"])
 
 
 def test_hausdorff_of_parallel_and_offset_paths():
