@@ -205,7 +205,7 @@ def soak_env(
     Returns:
       ``{"steps", "envs", "episodes", "nonfinite_values", "fault_episodes", "steps_per_s", "details"}``:
       the env steps, the episodes ended (done flags), the non-finite values among the reset's and every
-      step's observations, rewards, done flags and metrics (the steps' per leaf, non-zero ones, in
+      step's observations, rewards, done flags and metrics (per leaf, the non-zero ones, in
       ``details.nonfinite_by_leaf``), the episodes ended by a fault (done with
       ``metrics["nan"]``) and the env steps per second of the compiled scan at its median chunk (robust to
       what else runs on the machine for part of a long soak; ``details.wall_steps_per_s`` is over the whole
@@ -249,6 +249,7 @@ def soak_env(
     state = jax.block_until_ready(reset(keys))
     reset_s = time.perf_counter() - t0
     at_reset = int(count_nonfinite(_emitted(state)))
+    at_reset_by_leaf = {k: int(v) for k, v in jax.device_get(nonfinite_by_leaf(_emitted(state))).items()}
     acc = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(step_counts, state))
     step_keys = jax.random.split(jax.random.PRNGKey(seed + 1), vector_steps).reshape(-1, chunk, 2)
     t0 = time.perf_counter()
@@ -266,7 +267,8 @@ def soak_env(
     run_s = time.perf_counter() - t0
     bar.close()
     acc = jax.device_get(acc)
-    by_leaf = {k: int(v) for k, v in acc.pop("nonfinite_by_leaf").items() if int(v)}
+    by_leaf = {k: int(v) + at_reset_by_leaf.get(k, 0) for k, v in acc.pop("nonfinite_by_leaf").items()}
+    by_leaf = {k: v for k, v in by_leaf.items() if v}
     acc = {k: int(v) for k, v in acc.items()}
     steps = num_envs * vector_steps
     return {
