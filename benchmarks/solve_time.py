@@ -80,6 +80,13 @@ class Thunderhill:
 
 
 REFERENCE_MAX_ITER = 3000
+NLP_FUNCTIONS = (
+    "nlp_f",
+    "nlp_g",
+    "nlp_grad_f",
+    "nlp_jac_g",
+    "nlp_hess_l",
+)  # CasADi's timers of IPOPT's calls
 
 
 def _split(sol: ocp_lib.Solution, o: ocp_lib.Ocp) -> dict:
@@ -97,9 +104,6 @@ def _split(sol: ocp_lib.Solution, o: ocp_lib.Ocp) -> dict:
         "success": bool(sol.success),
         "cost": sol.cost,
     }
-
-
-NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 
 
 def _hessian_block(rows: list[dict], rtol: float) -> dict:
