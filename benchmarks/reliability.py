@@ -227,6 +227,8 @@ def soak_env(
             "stale_resets": count(m.get("stale_reset", jnp.zeros(())) > 0),
             "mpc_fail_ego_steps": count(m["mpc_fail_ego_per_step"] > 0),
             "mpc_fail_opp_steps": count(m["mpc_fail_opp_per_step"] > 0),
+            "mpc_qp_breakdown_ego_steps": count(m["mpc_qp_breakdown_ego_per_step"] > 0),
+            "mpc_qp_breakdown_opp_steps": count(m["mpc_qp_breakdown_opp_per_step"] > 0),
         }
         out.update({f"end_{k}": count(done & (m[k] > 0)) for k in EPISODE_ENDS})
         return out
@@ -294,6 +296,8 @@ def soak_env(
             "stale_resets": acc["stale_resets"],
             "mpc_fail_ego_steps": acc["mpc_fail_ego_steps"],
             "mpc_fail_opp_steps": acc["mpc_fail_opp_steps"],
+            "mpc_qp_breakdown_ego_steps": acc["mpc_qp_breakdown_ego_steps"],
+            "mpc_qp_breakdown_opp_steps": acc["mpc_qp_breakdown_opp_steps"],
         },
     }
 

@@ -462,6 +462,15 @@ def reliability_block(block) -> list[str]:
         ):
             v = soak.get(key)
             lines.append(f"| {label} | {_fmt(v)} | 0 | {_yes_no(v == 0 if _is_finite_number(v) else None)} |")
+        d = soak.get("details") or {}
+        lines += [
+            "",
+            "Handled and counted by the step (no target): non-finite MPC solves ego "
+            f"{_fmt(d.get('mpc_fail_ego_steps'))} / opponent {_fmt(d.get('mpc_fail_opp_steps'))} steps, broken "
+            f"QPs (a finite solve whose QP factorisation failed; its step not taken) ego "
+            f"{_fmt(d.get('mpc_qp_breakdown_ego_steps'))} / opponent {_fmt(d.get('mpc_qp_breakdown_opp_steps'))} "
+            f"steps, stale resets {_fmt(d.get('stale_resets'))}.",
+        ]
         by_leaf = _get(soak, "details.nonfinite_by_leaf") or {}
         if by_leaf:
             lines += [

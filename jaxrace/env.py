@@ -279,6 +279,8 @@ METRIC_NAMES = (
     "mpc_fail_opp_per_step",
     "mpc_stall_ego_per_step",
     "mpc_stall_opp_per_step",
+    "mpc_qp_breakdown_ego_per_step",
+    "mpc_qp_breakdown_opp_per_step",
     "mpc_qp_residual_ego_per_step",
     "mpc_qp_residual_opp_per_step",
 )
@@ -291,8 +293,10 @@ blame for, :func:`jaxrace.metrics.at_fault`), ``off_track``, ``opp_off_track``, 
 ``delta_s_per_step`` is the mean lead Δs [m], ``mpc_fail_*`` the fraction of steps whose solve was not
 finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the fraction of steps whose solve was
 finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
-its first input applied, the real-time iteration's silent fallback), ``mpc_qp_residual_*`` the mean
-:attr:`jaxrace.solvers.core.JSolution.qp_residual` of the finite solves (0 for a failed one): how far the SQP's
+its first input applied, the real-time iteration's silent fallback), ``mpc_qp_breakdown_*`` the fraction of
+steps whose solve was finite but whose QP broke down (non-finite residual; :func:`solver_metrics`),
+``mpc_qp_residual_*`` the mean :attr:`jaxrace.solvers.core.JSolution.qp_residual` of the finite solves (0 for a
+failed one or a broken QP): how far the SQP's
 fixed QP budget stopped from its QPs' solutions (the ADMM's primal residual in weighted constraint units, or
 the interior point method's duality gap in units of the QP's objective)."""
 
@@ -674,16 +678,22 @@ class RaceEnv(brax_base.Env):
 
 
 def solver_metrics(sol_e: solvers.core.JSolution, sol_o: solvers.core.JSolution) -> dict:
-    """The step's solver metrics of both cars' solves (``ego``, ``opp``), float32 scalars: ``mpc_fail_*`` 1
-    for a non-finite solve (the env applies the shifted previous plan), ``mpc_stall_*`` 1 for a finite solve
-    that accepted no iteration (:attr:`jaxrace.solvers.core.JSolution.stalled`; a failure is never a stall), and
-    ``mpc_qp_residual_*`` the solve's :attr:`~jaxrace.solvers.core.JSolution.qp_residual`, 0 on a failed solve
-    (whose residual means nothing)."""
+    """The step's solver metrics of both cars' solves (``ego``, ``opp``), float32 scalars, all finite:
+    ``mpc_fail_*`` 1 for a non-finite solve (the env applies the shifted previous plan), ``mpc_stall_*`` 1 for a
+    finite solve that accepted no iteration (:attr:`jaxrace.solvers.core.JSolution.stalled`; a failure is never
+    a stall), ``mpc_qp_breakdown_*`` 1 for a finite solve whose QP broke down (its
+    :attr:`~jaxrace.solvers.core.JSolution.qp_residual` is not finite: in float32 its factorisation failed, as
+    it can where a nearly parked car at full lock makes the condensed Hessian's condition number ~1e12; the step
+    the QP gave was not taken), and ``mpc_qp_residual_*`` the solve's residual, 0 on a failed solve or a broken
+    QP (whose residual means nothing). A non-finite residual would otherwise poison brax's episode sums for
+    good (``EpisodeWrapper`` resets them by multiplying with ``1 - done``, and inf * 0 is NaN)."""
     out = {}
     for car, sol in (("ego", sol_e), ("opp", sol_o)):
+        residual_ok = jnp.isfinite(sol.qp_residual)
         out[f"mpc_fail_{car}_per_step"] = (~sol.finite).astype(jnp.float32)
         out[f"mpc_stall_{car}_per_step"] = sol.stalled.astype(jnp.float32)
-        out[f"mpc_qp_residual_{car}_per_step"] = jnp.where(sol.finite, sol.qp_residual, 0.0).astype(
-            jnp.float32
-        )
+        out[f"mpc_qp_breakdown_{car}_per_step"] = (sol.finite & ~residual_ok).astype(jnp.float32)
+        out[f"mpc_qp_residual_{car}_per_step"] = jnp.where(
+            sol.finite & residual_ok, sol.qp_residual, 0.0
+        ).astype(jnp.float32)
     return out

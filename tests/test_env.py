@@ -136,20 +136,23 @@ def _solution(iters, finite, qp_residual):
 def test_solver_metrics_count_stalls_apart_from_failures():
     """``mpc_stall_*``: a finite solve that accepted no iteration (the warm start kept); a non-finite solve is
     a failure (``mpc_fail_*``), never a stall. ``mpc_qp_residual_*`` is the solve's residual on a finite solve
-    and 0 on a failed one (whose residual means nothing). Each car's entries come from its own solve."""
-    cases = {  # name: (solution, stall, fail, residual)
-        "stalled": (_solution(0, True, 0.5), 1.0, 0.0, 0.5),
-        "iterating": (_solution(1, True, 0.25), 0.0, 0.0, 0.25),
-        "failed": (_solution(0, False, jnp.inf), 0.0, 1.0, 0.0),
+    and 0 on a failed one (whose residual means nothing). A finite solve whose QP broke down (non-finite
+    residual) is a ``mpc_qp_breakdown_*`` with residual 0: every metric is finite, whatever the solve. Each
+    car's entries come from its own solve."""
+    cases = {  # name: (solution, stall, fail, breakdown, residual)
+        "stalled": (_solution(0, True, 0.5), 1.0, 0.0, 0.0, 0.5),
+        "iterating": (_solution(1, True, 0.25), 0.0, 0.0, 0.0, 0.25),
+        "failed": (_solution(0, False, jnp.inf), 0.0, 1.0, 0.0, 0.0),
+        "broken QP": (_solution(0, True, jnp.inf), 1.0, 0.0, 1.0, 0.0),
+        "broken QP, NaN": (_solution(0, True, jnp.nan), 1.0, 0.0, 1.0, 0.0),
     }
     for name_e, (sol_e, *want_e) in cases.items():
         for name_o, (sol_o, *want_o) in cases.items():
             m = env_lib.solver_metrics(sol_e, sol_o)
             assert {k for k in m} <= set(env_lib.METRIC_NAMES)
-            for car, (stall, fail, residual) in (("ego", want_e), ("opp", want_o)):
-                got = (m[f"mpc_stall_{car}_per_step"], m[f"mpc_fail_{car}_per_step"],
-                       m[f"mpc_qp_residual_{car}_per_step"])  # fmt: skip
-                assert [float(g) for g in got] == [stall, fail, residual], (name_e, name_o, car)
+            for car, want in (("ego", want_e), ("opp", want_o)):
+                got = [m[f"mpc_{k}_{car}_per_step"] for k in ("stall", "fail", "qp_breakdown", "qp_residual")]
+                assert [float(g) for g in got] == want, (name_e, name_o, car)
                 assert all(g.dtype == jnp.float32 and g.shape == () for g in got)
 
 
