@@ -20,6 +20,11 @@ REQUIRED = {
         "compile_s": {"1": None, "64": None, "256": None, "1024": None},
         "casadi_loop_env_steps_per_s": None,
         "ratio_jax_best_over_casadi": None,
+        "env": {
+            n: dict.fromkeys(("steps_per_s", "flops_per_step", "gflops", "compile_s"))
+            for n in ("1", "64", "256", "1024")
+        },
+        "roofline_gflops": None,
     },
     "solve_time": {
         "tuned": dict.fromkeys(TIME_KEYS),
@@ -120,6 +125,15 @@ ROWS = [
     ("JAX env steps/s, 64 envs", "throughput.jax_env_steps_per_s.64", "1/s", "", None),
     ("JAX env steps/s, 256 envs", "throughput.jax_env_steps_per_s.256", "1/s", "", None),
     ("JAX env steps/s, 1024 envs", "throughput.jax_env_steps_per_s.1024", "1/s", "", None),
+    (
+        "JAX env step, 64 envs: counted FLOPs per env step",
+        "throughput.env.64.flops_per_step",
+        "FLOP",
+        "",
+        None,
+    ),
+    ("JAX env step, 64 envs: achieved rate", "throughput.env.64.gflops", "GFLOP/s", "", None),
+    ("machine: batched 60 x 60 float32 matmul (roofline)", "throughput.roofline_gflops", "GFLOP/s", "", None),
     ("CasADi/IPOPT loop steps/s", "throughput.casadi_loop_env_steps_per_s", "1/s", "", None),
     ("ratio JAX best / CasADi", "throughput.ratio_jax_best_over_casadi", "x", ">= 100", lambda v: v >= 100),
     (
@@ -397,11 +411,55 @@ def table(summary: dict) -> str:
             "training": "the current training default JAX MPC (`EnvConfig().ego_solver`, `opp_solver`)",
         }.get(world, world)
         lines += ["", f"JAX-world duels: both cars on {which} (`--jax_duel_world {world}`)."]
+    lines += step_parts_block(summary.get("throughput"))
     lines += reliability_block(summary.get("reliability"))
     notes = run.get("notes") or []
     if notes:
         lines += ["", "Notes:", ""] + [f"* {n}" for n in notes]
     return "\n".join(lines) + "\n"
+
+
+def step_parts_block(throughput) -> list[str]:
+    """Where a JAX env step goes, part by part, at each measured batch size (``throughput.env``)."""
+    env = (throughput or {}).get("env") or {}
+    sizes = [n for n, r in env.items() if isinstance(r, dict) and r.get("parts")]
+    if not sizes:
+        return []
+    labels = list(env[sizes[0]]["parts"])
+    lines = [
+        "",
+        "Where a JAX env step goes: counted MFLOP per env step, ms per env step from XLA's per-operation "
+        "profile, and their GFLOP/s, per part (`jaxrace.env.STEP_PARTS`), at each batch size:",
+        "",
+        "| part | " + " | ".join(f"{n} envs: MFLOP / ms / GFLOP/s" for n in sizes) + " |",
+        "| --- |" + " ---: |" * len(sizes),
+    ]
+    for label in labels:
+        cells = []
+        for n in sizes:
+            p = env[n]["parts"].get(label) or {}
+            f, ms, g = p.get("flops_per_step"), p.get("ms_per_step"), p.get("gflops")
+            cells.append(f"{_fmt(f / 1e6 if _is_finite_number(f) else None)} / {_fmt(ms)} / {_fmt(g)}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    totals = []
+    for n in sizes:
+        r, prof = env[n], env[n].get("profile") or {}
+        f = r.get("flops_per_step")
+        totals.append(
+            f"{_fmt(f / 1e6 if _is_finite_number(f) else None)} / {_fmt(prof.get('op_ms_per_step'))} / "
+            f"{_fmt(r.get('gflops'))}"
+        )
+    lines.append("| **step** (ms: the profiled operations) | " + " | ".join(totals) + " |")
+    xla = {n: env[n].get("xla_flops_per_step") for n in sizes}
+    lines += [
+        "",
+        "XLA's own cost analysis, which counts a loop's body once, gives "
+        + ", ".join(
+            f"{_fmt(v / 1e6 if _is_finite_number(v) else None)} MFLOP at {n} envs" for n, v in xla.items()
+        )
+        + " per env step; the reset bank's refill is counted as if it ran on every step.",
+    ]
+    return lines
 
 
 def _yes_no(ok) -> str:

@@ -14,6 +14,15 @@
   window's rate measures the phase of the duel, not the machine's noise; the per-window rates
   (``casadi_windows``) are reported for that reason.
 
+* **Where a JAX step goes** (``env.<num_envs>``, :func:`train.bench.step_cost`): the FLOPs per env step
+  counted from the traced step (:func:`jaxrace.profiling.count_flops`, loops by their trip counts; XLA's own
+  count, a loop's body once, beside it), the GFLOP/s that makes at the measured rate, and per part of the step
+  (:data:`jaxrace.env.STEP_PARTS`: linearisation, condensing, QP iterations, line search, opponent choice,
+  simulator, reset bank, ...) the FLOPs, the time from XLA's per-operation profile of one more run, and their
+  rate. ``roofline_gflops`` is the machine's float32 rate on a batched matmul of the QP's size, measured in the
+  same run (:func:`jaxrace.profiling.matmul_rates`; ``details.matmul`` also gives a batched matrix-vector
+  product and a large matmul).
+
 ``ratio_jax_best_over_casadi`` is the best JAX rate over ``num_envs`` divided by the CasADi rate, both
 measured in the same process minutes apart. ``details.env_only_minutes_for_2M_steps`` is the time the best
 JAX rate needs for the paper's 2M training steps without any SGD (a lower bound on the training time).
@@ -32,7 +41,7 @@ from tqdm import tqdm
 from benchmarks import common, standin
 from benchmarks.config import BenchConfig
 from eval import closed_loop
-from jaxrace import trackgen
+from jaxrace import profiling, trackgen
 from train import bench as train_bench
 from train import config as train_config
 
@@ -58,9 +67,13 @@ def jax_env(cfg: BenchConfig) -> dict:
     with patch, common.x32():
         for n, steps in bar:
             bar.set_description(f"JAX env: compiling + timing num_envs={n}")
-            rows[str(n)] = train_bench.measure(tcfg, n, steps, cfg.jax_repeats, cfg.seed)
+            rows[str(n)] = train_bench.measure(tcfg, n, steps, cfg.jax_repeats, cfg.seed, cost=True)
+        bar.set_description("JAX env: the machine's matmul rates")
+        small = dict(batch=4, n=8, rows=16, large=64, repeats=3)  # stand-in mode: seconds, not figures
+        rates = profiling.matmul_rates(**(small if cfg.standin else {}))
     bar.close()
     return {
+        "matmul": rates,
         "steps_per_s": {k: r["env_steps_per_s"] for k, r in rows.items()},
         "compile_s": {k: r["step_compile_s"] for k, r in rows.items()},
         "reset_compile_and_run_s": {k: r["reset_compile_and_run_s"] for k, r in rows.items()},
@@ -127,9 +140,23 @@ def run(cfg: BenchConfig) -> dict:
     ca_loop = casadi_loop(cfg)
     best_n = max(jx["steps_per_s"], key=lambda k: jx["steps_per_s"][k])
     best = jx["steps_per_s"][best_n]
+    env = {
+        k: {
+            "steps_per_s": r["env_steps_per_s"],
+            "flops_per_step": r["flops_per_step"],
+            "gflops": r["gflops"],
+            "compile_s": r["step_compile_s"],
+            "xla_flops_per_step": r["xla_flops_per_step"],
+            "parts": r["parts"],
+            "profile": r["profile"],
+        }
+        for k, r in jx["rows"].items()
+    }
     return {
         "jax_env_steps_per_s": jx["steps_per_s"],
         "compile_s": jx["compile_s"],
+        "env": env,
+        "roofline_gflops": jx["matmul"]["batched_matmul_gflops"],
         "casadi_loop_env_steps_per_s": ca_loop["steps_per_s"],
         "ratio_jax_best_over_casadi": best / ca_loop["steps_per_s"],
         "details": {
@@ -140,6 +167,9 @@ def run(cfg: BenchConfig) -> dict:
             "casadi": ca_loop,
             "casadi_estimator": "timed steps / their total time (steps 1..T-1 of one duel)",
             "env_only_minutes_for_2M_steps": 2e6 / best / 60.0,
+            "matmul": jx["matmul"],
+            "roofline": "float32 batched matmul of 64 60 x 60 matrices (the condensed QP's size), measured "
+            "in this run (jaxrace.profiling.matmul_rates)",
             "standin": cfg.standin,
         },
     }

@@ -301,6 +301,29 @@ fixed QP budget stopped from its QPs' solutions (the ADMM's primal residual in w
 the interior point method's duality gap in units of the QP's objective)."""
 
 
+STEP_PARTS = (
+    ("reset_bank", "reset bank"),
+    ("sqp_qp", "QP iterations"),
+    ("sqp_line_search", "line search"),
+    ("sqp_condense", "condensing"),
+    ("sqp_linearise", "linearisation"),
+    ("sqp_solve", "solver, other"),
+    ("ilqr_solve", "iLQR solve"),
+    ("opponent_choice", "opponent choice"),
+    ("plant", "simulator"),
+    ("problem_setup", "problem setup"),
+    ("cartesian_to_frenet", "Frenet projections"),
+    ("observation_build", "observation"),
+)
+"""The parts of a (wrapped) training step for :mod:`jaxrace.profiling`: ``(named scope, label)``, inner
+scopes first. The SQP's (``jaxrace.solvers.sqp``): the local model (dynamics Jacobians, cost gradients and
+Hessians, constraint Jacobians), its condensing onto the inputs, the QP's iterations (and their factor),
+the line search's rollouts and merits, and the rest of a solve (warm start, the first merit, the result);
+then the opponent's choice of candidate, the plant, the problems' setup (frames, references, predictions),
+the Cartesian-to-Frenet projections outside those, the observation, and the reset bank of
+:class:`jaxrace.wrappers.FreshResetWrapper` (a fresh episode's track generation and reset included)."""
+
+
 def simulate(x, u, vp: vehicle.VehicleParams, dt: float, substeps: int):
     """Advance the simulator one control step (:func:`jaxrace.vehicle.plant_step`, eval's plant too): ``u``
     (2,) clipped to the input bounds and held for ``dt``, ``substeps`` RK4 steps of ``dt / substeps`` each
@@ -453,19 +476,20 @@ class RaceEnv(brax_base.Env):
         When :meth:`_fusable`, the two solves run as a ``lax.scan`` of length 2 over the cars (the ego's plan
         in the carry), so the solver is compiled once instead of twice — it dominates compile time."""
         cfg = self.cfg
-        p_e, _ = duel.ego_problem(
-            track,
-            ego.x,
-            ego.u_prev,
-            ego.X_warm,
-            ego.s_warm,
-            fr_e,
-            fr_o,
-            action,
-            cfg.ego_mpc,
-            cfg.refs,
-            cfg.ego_vehicle,
-        )
+        with jax.named_scope("problem_setup"):
+            p_e, _ = duel.ego_problem(
+                track,
+                ego.x,
+                ego.u_prev,
+                ego.X_warm,
+                ego.s_warm,
+                fr_e,
+                fr_o,
+                action,
+                cfg.ego_mpc,
+                cfg.refs,
+                cfg.ego_vehicle,
+            )
         if not (isinstance(jref_scale, float) and jref_scale == 1.0):
             p_e = p_e.replace(ref=p_e.ref.at[:, 4].multiply(jnp.asarray(jref_scale, p_e.ref.dtype)))
         # The opponent's candidates (duel.OpponentConfig.candidates): follow (bias off) and / or biased solves,
@@ -486,10 +510,11 @@ class RaceEnv(brax_base.Env):
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             cands = []
             for on, side in zip(attack_flags, sides):
-                p_o = duel.opponent_problem(
-                    track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
-                    cfg.opp_vehicle, (on, side, oc.passing),
-                )  # fmt: skip
+                with jax.named_scope("problem_setup"):
+                    p_o = duel.opponent_problem(
+                        track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
+                        cfg.opp_vehicle, (on, side, oc.passing),
+                    )  # fmt: skip
                 sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
                 U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
                 X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
@@ -512,17 +537,18 @@ class RaceEnv(brax_base.Env):
 
         def one(ego_plan, inp):
             i, car, vp, on, side = inp
-            preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
-            other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
-            ref_o = duel.opponent_references(track, preview, on, side, oc.passing, mcfg, vp)
-            ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
-            lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
-            lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
-            lin = jnp.where(i == 0, p_e.lin, lin_o)
-            v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
-            params = duel.car_problem(
-                track, car.x, car.u_prev, None, None, other, ref, lam, vp, mcfg, frames=(lin, v_term)
-            )
+            with jax.named_scope("problem_setup"):
+                preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
+                other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
+                ref_o = duel.opponent_references(track, preview, on, side, oc.passing, mcfg, vp)
+                ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
+                lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
+                lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
+                lin = jnp.where(i == 0, p_e.lin, lin_o)
+                v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
+                params = duel.car_problem(
+                    track, car.x, car.u_prev, None, None, other, ref, lam, vp, mcfg, frames=(lin, v_term)
+                )
             sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver, car.lam_warm)
             U = jnp.where(sol.finite, sol.U, car.U_warm)
             X = jnp.where(sol.finite, sol.X, car.X_warm)
@@ -549,7 +575,8 @@ class RaceEnv(brax_base.Env):
             m = J + P
             return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
 
-        merits = jnp.stack([unbiased(c) for c in cands])
+        with jax.named_scope("opponent_choice"):
+            merits = jnp.stack([unbiased(c) for c in cands])
         best = jnp.argmin(merits)  # ties (outside the attack window both solves are one problem): follow
         return jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
 
@@ -577,8 +604,9 @@ class RaceEnv(brax_base.Env):
         )
 
         # Simulator: 10 RK4 sub-steps of 0.01 s per car.
-        xe_next, ue = simulate(ego.x, U_e[0], cfg.ego_vehicle, cfg.dt, cfg.sim_substeps)
-        xo_next, uo = simulate(opp.x, U_o[0], cfg.opp_vehicle, cfg.dt, cfg.sim_substeps)
+        with jax.named_scope("plant"):
+            xe_next, ue = simulate(ego.x, U_e[0], cfg.ego_vehicle, cfg.dt, cfg.sim_substeps)
+            xo_next, uo = simulate(opp.x, U_o[0], cfg.opp_vehicle, cfg.dt, cfg.sim_substeps)
         fe = track_lib.frenet_state(track, xe_next, ego.s)
         fo = track_lib.frenet_state(track, xo_next, opp.s)
 

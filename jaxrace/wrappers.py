@@ -80,13 +80,14 @@ class FreshResetWrapper(brax_base.Wrapper):
         n_done = jnp.sum(done.astype(jnp.int32))
         rank = jnp.cumsum(done.astype(jnp.int32)) - 1
         idx = jnp.mod(ptr + rank, B)
-        take = jax.tree_util.tree_map(lambda b: b[idx], bank)
-        race = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(done.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
-            take["race"],
-            state.info["race"],
-        )
-        obs = jnp.where(done[:, None], take["obs"], state.obs)
+        with jax.named_scope("reset_bank"):
+            take = jax.tree_util.tree_map(lambda b: b[idx], bank)
+            race = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(done.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
+                take["race"],
+                state.info["race"],
+            )
+            obs = jnp.where(done[:, None], take["obs"], state.obs)
         stale = done & (rank >= fresh)
         ptr = jnp.mod(ptr + n_done, B)
         fresh = jnp.maximum(fresh - n_done, 0)
@@ -105,7 +106,8 @@ class FreshResetWrapper(brax_base.Wrapper):
 
         # Only when all resets_per_step new entries fit, so none is generated in vain.
         room = fresh <= B - self.resets_per_step
-        bank, fresh, key = jax.lax.cond(room, refill, lambda a: a, (bank, fresh, key))
+        with jax.named_scope("reset_bank"):
+            bank, fresh, key = jax.lax.cond(room, refill, lambda a: a, (bank, fresh, key))
 
         info = dict(state.info)
         info.update(race=race, reset_bank=bank, bank_fresh=fresh, bank_ptr=ptr, bank_key=key)

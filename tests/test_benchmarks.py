@@ -200,6 +200,11 @@ def _complete_summary():
             "compile_s": {"1": 1.0, "64": 2.0, "256": 3.0, "1024": 4.0},
             "casadi_loop_env_steps_per_s": 0.5,
             "ratio_jax_best_over_casadi": 8.0,
+            "env": {
+                n: {"steps_per_s": 2.0, "flops_per_step": 3e7, "gflops": 0.06, "compile_s": 2.0}
+                for n in ("1", "64", "256", "1024")
+            },
+            "roofline_gflops": 20.0,
         },
         "solve_time": {
             "tuned": times,
@@ -479,6 +484,16 @@ def _check_run(out_dir, mode):
     assert set(summary["throughput"]["jax_env_steps_per_s"]) == {"1", "64", "256", "1024"}
     for v in summary["throughput"]["jax_env_steps_per_s"].values():
         assert math.isfinite(v) and v > 0
+    for row in summary["throughput"]["env"].values():  # where a step goes: the parts add up to the step
+        parts = row["parts"]
+        assert set(parts) >= {"QP iterations", "linearisation", "simulator", "reset bank", "other"}
+        assert sum(p["flops_per_step"] for p in parts.values()) == pytest.approx(row["flops_per_step"])
+        assert sum(p["ms_per_step"] for p in parts.values()) == pytest.approx(
+            row["profile"]["op_ms_per_step"]
+        )
+        assert row["flops_per_step"] > 0 and row["profile"]["events"] > 0
+    assert summary["throughput"]["roofline_gflops"] > 0
+    assert "Where a JAX env step goes" in (out_dir / "table.md").read_text()
     fatrop = summary["solve_time"]["fatrop"]
     assert isinstance(fatrop.get("status"), str)
     tuned = summary["solve_time"]["tuned"]

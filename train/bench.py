@@ -23,12 +23,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace import env as env_lib
-from jaxrace import wrappers
+from jaxrace import profiling, wrappers
 from train import config as config_lib
 
 
-def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int = 2, seed: int = 0) -> dict:
-    """Compile time [s] and env steps/s of ``steps`` vectorised steps at ``num_envs``."""
+def measure(
+    cfg: config_lib.TrainConfig,
+    num_envs: int,
+    steps: int,
+    repeats: int = 2,
+    seed: int = 0,
+    cost: bool = False,
+) -> dict:
+    """Compile time [s] and env steps/s of ``steps`` vectorised steps at ``num_envs``; with ``cost`` also where
+    a step's work goes (:func:`step_cost`)."""
     env = env_lib.RaceEnv(cfg.env)
     wrapped = wrappers.wrap_for_training(
         env,
@@ -65,7 +73,7 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         best = min(best, time.perf_counter() - t0)
     done, nan, fail, stall = (jnp.sum(x) for x in out[:4])
     qp_res = np.asarray(out[4], np.float64).ravel()
-    return {
+    row = {
         "num_envs": num_envs,
         "steps": steps,
         "reset_compile_and_run_s": round(t_reset, 2),
@@ -84,6 +92,50 @@ def measure(cfg: config_lib.TrainConfig, num_envs: int, steps: int, repeats: int
         "opp_iterations": cfg.env.opp_solver.iterations,
         "qp_solver": cfg.env.ego_solver.qp_solver,
         "device": str(jax.devices()[0]),
+    }
+    if cost:
+        action = jnp.zeros((num_envs, env.action_size), jnp.float32)
+        row.update(
+            step_cost(wrapped.step, (state, action), compiled, (state, jax.random.PRNGKey(2 + repeats)), row)
+        )
+    return row
+
+
+def step_cost(step_fn, step_args, compiled, run_args, row) -> dict:
+    """Where a vectorised env step's work goes, by the parts of :data:`jaxrace.env.STEP_PARTS`
+    (:mod:`jaxrace.profiling`): FLOPs counted from the traced ``step_fn(*step_args)`` (one vectorised step),
+    XLA's own count of the ``compiled`` rollout (a loop body once), and the time of one profiled run of it
+    (``compiled(*run_args)``: ``row["steps"]`` vectorised steps), per env step. ``gflops`` is the counted
+    FLOPs at the measured ``env_steps_per_s`` of ``row``. The reset bank's refill is a ``lax.cond`` that runs
+    only on steps whose bank has room; it is counted as if it ran on every step (an upper bound)."""
+    n, steps = row["num_envs"], row["steps"]
+    env_steps = n * steps
+    flops = profiling.count_flops(step_fn, *step_args, parts=env_lib.STEP_PARTS)
+    xla = profiling.xla_flops(compiled)
+    prof = profiling.profile_time(compiled, run_args, env_lib.STEP_PARTS, runs=1)
+    per_step = flops["total"] / n
+    parts = {}
+    for label, f in flops["parts"].items():
+        t = prof["parts"].get(label, 0.0)
+        parts[label] = {
+            "flops_per_step": f / n,
+            "ms_per_step": 1e3 * t / env_steps,
+            "time_share": t / prof["op_s"] if prof["op_s"] > 0 else None,
+            "gflops": (f / n) * env_steps / t / 1e9 if t > 0 else None,
+        }
+    return {
+        "flops_per_step": per_step,
+        "gflops": per_step * row["env_steps_per_s"] / 1e9,
+        "xla_flops_per_step": xla / env_steps if xla is not None else None,
+        "parts": parts,
+        "profile": {
+            "wall_ms_per_step": 1e3 * prof["wall_s"] / env_steps,
+            "op_ms_per_step": 1e3 * prof["op_s"] / env_steps,
+            "unattributed_ms_per_step": 1e3 * prof["unattributed_s"] / env_steps,
+            "events": prof["events"],
+            "while_loops": flops["while_loops"],
+            "conds": flops["conds"],
+        },
     }
 
 

@@ -135,8 +135,14 @@ def linearise(X, V, params: mpc.MPCParams, scale, vp, cfg: mpc.MPCConfig, solver
     N = cfg.horizon
     d = core.AUG_DIM
     dtype = X.dtype
-    m = core.local_model(X, V, params, scale, vp, cfg, solver, curvature=convexify)
+    with jax.named_scope("sqp_linearise"):
+        m = core.local_model(X, V, params, scale, vp, cfg, solver, curvature=convexify)
+    with jax.named_scope("sqp_condense"):
+        return _condense(m, N, d, dtype)
 
+
+def _condense(m: core.LocalModel, N: int, d: int, dtype):
+    """:func:`linearise`'s condensing of the local model ``m`` onto the input increments."""
     # Sensitivities S_k = d z_k / d dv (N+1, 10, 2N).
     n = NU * N
     E = jnp.eye(n, dtype=dtype).reshape(N, NU, n)  # E_k selects dv_k
@@ -362,22 +368,24 @@ def solve(
 
             # One QP per trust scale. A single one is called directly: under an outer vmap (the env's lanes)
             # a vmap over a size-1 axis made the ADMM's matrix-vector products markedly slower on XLA:CPU.
-            if trust.shape[0] == 1:
-                dvs, yrs, ybs, ress = (a[None] for a in qp(trust[0]))
-            else:
-                dvs, yrs, ybs, ress = jax.vmap(qp)(trust)
+            with jax.named_scope("sqp_qp"):
+                if trust.shape[0] == 1:
+                    dvs, yrs, ybs, ress = (a[None] for a in qp(trust[0]))
+                else:
+                    dvs, yrs, ybs, ress = jax.vmap(qp)(trust)
 
             def cand(dv, a):
                 return core.clipped_rollout(X, V + a * dv.reshape(N, NU), x0, v_prev, scale, vp, cfg)
 
             # Candidates (trust scale, step length), flattened trust-major, in one vmap.
             na = alphas.shape[0]
-            Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
-            Jc, Pc, Tc = jax.vmap(lambda Xa, Va: merit_parts(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
-            if solver.acceptance == "filter":
-                best, accept = core.filter_choose(Xc, Vc, Jc, Pc, Tc, J, P, T, solver)
-            else:
-                best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
+            with jax.named_scope("sqp_line_search"):
+                Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
+                Jc, Pc, Tc = jax.vmap(lambda Xa, Va: merit_parts(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+                if solver.acceptance == "filter":
+                    best, accept = core.filter_choose(Xc, Vc, Jc, Pc, Tc, J, P, T, solver)
+                else:
+                    best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
             q = best // na  # the winning candidate's QP
             dv, yr, yb = dvs[q], yrs[q], ybs[q]
             lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
