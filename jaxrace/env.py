@@ -306,7 +306,10 @@ STEP_PARTS = (
     ("sqp_qp", "QP iterations"),
     ("sqp_line_search", "line search"),
     ("sqp_condense", "condensing"),
-    ("sqp_linearise", "linearisation"),
+    ("lin_dynamics", "linearisation: dynamics"),
+    ("lin_costs", "linearisation: costs"),
+    ("lin_constraints", "linearisation: constraints"),
+    ("sqp_linearise", "linearisation, other"),
     ("sqp_solve", "solver, other"),
     ("ilqr_solve", "iLQR solve"),
     ("opponent_choice", "opponent choice"),
@@ -316,9 +319,10 @@ STEP_PARTS = (
     ("observation_build", "observation"),
 )
 """The parts of a (wrapped) training step for :mod:`jaxrace.profiling`: ``(named scope, label)``, inner
-scopes first. The SQP's (``jaxrace.solvers.sqp``): the local model (dynamics Jacobians, cost gradients and
-Hessians, constraint Jacobians), its condensing onto the inputs, the QP's iterations (and their factor),
-the line search's rollouts and merits, and the rest of a solve (warm start, the first merit, the result);
+scopes first. The SQP's (``jaxrace.solvers.sqp``): the local model (its RK4 Jacobians, the costs' gradients and
+Hessians, the constraints' values and Jacobians, :func:`jaxrace.solvers.core.local_model`), its condensing onto
+the inputs, the QP's iterations (and their factor), the line search's rollouts and merits, and the rest of a
+solve (warm start, the first merit, the result);
 then the opponent's choice of candidate, the plant, the problems' setup (frames, references, predictions),
 the Cartesian-to-Frenet projections outside those, the observation, and the reset bank of
 :class:`jaxrace.wrappers.FreshResetWrapper` (a fresh episode's track generation and reset included)."""

@@ -486,7 +486,7 @@ def _check_run(out_dir, mode):
         assert math.isfinite(v) and v > 0
     for row in summary["throughput"]["env"].values():  # where a step goes: the parts add up to the step
         parts = row["parts"]
-        assert set(parts) >= {"QP iterations", "linearisation", "simulator", "reset bank", "other"}
+        assert set(parts) >= {"QP iterations", "linearisation: dynamics", "simulator", "reset bank", "other"}
         assert sum(p["flops_per_step"] for p in parts.values()) == pytest.approx(row["flops_per_step"])
         assert sum(p["ms_per_step"] for p in parts.values()) == pytest.approx(
             row["profile"]["op_ms_per_step"]

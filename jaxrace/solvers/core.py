@@ -586,7 +586,8 @@ def local_model(
     dtype = X.dtype
     node = node_data(params, cfg)
 
-    Ax, Bx = jax.vmap(lambda x, v: rk4_jacobian(x, v * scale, vp, cfg))(X[:N], V)
+    with jax.named_scope("lin_dynamics"):
+        Ax, Bx = jax.vmap(lambda x, v: rk4_jacobian(x, v * scale, vp, cfg))(X[:N], V)
     Bx = Bx * scale
     # z_{k+1} = [f(x_k, v_k), v_k]: the previous-input block has no dynamics of its own.
     A = jnp.zeros((N, d, d), dtype).at[:, :nx, :nx].set(Ax)
@@ -600,22 +601,24 @@ def local_model(
         return stage_cost(w, nd, ref, scale, vp, cfg)
 
     nodes = take(node, slice(0, N))
-    gs = jax.vmap(jax.grad(stage))(W, nodes)
-    hs = jax.vmap(lambda w, nd: curvature(jax.hessian(stage)(w, nd)))(W, nodes)
 
     def term(x):
         return terminal_cost(x, take(node, N), X[0], params.lin[0], ref, params.v_term, vp, cfg)
 
-    gN = jax.grad(term)(X[N])
-    hN = curvature(jax.hessian(term)(X[N]))
+    with jax.named_scope("lin_costs"):
+        gs = jax.vmap(jax.grad(stage))(W, nodes)
+        hs = jax.vmap(lambda w, nd: curvature(jax.hessian(stage)(w, nd)))(W, nodes)
+        gN = jax.grad(term)(X[N])
+        hN = curvature(jax.hessian(term)(X[N]))
 
     w = row_weights(solver, dtype)
 
     def cons(x, ln):
         return w * constraint_values(x, ln, vp, cfg)
 
-    c = jax.vmap(cons)(X[1:], params.lin[1:])
-    G = jax.vmap(jax.jacfwd(cons))(X[1:], params.lin[1:])
+    with jax.named_scope("lin_constraints"):
+        c = jax.vmap(cons)(X[1:], params.lin[1:])
+        G = jax.vmap(jax.jacfwd(cons))(X[1:], params.lin[1:])
     return LocalModel(A=A, B=B, gs=gs, hs=hs, gN=gN, hN=hN, c=c, G=G)
 
 
