@@ -419,6 +419,10 @@ def table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _envs(n: str) -> str:
+    return f"{n} env" if n == "1" else f"{n} envs"
+
+
 def step_parts_block(throughput) -> list[str]:
     """Where a JAX env step goes, part by part, at each measured batch size (``throughput.env``)."""
     env = (throughput or {}).get("env") or {}
@@ -431,7 +435,7 @@ def step_parts_block(throughput) -> list[str]:
         "Where a JAX env step goes: counted MFLOP per env step, ms per env step from XLA's per-operation "
         "profile, and their GFLOP/s, per part (`jaxrace.env.STEP_PARTS`), at each batch size:",
         "",
-        "| part | " + " | ".join(f"{n} envs: MFLOP / ms / GFLOP/s" for n in sizes) + " |",
+        "| part | " + " | ".join(f"{_envs(n)}: MFLOP / ms / GFLOP/s" for n in sizes) + " |",
         "| --- |" + " ---: |" * len(sizes),
     ]
     for label in labels:
@@ -455,7 +459,7 @@ def step_parts_block(throughput) -> list[str]:
         "",
         "XLA's own cost analysis, which counts a loop's body once, gives "
         + ", ".join(
-            f"{_fmt(v / 1e6 if _is_finite_number(v) else None)} MFLOP at {n} envs" for n, v in xla.items()
+            f"{_fmt(v / 1e6 if _is_finite_number(v) else None)} MFLOP at {_envs(n)}" for n, v in xla.items()
         )
         + " per env step; the reset bank's refill is counted as if it ran on every step.",
     ]

@@ -127,46 +127,52 @@ def _sub_jaxprs(value):
 
 
 def count_flops(fn: Callable, *args, parts: Sequence[tuple[str, str]] = ()) -> dict:
-    """FLOPs of ``fn(*args)`` as traced (module docstring).
+    """FLOPs of ``fn(*args)`` as traced (module docstring): :func:`count_jaxpr_flops` of its jaxpr."""
+    return count_jaxpr_flops(jax.make_jaxpr(fn)(*args), parts)
+
+
+def count_jaxpr_flops(closed, parts: Sequence[tuple[str, str]] = ()) -> dict:
+    """FLOPs of a traced program ``closed`` (a ClosedJaxpr, e.g. ``jax.jit(f).trace(*args).jaxpr``; module
+    docstring).
 
     Returns:
       ``{"total", "parts": {label: flops}, "while_loops", "conds"}``: the labels of ``parts`` in their order,
-      then :data:`OTHER`; ``while_loops`` and ``conds`` count the loops counted once and the conditionals
-      counted at their dearest branch (each per traced occurrence, times the trip counts around it).
+      then :data:`OTHER`; ``while_loops`` and ``conds`` are the numbers of loops counted once and of
+      conditionals counted at their dearest branch in the traced program (each where it is written, whatever
+      the trip counts around it).
     """
-    closed = jax.make_jaxpr(fn)(*args)
     totals = collections.Counter({label: 0.0 for _, label in parts})
     totals[OTHER] = 0.0
     flags = collections.Counter(while_loops=0, conds=0)
 
-    def visit(jaxpr, prefix: str, mult: float, into: collections.Counter, flag_mult: float):
+    def visit(jaxpr, prefix: str, mult: float, into: collections.Counter):
         for eqn in jaxpr.eqns:
             stack = str(eqn.source_info.name_stack)
             full = f"{prefix}/{stack}" if prefix and stack else (prefix or stack)
             name = eqn.primitive.name
             if name == "scan":
-                visit(eqn.params["jaxpr"].jaxpr, full, mult * eqn.params["length"], into, flag_mult)
+                visit(eqn.params["jaxpr"].jaxpr, full, mult * eqn.params["length"], into)
                 continue
             if name == "cond":
-                flags["conds"] += flag_mult
+                flags["conds"] += 1
                 best = None
                 for branch in eqn.params["branches"]:
                     c = collections.Counter()
-                    visit(branch.jaxpr, full, mult, c, flag_mult)
+                    visit(branch.jaxpr, full, mult, c)
                     if best is None or sum(c.values()) > sum(best.values()):
                         best = c
                 into.update(best or {})
                 continue
             if name == "while":
-                flags["while_loops"] += flag_mult
+                flags["while_loops"] += 1
             subs = [j for v in eqn.params.values() for j in _sub_jaxprs(v)]
             if subs:
                 for sub in subs:
-                    visit(sub, full, mult, into, flag_mult)
+                    visit(sub, full, mult, into)
                 continue
             into[part_of(full, parts)] += mult * eqn_flops(eqn)
 
-    visit(closed.jaxpr, "", 1.0, totals, 1.0)
+    visit(closed.jaxpr, "", 1.0, totals)
     return {
         "total": float(sum(totals.values())),
         "parts": {k: float(v) for k, v in totals.items()},

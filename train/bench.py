@@ -64,7 +64,8 @@ def measure(
     state = jax.block_until_ready(reset(keys))
     t_reset = time.perf_counter() - t0
     t0 = time.perf_counter()
-    compiled = run.lower(state, jax.random.PRNGKey(1)).compile()
+    traced = run.trace(state, jax.random.PRNGKey(1))
+    compiled = traced.lower().compile()
     t_compile = time.perf_counter() - t0
     best, out = float("inf"), None
     for r in range(repeats):
@@ -94,39 +95,36 @@ def measure(
         "device": str(jax.devices()[0]),
     }
     if cost:
-        action = jnp.zeros((num_envs, env.action_size), jnp.float32)
-        row.update(
-            step_cost(wrapped.step, (state, action), compiled, (state, jax.random.PRNGKey(2 + repeats)), row)
-        )
+        row.update(step_cost(traced.jaxpr, compiled, (state, jax.random.PRNGKey(2 + repeats)), row))
     return row
 
 
-def step_cost(step_fn, step_args, compiled, run_args, row) -> dict:
+def step_cost(jaxpr, compiled, run_args, row) -> dict:
     """Where a vectorised env step's work goes, by the parts of :data:`jaxrace.env.STEP_PARTS`
-    (:mod:`jaxrace.profiling`): FLOPs counted from the traced ``step_fn(*step_args)`` (one vectorised step),
-    XLA's own count of the ``compiled`` rollout (a loop body once), and the time of one profiled run of it
-    (``compiled(*run_args)``: ``row["steps"]`` vectorised steps), per env step. ``gflops`` is the counted
-    FLOPs at the measured ``env_steps_per_s`` of ``row``. The reset bank's refill is a ``lax.cond`` that runs
-    only on steps whose bank has room; it is counted as if it ran on every step (an upper bound)."""
-    n, steps = row["num_envs"], row["steps"]
-    env_steps = n * steps
-    flops = profiling.count_flops(step_fn, *step_args, parts=env_lib.STEP_PARTS)
+    (:mod:`jaxrace.profiling`): FLOPs counted from the traced rollout ``jaxpr`` (``row["steps"]`` vectorised
+    steps with their random actions), XLA's own count of its ``compiled`` program (a loop body once), and the
+    time of one profiled run of it (``compiled(*run_args)``), per env step. ``gflops`` is the counted FLOPs at
+    the measured ``env_steps_per_s`` of ``row``. The reset bank's refill is a ``lax.cond`` that runs only on
+    steps whose bank has room; it is counted as if it ran on every step (an upper bound)."""
+    env_steps = row["num_envs"] * row["steps"]
+    flops = profiling.count_jaxpr_flops(jaxpr, env_lib.STEP_PARTS)
     xla = profiling.xla_flops(compiled)
     prof = profiling.profile_time(compiled, run_args, env_lib.STEP_PARTS, runs=1)
-    per_step = flops["total"] / n
+    per_step = flops["total"] / env_steps
     parts = {}
     for label, f in flops["parts"].items():
         t = prof["parts"].get(label, 0.0)
         parts[label] = {
-            "flops_per_step": f / n,
+            "flops_per_step": f / env_steps,
             "ms_per_step": 1e3 * t / env_steps,
             "time_share": t / prof["op_s"] if prof["op_s"] > 0 else None,
-            "gflops": (f / n) * env_steps / t / 1e9 if t > 0 else None,
+            "gflops": f / t / 1e9 if t > 0 else None,
         }
     return {
         "flops_per_step": per_step,
         "gflops": per_step * row["env_steps_per_s"] / 1e9,
-        "xla_flops_per_step": xla / env_steps if xla is not None else None,
+        # XLA counts the rollout's loop over the vectorised steps once too: one step's work per lane.
+        "xla_flops_per_step": xla / row["num_envs"] if xla is not None else None,
         "parts": parts,
         "profile": {
             "wall_ms_per_step": 1e3 * prof["wall_s"] / env_steps,
