@@ -8,6 +8,7 @@ training), and reports compile time and env steps per second (``num_envs * steps
 ``metrics.jsonl`` of a run).
 
 Example: ``python -m train.bench --num_envs 8 32 128 --steps 40 --out results/bench/env_throughput.json``.
+``--cost`` adds where a step goes (:func:`step_cost`): its FLOPs and profiled time per part.
 """
 
 from __future__ import annotations
@@ -152,6 +153,11 @@ def main(argv=None) -> int:
         default="",
         help="override both SQPs' QP solver ('': preset's)",
     )
+    p.add_argument(
+        "--cost",
+        action="store_true",
+        help="also count each step's FLOPs and profile where its time goes, by part (jaxrace.env.STEP_PARTS)",
+    )
     p.add_argument("--out", default="", help="append results as JSON lines to this file")
     a = p.parse_args(argv)
     cfg = config_lib.preset(a.preset)
@@ -162,7 +168,7 @@ def main(argv=None) -> int:
         s = dataclasses.replace(cfg.env.ego_solver, **overrides)
         cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
     for n in a.num_envs:
-        row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats)}
+        row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats, cost=a.cost)}
         print(json.dumps(row), flush=True)
         if a.out:
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
