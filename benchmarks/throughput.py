@@ -15,7 +15,7 @@
   (``casadi_windows``) are reported for that reason.
 
 * **Where a JAX step goes** (``env.<num_envs>``, :func:`train.bench.step_cost`): the FLOPs per env step
-  counted from the traced step (:func:`jaxrace.profiling.count_flops`, loops by their trip counts; XLA's own
+  counted from the traced rollout (:func:`jaxrace.profiling.count_jaxpr_flops`, loops by their trip counts; XLA's own
   count, a loop's body once, beside it), the GFLOP/s that makes at the measured rate, and per part of the step
   (:data:`jaxrace.env.STEP_PARTS`: linearisation, condensing, QP iterations, line search, opponent choice,
   simulator, reset bank, ...) the FLOPs, the time from XLA's per-operation profile of one more run, and their
@@ -168,8 +168,9 @@ def run(cfg: BenchConfig) -> dict:
             "casadi_estimator": "timed steps / their total time (steps 1..T-1 of one duel)",
             "env_only_minutes_for_2M_steps": 2e6 / best / 60.0,
             "matmul": jx["matmul"],
-            "roofline": "float32 batched matmul of 64 60 x 60 matrices (the condensed QP's size), measured "
-            "in this run (jaxrace.profiling.matmul_rates)",
+            "roofline": f"float32 batched matmul of {jx['matmul']['batch']} {jx['matmul']['n']} x "
+            f"{jx['matmul']['n']} matrices (the condensed QP's size in full mode), measured in this run "
+            "(jaxrace.profiling.matmul_rates)",
             "standin": cfg.standin,
         },
     }
