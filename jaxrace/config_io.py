@@ -138,13 +138,17 @@ LEGACY_VALUES = {
 
 def upgrade_env(env: dict) -> dict:
     """An ``EnvConfig`` dict (a policy file's or a checkpoint record's) in today's layout: files written before
-    the opponent's settings became one :class:`jaxrace.duel.OpponentConfig` (``EnvConfig.opponent``) had
-    ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level; a field of
-    :data:`LEGACY_VALUES` that a record lacks gets the value it had when the record was written. Returns a new
-    dict; one already in today's layout comes back equal."""
+        the opponent's settings became one :class:`jaxrace.duel.OpponentConfig` (``EnvConfig.opponent``) had
+        ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level; a field of
+        :data:`LEGACY_VALUES` that a record lacks gets the value it had when the record was written, and a record without
+    ``opp_guard`` had no guard (``enabled: False``). Returns a new
+        dict; one already in today's layout comes back equal."""
     if not isinstance(env, dict):
         return env
     env = _legacy_fields(env)
+    if "opponent" in env or "opp_preview_s" in env:
+        # Written before the training opponent's brake guard (EnvConfig.opp_guard) existed: it had none.
+        env.setdefault("opp_guard", {"enabled": False})
     old = ("opp_preview_s", "opp_attack", "opp_choose", "passing")
     if not any(k in env for k in old):
         return env

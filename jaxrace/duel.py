@@ -206,3 +206,121 @@ def opponent_problem(
         ref = opponent_references(track, other, *attack, mpc_cfg, vp)
         lam = attack[2].bias_lambda
     return car_problem(track, x0, u_prev, X_guess, s_guess, mpc.with_activity(other), ref, lam, vp, mpc_cfg)
+
+
+@dataclasses.dataclass(frozen=True)
+class BrakeGuard:
+    """A rear-end guard on the training opponent (:attr:`jaxrace.env.EnvConfig.opp_guard`): a backup brake that
+    overrides the opponent's planned jerk when the plan's first input would leave it unable to stop behind the
+    ego.
+
+    The check (:func:`brake_guard`) is a backup-controller test along the track. With the opponent behind the
+    ego and the two in one lane (lateral gap below the half-widths plus ``lateral_margin_m``, now or within ``lateral_s``), it predicts both
+    cars over ``horizon_s``: the ego holding its current deceleration (``min(ax, 0)``: a car ahead that
+    accelerates is assumed to hold its speed), the opponent applying its plan's jerk for one control step and
+    then braking at the full jerk bound down to ``decel``. Where that prediction brings the bumpers closer than
+    ``gap_m``, the guard brakes now (jerk ``-jerk_max``; the steering rate stays the plan's).
+
+    Why the training world has it: one real-time SQP iteration brakes too gently behind a braking car, and the
+    bounded avoidance cost lets an optimum accept overlap (docs/notes.md, "Why the training world's duels end
+    in contact"). Without the guard, 28 % of the benchmark's held-out training episodes ended in a contact,
+    most of them the opponent running into the ego's tail, against 2 of 27 of eval's runs; a policy trained
+    there learns to avoid contacts it cannot prevent by letting the opponent by. ``eval``'s opponent, IPOPT
+    solved to convergence over three candidates, has no guard.
+
+    Attributes:
+      enabled: apply the guard (the training env's default; a policy file written before the guard existed
+        records ``False``).
+      decel: the braking the prediction counts on [m/s^2] (positive): below the opponent's grip (mu g is about
+        12.7 m/s^2 for Table I's opponent), so that it is there in a corner too; the applied brake builds to
+        what the tyres give.
+      gap_m: the bumper-to-bumper gap along the track the prediction must keep [m].
+      lateral_margin_m: clearance beyond the two half-widths below which the cars count as in one lane [m].
+      horizon_s: how far the prediction looks [s].
+      lateral_s: the cars also count as in one lane where their current lateral rates (``v_d``) bring them
+        within that clearance inside this time [s]: an opponent beside and behind the ego that closes on it
+        sideways brakes too, instead of running into its flank.
+      check_dt: the prediction's time step [s].
+    """
+
+    enabled: bool = True
+    decel: float = 8.0
+    gap_m: float = 1.0
+    lateral_margin_m: float = 0.3
+    horizon_s: float = 3.0
+    check_dt: float = 0.05
+    lateral_s: float = 0.5
+
+    def __post_init__(self):
+        for name in ("decel", "horizon_s", "check_dt"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"BrakeGuard.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("gap_m", "lateral_margin_m", "lateral_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"BrakeGuard.{name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def check_steps(self) -> int:
+        """Time steps of the prediction."""
+        return max(int(np.ceil(self.horizon_s / self.check_dt - 1e-9)), 1)
+
+
+def _travel(v0, a0, a, h):
+    """Distance travelled at the sampled accelerations ``a`` (..., n) (times ``h``, ``2h``, ...) from speed ``v0``
+    and acceleration ``a0`` at time 0 [m]: trapezoidal, exact for a piecewise-linear acceleration but at its
+    kinks; the speed floored at zero (a braking car stops, it does not reverse)."""
+    a = jnp.concatenate([jnp.broadcast_to(a0, a.shape[:-1] + (1,)), a], axis=-1)
+    v = jnp.maximum(v0 + jnp.cumsum(0.5 * (a[..., 1:] + a[..., :-1]) * h, axis=-1), 0.0)
+    v = jnp.concatenate([jnp.broadcast_to(v0, v.shape[:-1] + (1,)), v], axis=-1)
+    return jnp.cumsum(0.5 * (v[..., 1:] + v[..., :-1]) * h, axis=-1)
+
+
+def brake_guard(
+    u,
+    x_o,
+    x_e,
+    jx_e,
+    fr_o: dict,
+    fr_e: dict,
+    gap,
+    vp_o: vehicle.VehicleParams,
+    vp_e: vehicle.VehicleParams,
+    dt: float,
+    guard: BrakeGuard,
+):
+    """The opponent's input after :class:`BrakeGuard`: ``u`` (2,) (steering rate, jerk), its state ``x_o`` and
+    Frenet state ``fr_o`` (:func:`jaxrace.track.frenet_state`), the ego's ``x_e``, its last applied jerk ``jx_e``
+    [m/s^3] (a brake still building is extrapolated) and ``fr_e``, ``gap`` the
+    ego's lead ``s_e - s_o`` [m] (:func:`jaxrace.track.delta_s`), ``dt`` the control step. Returns
+    ``(u_applied, active)``, ``active`` True where the guard braked. Vmappable, differentiable almost
+    everywhere."""
+    dtype = jnp.result_type(u, jnp.float32)
+    n, h = guard.check_steps, guard.check_dt
+    t = h * jnp.arange(1, n + 1, dtype=dtype)
+    # The ego: its deceleration (never an acceleration), still building at its last jerk where that brakes,
+    # down to its grip; stopped at zero speed.
+    a_e0 = jnp.minimum(x_e[..., 7], 0.0)[..., None]
+    j_e = jnp.minimum(jnp.asarray(jx_e, dtype), 0.0)[..., None]
+    a_e = jnp.maximum(a_e0 + j_e * t, jnp.minimum(a_e0, -vehicle.GRAVITY * jnp.minimum(vp_e.mu_f, vp_e.mu_r)))
+    # The opponent: the plan's jerk for one control step, then the full brake jerk down to -decel.
+    ax0 = x_o[..., 7][..., None]
+    jx = jnp.clip(u[..., 1], -vp_o.jerk_max, vp_o.jerk_max)[..., None]
+    ax_dt = jnp.clip(ax0 + jx * dt, vp_o.ax_min, vp_o.ax_max)
+    ax_nom = jnp.where(t <= dt, ax0 + jx * t, ax_dt - vp_o.jerk_max * (t - dt))
+    floor = jnp.minimum(-guard.decel, jnp.minimum(ax0, ax_dt))
+    ax = jnp.clip(ax_nom, floor, vp_o.ax_max)
+    s_e = _travel(jnp.maximum(fr_e["v_s"], 0.0)[..., None], a_e0, a_e, h)
+    s_o = _travel(jnp.maximum(fr_o["v_s"], 0.0)[..., None], ax0, ax, h)
+    free = jnp.asarray(gap, dtype) - 0.5 * (vp_o.length + vp_e.length) - guard.gap_m
+    # One lane now, or within lateral_s at the two cars' current lateral rates.
+    dd0 = jnp.asarray(fr_e["d"] - fr_o["d"], dtype)
+    dd1 = dd0 + guard.lateral_s * jnp.asarray(fr_e.get("v_d", 0.0) - fr_o.get("v_d", 0.0), dtype)
+    crosses = jnp.sign(dd0) != jnp.sign(dd1)
+    closest = jnp.where(crosses, 0.0, jnp.minimum(jnp.abs(dd0), jnp.abs(dd1)))
+    same_lane = closest < 0.5 * (vp_o.width + vp_e.width) + guard.lateral_margin_m
+    short = jnp.min(free[..., None] + s_e - s_o, axis=-1) < 0.0
+    active = (gap > 0) & same_lane & short
+    if not guard.enabled:
+        active = jnp.zeros_like(active)
+    u_out = jnp.stack([u[..., 0], jnp.where(active, -vp_o.jerk_max, u[..., 1]).astype(u.dtype)], axis=-1)
+    return u_out, active

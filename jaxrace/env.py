@@ -106,6 +106,9 @@ class EnvConfig:
         (:func:`jaxrace.solvers.merit_terms`, J_ref inactive) is lower. With the biased solve alone it is
         pulled into an ego that blocks the chosen side; without the bias a warm-started gradient MPC behind
         the ego mostly follows it, and the policy learns that a slow ego is never passed.
+      opp_guard: the training opponent's rear-end guard (:class:`jaxrace.duel.BrakeGuard`): a backup brake
+        where the opponent's planned input would leave it unable to stop behind the ego; counted per step by
+        the metric ``opp_guard_per_step``. ``eval``'s opponent has none.
       terminate_on_opp_off_track: end the episode (without penalty) when the opponent's centre leaves the
         track.
       track_end_margin: an episode ends (without penalty) when a car comes this close to the end of the
@@ -126,6 +129,7 @@ class EnvConfig:
     episode_steps: int = 200
     sim_dt: float = 0.01
     opponent: duel.OpponentConfig = duel.TRAINING_OPPONENT
+    opp_guard: duel.BrakeGuard = duel.BrakeGuard()
     terminate_on_opp_off_track: bool = True
     track_end_margin: float = 5.0
     reward: rewards.RewardConfig = rewards.RewardConfig()
@@ -275,6 +279,7 @@ METRIC_NAMES = (
     "track_end",
     "nan",
     "delta_s_per_step",
+    "opp_guard_per_step",
     "mpc_fail_ego_per_step",
     "mpc_fail_opp_per_step",
     "mpc_stall_ego_per_step",
@@ -290,7 +295,8 @@ blame for, :func:`jaxrace.metrics.at_fault`), ``off_track``, ``opp_off_track``, 
 ``nan`` as 0/1 per episode; ``overtake_time_s`` the time at which the opponent took the lead for good
 (``metrics.overtake_time``), or the episode's duration when it never did (censored at the episode's end:
 20 s for a full episode). Names ending in ``_per_step`` are averaged over the episode by brax's evaluator:
-``delta_s_per_step`` is the mean lead Δs [m], ``mpc_fail_*`` the fraction of steps whose solve was not
+``delta_s_per_step`` is the mean lead Δs [m], ``opp_guard_per_step`` the fraction of steps on which the
+opponent's rear-end guard braked (:attr:`EnvConfig.opp_guard`), ``mpc_fail_*`` the fraction of steps whose solve was not
 finite (the shifted previous plan was applied instead), ``mpc_stall_*`` the fraction of steps whose solve was
 finite but accepted no iteration (every step length raised the merit: the shifted warm start was kept and
 its first input applied, the real-time iteration's silent fallback), ``mpc_qp_breakdown_*`` the fraction of
@@ -313,6 +319,7 @@ STEP_PARTS = (
     ("sqp_solve", "solver, other"),
     ("ilqr_solve", "iLQR solve"),
     ("opponent_choice", "opponent choice"),
+    ("opponent_guard", "opponent's brake guard"),
     ("plant", "simulator"),
     ("problem_setup", "problem setup"),
     ("cartesian_to_frenet", "Frenet projections"),
@@ -607,10 +614,20 @@ class RaceEnv(brax_base.Env):
             track, ego, opp, fr_e, fr_o, action, jref_scale
         )
 
+        u_o = U_o[0]
+        guard_on = jnp.asarray(False)
+        if cfg.opp_guard.enabled:
+            with jax.named_scope("opponent_guard"):
+                lead_now = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
+                u_o, guard_on = duel.brake_guard(
+                    u_o, opp.x, ego.x, ego.u_prev[1], fr_o, fr_e, lead_now, cfg.opp_vehicle, cfg.ego_vehicle, cfg.dt,
+                    cfg.opp_guard,
+                )  # fmt: skip
+
         # Simulator: 10 RK4 sub-steps of 0.01 s per car.
         with jax.named_scope("plant"):
             xe_next, ue = simulate(ego.x, U_e[0], cfg.ego_vehicle, cfg.dt, cfg.sim_substeps)
-            xo_next, uo = simulate(opp.x, U_o[0], cfg.opp_vehicle, cfg.dt, cfg.sim_substeps)
+            xo_next, uo = simulate(opp.x, u_o, cfg.opp_vehicle, cfg.dt, cfg.sim_substeps)
         fe = track_lib.frenet_state(track, xe_next, ego.s)
         fo = track_lib.frenet_state(track, xo_next, opp.s)
 
@@ -697,6 +714,7 @@ class RaceEnv(brax_base.Env):
             "track_end": f32(track_end),
             "nan": (~finite).astype(jnp.float32),
             "delta_s_per_step": f32(lead),
+            "opp_guard_per_step": f32(guard_on),
             **solver_metrics(sol_e, sol_o),
         }
         return state.replace(

@@ -312,10 +312,18 @@ def test_config_dict_roundtrip():
 def test_upgrade_env_maps_the_flat_opponent_fields():
     flat = {"episode_steps": 200, "opp_attack": False, "opp_choose": True, "opp_preview_s": 0.5}
     up = config_io.upgrade_env(flat)
-    assert up == {"episode_steps": 200, "opponent": {"preview_s": 0.5, "candidates": "follow"}}
+    assert up == {
+        "episode_steps": 200,
+        "opponent": {"preview_s": 0.5, "candidates": "follow"},
+        "opp_guard": {"enabled": False},
+    }
     assert config_io.upgrade_env({"opp_attack": True})["opponent"]["candidates"] == "follow+side"
     today = config_io.to_dict(env_lib.EnvConfig())
     assert config_io.upgrade_env(today) == today
+    # A record from before the opponent's brake guard was trained without one.
+    before_guard = {k: v for k, v in today.items() if k != "opp_guard"}
+    up = config_io.from_dict(env_lib.EnvConfig, config_io.upgrade_env(before_guard))
+    assert up.opp_guard.enabled is False and env_lib.EnvConfig().opp_guard.enabled is True
 
 
 def test_a_file_without_the_new_fields_keeps_what_it_was_trained_with(tmp_path):

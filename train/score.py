@@ -180,6 +180,7 @@ class Scorer:
             "discounted_return": jnp.zeros(B),
             "overtake_time_s": jnp.zeros(B),
             "steps": jnp.zeros(B),
+            "guard_steps": jnp.zeros(B),
             **{k: jnp.zeros(B) for k in ENDS},
         }
 
@@ -193,6 +194,7 @@ class Scorer:
             acc["discounted_return"] = acc["discounted_return"] + a * (self.gamma**t) * nst.reward
             acc["overtake_time_s"] = acc["overtake_time_s"] + a * nst.metrics["overtake_time_s"]
             acc["steps"] = acc["steps"] + a
+            acc["guard_steps"] = acc["guard_steps"] + a * nst.metrics["opp_guard_per_step"]
             for k in ENDS:
                 acc[k] = jnp.maximum(acc[k], a * nst.metrics[k])
             still = alive & (nst.done == 0)
@@ -206,7 +208,8 @@ class Scorer:
 
     def score(self, controller: str, params=None) -> dict:
         """Per-episode arrays (``episodes``,) of controller ``controller``: ``return``,
-        ``discounted_return``, ``overtake_time_s``, ``steps`` and the 0/1 ends :data:`ENDS`."""
+                ``discounted_return``, ``overtake_time_s``, ``steps``, ``guard_steps`` (steps on which the opponent's brake
+        guard braked) and the 0/1 ends :data:`ENDS`."""
         if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
         if controller in ("policy",) and self.policy_act is None:
