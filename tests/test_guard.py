@@ -18,10 +18,10 @@ def _state(x, v, ax, y=0.0):
     return jnp.zeros(8).at[0].set(x).at[1].set(y).at[3].set(v).at[7].set(ax)
 
 
-def _check(gap, v_o, v_e, ax_e, jx=4.0, d_e=0.0, ax_o=0.0, guard=GUARD, jx_e=0.0):
+def _check(gap, v_o, v_e, ax_e, jx=4.0, d_e=0.0, ax_o=0.0, guard=GUARD, jx_e=0.0, vd_e=0.0):
     """One check on a straight road along X: the ego ``gap`` m ahead, lateral offset ``d_e``."""
     x_o, x_e = _state(0.0, v_o, ax_o), _state(gap, v_e, ax_e, d_e)
-    fr_o, fr_e = {"v_s": v_o, "d": 0.0}, {"v_s": v_e, "d": d_e}
+    fr_o, fr_e = {"v_s": v_o, "d": 0.0, "v_d": 0.0}, {"v_s": v_e, "d": d_e, "v_d": vd_e}
     u, on = duel.brake_guard(jnp.array([0.01, jx]), x_o, x_e, jx_e, fr_o, fr_e, gap, VO, VE, 0.1, guard)
     return bool(on), np.asarray(u)
 
@@ -46,6 +46,19 @@ def test_guard_ignores_a_car_beside_or_behind():
     assert not _check(8.0, 20.0, 20.0, -9.0, guard=dataclasses.replace(GUARD, enabled=False))[0]
 
 
+def test_guard_brakes_for_a_car_beside_that_closes_sideways():
+    """Beside and 3 m behind (2.5 m apart, the half-widths 1.92): no brake while the lateral gap holds, a brake
+    when the two close at 3 m/s sideways (within the guard's 0.5 s they would be 1.0 m apart), whichever car
+    moves, and none when they separate."""
+    assert not _check(3.0, 25.0, 25.0, 0.0, d_e=2.5)[0]
+    assert _check(3.0, 25.0, 25.0, 0.0, d_e=2.5, vd_e=-3.0)[0]
+    assert _check(3.0, 25.0, 25.0, 0.0, d_e=-2.5, vd_e=3.0)[0]
+    assert not _check(3.0, 25.0, 25.0, 0.0, d_e=2.5, vd_e=3.0)[0]
+    assert not _check(
+        3.0, 25.0, 25.0, 0.0, d_e=2.5, vd_e=-3.0, guard=dataclasses.replace(GUARD, lateral_s=0.0)
+    )[0]
+
+
 def test_guard_threshold_is_the_stopping_distance():
     """Equal speeds, the ego braking at 8 m/s^2, the opponent braking too after one 0.1 s step at +4 m/s^3:
     the guard's switch-over gap lies between the bumper gap at which the relative stop still fits and one
@@ -66,31 +79,33 @@ def test_guard_threshold_is_the_stopping_distance():
 
 
 def test_an_opponent_at_full_throttle_never_runs_into_a_braking_car():
-    """Closed loop on the simulator: the ego brakes at its limit from 25 m/s without warning, the opponent 14 m
-    behind (9 m between the bumpers, 0.37 s) commands full throttle every step (a plan that ignores the car
-    ahead); with the guard it stops behind the ego. (At 9 m it does not: the guard reacts to the ego's
-    deceleration a control step late, and no guard of a jerk-limited car stops from 0.17 s behind.)"""
+    """Closed loop on the simulator: the ego brakes at its limit from 25 m/s without warning, the opponent 9 m
+    behind (4.2 m between the bumpers, 0.17 s) commands full throttle every step (a plan that ignores the car
+    ahead); the guard sees the ego's brake through its last applied jerk, a control step late as in the env, and
+    stops the opponent behind it, about the guard's 1 m between the bumpers."""
 
     @jax.jit
-    def step(xo, xe):
+    def step(xo, xe, jx_e):
         fr_o = {"v_s": xo[3], "d": xo[1]}
         fr_e = {"v_s": xe[3], "d": xe[1]}
         u_o, on = duel.brake_guard(
-            jnp.array([0.0, VO.jerk_max]), xo, xe, -VE.jerk_max, fr_o, fr_e, xe[0] - xo[0], VO, VE, 0.1, GUARD
+            jnp.array([0.0, VO.jerk_max]), xo, xe, jx_e, fr_o, fr_e, xe[0] - xo[0], VO, VE, 0.1, GUARD
         )
         xo2, _ = env.simulate(xo, u_o, VO, 0.1, 10)
-        xe2, _ = env.simulate(xe, jnp.array([0.0, -VE.jerk_max]), VE, 0.1, 10)
-        return xo2, xe2, on
+        xe2, u_e = env.simulate(xe, jnp.array([0.0, -VE.jerk_max]), VE, 0.1, 10)
+        return xo2, xe2, on, u_e[1]
 
-    xo, xe = _state(0.0, 25.0, 0.0), _state(14.0, 25.0, 0.0)
-    braked, touched = 0, False
+    xo, xe, jx_e = _state(0.0, 25.0, 0.0), _state(9.0, 25.0, 0.0), 0.0
+    braked, touched, closest = 0, False, np.inf
     for _ in range(60):
-        xo, xe, on = step(xo, xe)
+        xo, xe, on, jx_e = step(xo, xe, jx_e)
         braked += int(on)
         touched |= bool(metrics.body_overlap(xo, xe, VO, VE))
+        closest = min(closest, float(xe[0] - xo[0]))
+    bodies = 0.5 * (VO.length + VE.length)
     assert braked > 0 and not touched
     assert float(xe[3]) < 0.5 and float(xo[3]) < 0.5  # both stopped, the opponent behind
-    assert float(xe[0] - xo[0]) > 0.5 * (VO.length + VE.length)
+    assert 0.5 * GUARD.gap_m < closest - bodies < 2 * GUARD.gap_m
 
 
 def test_bad_guard_config_names_the_field():
