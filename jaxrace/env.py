@@ -106,6 +106,10 @@ class EnvConfig:
         (:func:`jaxrace.solvers.merit_terms`, J_ref inactive) is lower. With the biased solve alone it is
         pulled into an ego that blocks the chosen side; without the bias a warm-started gradient MPC behind
         the ego mostly follows it, and the policy learns that a slow ego is never passed.
+      opp_own_chains: each passing candidate of the opponent keeps its own warm-start chain across steps (its own
+        shifted plan and QP duals, :attr:`RaceState.opp_alt`; reset to the applied plan outside the attack
+        window), as ``eval``'s opponent does; off, every candidate starts from the applied plan, so a passing
+        candidate that lost the previous step starts again from the follow plan.
       opp_guard: the training opponent's rear-end guard (:class:`jaxrace.duel.BrakeGuard`): a backup brake
         where the opponent's planned input would leave it unable to stop behind the ego; counted per step by
         the metric ``opp_guard_per_step``. ``eval``'s opponent has none.
@@ -130,6 +134,7 @@ class EnvConfig:
     sim_dt: float = 0.01
     opponent: duel.OpponentConfig = duel.TRAINING_OPPONENT
     opp_guard: duel.BrakeGuard = duel.BrakeGuard()
+    opp_own_chains: bool = False
     terminate_on_opp_off_track: bool = True
     track_end_margin: float = 5.0
     reward: rewards.RewardConfig = rewards.RewardConfig()
@@ -252,6 +257,8 @@ class RaceState:
     Attributes:
       track: the episode's track (pytree of (n,) arrays).
       ego, opp: the two cars.
+      opp_alt: with :attr:`EnvConfig.opp_own_chains`, the warm starts of the opponent's passing candidates
+        (:attr:`CarState` fields stacked on a leading axis, one per passing slot); else ``None``.
       t: control steps since the reset (int32).
       s_origin: the ego's arc length at the reset [m] (origin of the paper's layout's s_e, s_o).
       behind_steps: consecutive steps the opponent has been ahead by more than ds_pass (int32).
@@ -260,6 +267,7 @@ class RaceState:
     track: track_lib.Track
     ego: CarState
     opp: CarState
+    opp_alt: CarState | None
     t: jax.Array
     s_origin: jax.Array
     behind_steps: jax.Array
@@ -448,6 +456,7 @@ class RaceEnv(brax_base.Env):
             track=track,
             ego=ego,
             opp=opp,
+            opp_alt=self._alt_chains(opp),
             t=jnp.zeros((), jnp.int32),
             s_origin=fr_e["s"],
             behind_steps=jnp.zeros((), jnp.int32),
@@ -464,6 +473,38 @@ class RaceEnv(brax_base.Env):
         )
 
     # -- planning -------------------------------------------------------------------------------------------
+    def _passing_slots(self) -> int:
+        """The opponent's passing candidates (its non-follow slots of :meth:`jaxrace.duel.OpponentConfig.sides`)."""
+        return sum(
+            1 for sl in self.cfg.opponent.sides(jnp.asarray(1.0)) if not (isinstance(sl, int) and sl == 0)
+        )
+
+    def _alt_chains(self, opp: CarState):
+        """Fresh passing-candidate warm starts: the opponent's own, once per passing slot (or ``None``)."""
+        if not self.cfg.opp_own_chains or self._passing_slots() == 0:
+            return None
+        n = self._passing_slots()
+        return jax.tree_util.tree_map(lambda v: jnp.stack([v] * n), opp)
+
+    def _next_alt(self, track, opp_alt, new_opp: CarState, cands, fr_e, fr_o):
+        """The passing candidates' warm starts for the next step: each its own shifted plan and duals while the
+        attack lasts, the applied plan's (``new_opp``) outside the attack window."""
+        if opp_alt is None:
+            return None
+        oc = self.cfg.opponent
+        attack_on = references.attacking(track_lib.delta_s(track, fr_e["s"], fr_o["s"]), oc.passing)
+        slots = oc.sides(jnp.asarray(1.0))
+        rows = []
+        for (p, sol, U, X), sl in zip(cands, slots):
+            if isinstance(sl, int) and sl == 0:
+                continue
+            own = new_opp.replace(
+                U_warm=mpc.shift(U), X_warm=mpc.shift(X), s_warm=mpc.shift(p.lin[:, 4]),
+                lam_warm=next_multipliers(sol),
+            )  # fmt: skip
+            rows.append(_where_tree(attack_on, own, new_opp))
+        return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *rows)
+
     def _fusable(self) -> bool:
         """Whether both MPCs are the same problem up to J_ref's weight, so one compiled solver serves both.
 
@@ -479,10 +520,12 @@ class RaceEnv(brax_base.Env):
         same = dataclasses.replace(c.opp_mpc, **{f: getattr(c.ego_mpc, f) for f in ref_fields}) == c.ego_mpc
         return same and c.ego_solver == c.opp_solver
 
-    def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action, jref_scale=1.0):
+    def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action, jref_scale=1.0, opp_alt=None):
         """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
         then the opponent's (a preview of the ego's NEW plan). A non-finite solution falls back to the
-        shifted previous plan. Returns ``((params, sol, U, X) ego, (params, sol, U, X) opponent)``.
+        shifted previous plan. ``opp_alt`` (:attr:`RaceState.opp_alt`): the passing candidates' own warm starts,
+        else every candidate starts from ``opp``'s. Returns ``((params, sol, U, X) ego, (params, sol, U, X)
+        opponent, [(params, sol, U, X) per opponent candidate])``.
 
         When :meth:`_fusable`, the two solves run as a ``lax.scan`` of length 2 over the cars (the ego's plan
         in the carry), so the solver is compiled once instead of twice — it dominates compile time."""
@@ -514,24 +557,37 @@ class RaceEnv(brax_base.Env):
         attack_flags = tuple(jnp.asarray(False) if f else attack_on for f in is_follow)
         sides = tuple(side_h if f else jnp.asarray(sl, side_h.dtype) for f, sl in zip(is_follow, slots))
         opp_cfg = cfg.opp_mpc
+        cars, j = [], 0
+        for f in is_follow:
+            if f or opp_alt is None:
+                cars.append(opp)
+            else:
+                alt = jax.tree_util.tree_map(lambda v, i=j: v[i], opp_alt)
+                cars.append(
+                    opp.replace(
+                        U_warm=alt.U_warm, X_warm=alt.X_warm, s_warm=alt.s_warm, lam_warm=alt.lam_warm
+                    )
+                )
+                j += 1
+        lams = [c.lam_warm for c in cars]
 
         if not self._fusable():
             sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
             U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
             X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
             cands = []
-            for on, side in zip(attack_flags, sides):
+            for on, side, car in zip(attack_flags, sides, cars):
                 with jax.named_scope("problem_setup"):
                     p_o = duel.opponent_problem(
-                        track, opp.x, opp.u_prev, opp.X_warm, opp.s_warm, X_e, opp_cfg, cfg.preview_steps,
+                        track, car.x, car.u_prev, car.X_warm, car.s_warm, X_e, opp_cfg, cfg.preview_steps,
                         cfg.opp_vehicle, (on, side, oc.passing),
                     )  # fmt: skip
-                sol_o = self._solve(p_o, opp.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
-                U_o = jnp.where(sol_o.finite, sol_o.U, opp.U_warm)
-                X_o = jnp.where(sol_o.finite, sol_o.X, opp.X_warm)
+                sol_o = self._solve(p_o, car.U_warm, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, car.lam_warm)
+                U_o = jnp.where(sol_o.finite, sol_o.U, car.U_warm)
+                X_o = jnp.where(sol_o.finite, sol_o.X, car.X_warm)
                 cands.append((p_o, sol_o, U_o, X_o))
-            opp_out = self._choose(cands, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, opp.lam_warm)
-            return (p_e, sol_e, U_e, X_e), opp_out
+            opp_out = self._choose(cands, cfg.opp_vehicle, opp_cfg, cfg.opp_solver, lams)
+            return (p_e, sol_e, U_e, X_e), opp_out, cands
 
         mcfg = cfg.ego_mpc
         n_cars = 1 + len(attack_flags)
@@ -540,7 +596,7 @@ class RaceEnv(brax_base.Env):
         )  # noqa: E731
         xs = (
             jnp.arange(n_cars),
-            stack(ego, *([opp] * len(attack_flags))),
+            stack(ego, *cars),
             stack(cfg.ego_vehicle, *([cfg.opp_vehicle] * len(attack_flags))),
             jnp.stack([jnp.asarray(False), *attack_flags]),
             jnp.stack([side_h, *sides]),
@@ -568,18 +624,19 @@ class RaceEnv(brax_base.Env):
         _, out = jax.lax.scan(one, ego.X_warm, xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
         cands = [pick(out, i) for i in range(1, n_cars)]
-        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, opp.lam_warm)
+        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams), cands
 
-    def _choose(self, cands, vp, mpc_cfg, solver_cfg, lam=None):
+    def _choose(self, cands, vp, mpc_cfg, solver_cfg, lams=None):
         """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has
         the lower unbiased cost ``J + P`` by the merit of its solver's method (:func:`jaxrace.solvers.merit_terms`;
-        J_ref switched off; a non-finite candidate never wins; P with the multipliers ``lam`` both candidates
-        were solved with)."""
+        J_ref switched off; a non-finite candidate never wins; P with the multipliers ``lams[i]`` candidate i
+        was solved with, none by default)."""
         if len(cands) == 1:
             return cands[0]
+        lams = [None] * len(cands) if lams is None else lams
         scale = solvers.core.input_scale(vp)
 
-        def unbiased(c):
+        def unbiased(c, lam):
             params, sol, U, X = c
             unbiased_params = params.replace(ref=params.ref.at[:, 4].set(0.0))
             J, P = solvers.merit_terms(X, U / scale, unbiased_params, vp, mpc_cfg, solver_cfg, lam)
@@ -587,7 +644,7 @@ class RaceEnv(brax_base.Env):
             return jnp.where(sol.finite & jnp.isfinite(m), m, jnp.inf)
 
         with jax.named_scope("opponent_choice"):
-            merits = jnp.stack([unbiased(c) for c in cands])
+            merits = jnp.stack([unbiased(c, lam) for c, lam in zip(cands, lams)])
         best = jnp.argmin(merits)  # ties (outside the attack window both solves are one problem): follow
         return jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
 
@@ -610,8 +667,8 @@ class RaceEnv(brax_base.Env):
         fr_e = track_lib.frenet_state(track, ego.x, ego.s)
         fr_o = track_lib.frenet_state(track, opp.x, opp.s)
 
-        (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o) = self._plan(
-            track, ego, opp, fr_e, fr_o, action, jref_scale
+        (p_e, sol_e, U_e, X_e), (p_o, sol_o, U_o, X_o), cands = self._plan(
+            track, ego, opp, fr_e, fr_o, action, jref_scale, race.opp_alt
         )
 
         u_o = U_o[0]
@@ -662,6 +719,15 @@ class RaceEnv(brax_base.Env):
                 overtaken, off_track, cfg.reward
             )
 
+        new_opp = CarState(
+            x=xo_next,
+            u_prev=uo,
+            s=fo["s"],
+            U_warm=mpc.shift(U_o),
+            X_warm=mpc.shift(X_o),
+            s_warm=mpc.shift(p_o.lin[:, 4]),
+            lam_warm=next_multipliers(sol_o),
+        )
         new_race = RaceState(
             track=track,
             ego=CarState(
@@ -673,15 +739,8 @@ class RaceEnv(brax_base.Env):
                 s_warm=mpc.shift(p_e.lin[:, 4]),
                 lam_warm=next_multipliers(sol_e),
             ),
-            opp=CarState(
-                x=xo_next,
-                u_prev=uo,
-                s=fo["s"],
-                U_warm=mpc.shift(U_o),
-                X_warm=mpc.shift(X_o),
-                s_warm=mpc.shift(p_o.lin[:, 4]),
-                lam_warm=next_multipliers(sol_o),
-            ),
+            opp=new_opp,
+            opp_alt=self._next_alt(track, race.opp_alt, new_opp, cands, fr_e, fr_o),
             t=race.t + 1,
             s_origin=race.s_origin,
             behind_steps=behind.astype(jnp.int32),

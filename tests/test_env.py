@@ -91,6 +91,7 @@ def handmade_state(env, s_e, d_e, s_o, d_o, v_e=20.0, v_o=20.0, behind_steps=0):
         )
 
     race = env_lib.RaceState(
+        opp_alt=None,
         track=track,
         ego=car(s_e, d_e, v_e, cfg.ego_mpc),
         opp=car(s_o, d_o, v_o, cfg.opp_mpc),
@@ -719,6 +720,46 @@ def test_opponent_attacks_only_within_the_window(attack_only):
         track_fn=standin_track,
     )
     assert np.all(opp_ref(calm, 10.0, jax.jit(calm._plan))[:, 4] == 0.0)
+
+
+def _warm_solve(params, U_warm, vp, cfg, solver=None, lam=None):
+    """A stand-in solve that keeps its warm start, nudged by its problem's reference activity: which warm start a
+    candidate started from, and whether it was the biased one, shows in its plan."""
+    U = U_warm.at[:, 0].add(1e-3 * params.ref[0, 4])
+    return standin_solve(params, U_warm, vp, cfg).replace(U=U, X=solvers.core.rollout(params.x0, U, vp, cfg))
+
+
+def test_passing_candidates_keep_their_own_warm_start_chains():
+    """``opp_own_chains``: within the attack window the passing candidate continues from its own shifted plan,
+    whichever candidate was applied; outside it its chain is reset to the applied plan. Off, there is no chain."""
+    assert (
+        jax.jit(env_lib.RaceEnv(small_config(), solve_fn=standin_solve, track_fn=standin_track).reset)(
+            jax.random.PRNGKey(0)
+        )
+        .info["race"]
+        .opp_alt
+        is None
+    )
+    e = env_lib.RaceEnv(dataclasses.replace(small_config(), opp_own_chains=True), solve_fn=_warm_solve,
+                        track_fn=standin_track)  # fmt: skip
+    assert e._passing_slots() == 1
+    step = jax.jit(e.step)
+
+    def stepped(gap):
+        st = handmade_state(e, 100.0, 0.0, 100.0 - gap, 0.0)
+        race = st.info["race"]
+        alt = e._alt_chains(race.opp)
+        alt = alt.replace(U_warm=alt.U_warm + 0.01)  # a chain that differs from the applied plan
+        st = st.replace(info={**st.info, "race": race.replace(opp_alt=alt)})
+        return alt.U_warm[0], step(st, jnp.zeros(e.action_size)).info["race"]
+
+    own, nxt = stepped(10.0)  # attacking
+    assert nxt.opp_alt.U_warm.shape == (1, *nxt.opp.U_warm.shape)
+    np.testing.assert_allclose(np.asarray(nxt.opp_alt.U_warm[0][:-1]), np.asarray(own.at[:, 0].add(1e-3)[1:]))
+    assert not np.allclose(np.asarray(nxt.opp_alt.U_warm[0]), np.asarray(nxt.opp.U_warm))
+    _, far = stepped(60.0)  # outside the window: the chain is the applied plan again
+    np.testing.assert_array_equal(np.asarray(far.opp_alt.U_warm[0]), np.asarray(far.opp.U_warm))
+    np.testing.assert_array_equal(np.asarray(far.opp_alt.lam_warm[0]), np.asarray(far.opp.lam_warm))
 
 
 def test_passing_side_rule():
