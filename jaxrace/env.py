@@ -364,6 +364,12 @@ def _tree_all_finite(tree):
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def _follow_slot(slot) -> bool:
+    """Whether a slot of :meth:`jaxrace.duel.OpponentConfig.sides` is the follow solve (``0``; the passing
+    slots are ``+1``, ``-1`` or the heuristic side's array)."""
+    return isinstance(slot, int) and slot == 0
+
+
 def _where_tree(cond, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
 
@@ -475,9 +481,7 @@ class RaceEnv(brax_base.Env):
     # -- planning -------------------------------------------------------------------------------------------
     def _passing_slots(self) -> int:
         """The opponent's passing candidates (its non-follow slots of :meth:`jaxrace.duel.OpponentConfig.sides`)."""
-        return sum(
-            1 for sl in self.cfg.opponent.sides(jnp.asarray(1.0)) if not (isinstance(sl, int) and sl == 0)
-        )
+        return sum(1 for sl in self.cfg.opponent.sides(jnp.asarray(1.0)) if not _follow_slot(sl))
 
     def _alt_chains(self, opp: CarState):
         """Fresh passing-candidate warm starts: the opponent's own, once per passing slot (or ``None``)."""
@@ -496,7 +500,7 @@ class RaceEnv(brax_base.Env):
         slots = oc.sides(jnp.asarray(1.0))
         rows = []
         for (p, sol, U, X), sl in zip(cands, slots):
-            if isinstance(sl, int) and sl == 0:
+            if _follow_slot(sl):
                 continue
             own = new_opp.replace(
                 U_warm=mpc.shift(U), X_warm=mpc.shift(X), s_warm=mpc.shift(p.lin[:, 4]),
@@ -553,7 +557,7 @@ class RaceEnv(brax_base.Env):
         attack_on = references.attacking(gap, oc.passing)
         side_h = references.passing_side(fr_e["d"], fr_o["d"], fr_e["w_left"], fr_e["w_right"], oc.passing)
         slots = oc.sides(side_h)
-        is_follow = [isinstance(sl, int) and sl == 0 for sl in slots]
+        is_follow = [_follow_slot(sl) for sl in slots]
         attack_flags = tuple(jnp.asarray(False) if f else attack_on for f in is_follow)
         sides = tuple(side_h if f else jnp.asarray(sl, side_h.dtype) for f, sl in zip(is_follow, slots))
         opp_cfg = cfg.opp_mpc
