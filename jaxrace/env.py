@@ -250,6 +250,21 @@ def next_multipliers(sol: solvers.core.JSolution):
     return mpc.shift(jnp.where(sol.finite, sol.multipliers, 0.0))
 
 
+def next_car(x, u_prev, s, solve) -> CarState:
+    """A car after a control step: its new state ``x``, applied input and arc length, and the warm start of its
+    next solve from this step's ``solve = (params, sol, U, X)`` (plan, frames and QP duals shifted by a node)."""
+    params, sol, U, X = solve
+    return CarState(
+        x=x,
+        u_prev=u_prev,
+        s=s,
+        U_warm=mpc.shift(U),
+        X_warm=mpc.shift(X),
+        s_warm=mpc.shift(params.lin[:, 4]),
+        lam_warm=next_multipliers(sol),
+    )
+
+
 @struct.dataclass
 class RaceState:
     """Everything a duel carries from step to step (``state.info["race"]``).
@@ -499,13 +514,10 @@ class RaceEnv(brax_base.Env):
         attack_on = references.attacking(track_lib.delta_s(track, fr_e["s"], fr_o["s"]), oc.passing)
         slots = oc.sides(jnp.asarray(1.0))
         rows = []
-        for (p, sol, U, X), sl in zip(cands, slots):
+        for cand, sl in zip(cands, slots):
             if _follow_slot(sl):
                 continue
-            own = new_opp.replace(
-                U_warm=mpc.shift(U), X_warm=mpc.shift(X), s_warm=mpc.shift(p.lin[:, 4]),
-                lam_warm=next_multipliers(sol),
-            )  # fmt: skip
+            own = next_car(new_opp.x, new_opp.u_prev, new_opp.s, cand)
             rows.append(_where_tree(attack_on, own, new_opp))
         return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *rows)
 
@@ -723,26 +735,10 @@ class RaceEnv(brax_base.Env):
                 overtaken, off_track, cfg.reward
             )
 
-        new_opp = CarState(
-            x=xo_next,
-            u_prev=uo,
-            s=fo["s"],
-            U_warm=mpc.shift(U_o),
-            X_warm=mpc.shift(X_o),
-            s_warm=mpc.shift(p_o.lin[:, 4]),
-            lam_warm=next_multipliers(sol_o),
-        )
+        new_opp = next_car(xo_next, uo, fo["s"], (p_o, sol_o, U_o, X_o))
         new_race = RaceState(
             track=track,
-            ego=CarState(
-                x=xe_next,
-                u_prev=ue,
-                s=fe["s"],
-                U_warm=mpc.shift(U_e),
-                X_warm=mpc.shift(X_e),
-                s_warm=mpc.shift(p_e.lin[:, 4]),
-                lam_warm=next_multipliers(sol_e),
-            ),
+            ego=next_car(xe_next, ue, fe["s"], (p_e, sol_e, U_e, X_e)),
             opp=new_opp,
             opp_alt=self._next_alt(track, race.opp_alt, new_opp, cands, fr_e, fr_o),
             t=race.t + 1,
