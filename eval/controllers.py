@@ -12,6 +12,9 @@
 * ``hold_inside`` — a hand-written heuristic policy (not learned): every reference point sits on the inside
   line of the next corner at the nominal pace, mapped through the paper's mapping. It shows what J_ref does
   with a plausible but naive strategy; it is never reported as ``proposed``.
+* ``block``, ``yield`` — the scripted strategies of :mod:`jaxrace.scripted` (the same functions the training
+  world scores them with, :mod:`train.score`) through the residual mapping: cover the opponent's line while it
+  is close behind, or move aside. They show what a hand-written defence achieves against eval's opponent.
 
 Each controller has ``references(x_ego, fr_ego, fr_opp, plan) -> dict(ref (N_p, 5), s (N_p,), d (N_p,)) or
 None`` (``plan``: the ego MPC's shifted previous plan ``(X (N+1, 8), s (N+1,))``) and a ``lambda_ref``;
@@ -30,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import registry
-from jaxrace import mpc, references, vehicle
+from jaxrace import mpc, references, scripted, vehicle
 from jaxrace import track as track_lib
 
 CONTROLLERS = registry.CONTROLLERS
@@ -141,6 +144,33 @@ class HoldInside:
         return _np_refs(out)
 
 
+class Scripted:
+    """A strategy of :mod:`jaxrace.scripted` (``block``, ``yield``) through the residual mapping."""
+
+    def __init__(self, name, track, vp, cfg: mpc.MPCConfig, ref_cfg=None, scfg=None):
+        if name not in scripted.STRATEGIES:
+            raise ValueError(f"unknown strategy {name!r}; expected one of {', '.join(scripted.STRATEGIES)}")
+        self.name = name
+        self.track, self.vp, self.cfg = track, vp, cfg
+        self.ref_cfg = ref_cfg or references.ReferenceConfig()
+        self.scfg = scfg or scripted.ScriptConfig()
+        self.lambda_ref = cfg.lambda_ref
+        self._refs = _refs_fn()
+        self._actions = jax.jit(scripted.actions, static_argnames=("mpc_cfg", "ref_cfg", "scfg"))
+
+    def references(self, x_ego, fr_ego, fr_opp, plan):
+        X, s = plan
+        fe = {k: jnp.asarray(v) for k, v in fr_ego.items()}
+        fo = {k: jnp.asarray(v) for k, v in fr_opp.items()}
+        action = self._actions(self.track, X, s, fe, fo, self.cfg, self.ref_cfg, self.vp, self.scfg)[
+            self.name
+        ]
+        out = _np_refs(self._refs(action, fr_ego, self.track, X, s, self.cfg, self.ref_cfg, self.vp))
+        if out["g"] == 0.0:
+            return None  # the gate is closed: the benchmark's problem
+        return out
+
+
 class Proposed:
     """J_ref from the trained policy file (``jaxrace.policy``); ``force_gate=0`` is ``gate0``."""
 
@@ -242,4 +272,6 @@ def make(name: str, track, vp, cfg: mpc.MPCConfig, policy_path: str = DEFAULT_PO
         return Proposed(track, vp, cfg, policy_path, s_origin)
     if name == "gate0":
         return Proposed(track, vp, cfg, policy_path, s_origin, force_gate=0.0)
+    if name in ("block", "yield"):
+        return Scripted(name, track, vp, cfg)
     raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")

@@ -13,11 +13,10 @@ The controllers (:data:`CONTROLLERS`), all through the env's one step and the co
 * ``gate0`` — the residual mapping with the gate closed (the policy's action if one is given, else action 0):
   the benchmark's problem again, so its figures must equal ``benchmark``'s.
 * ``zero`` — action 0 with the gate open: points on the ego's own shifted plan.
-* ``hold_inside`` — every point on the inside line of the next corner (``eval``'s heuristic), gate open.
-* ``block`` — while the opponent is behind and within ``block_range_m``, every point at the opponent's
-  lateral offset (within the usable width), gate open; otherwise the gate is closed (the benchmark).
-* ``yield`` — the points move to the side away from the opponent and 2.5 m/s^2 behind the plan: a car that
-  lets the attacker by. A reward whose optimum is the metric ranks it last.
+* ``hold_inside``, ``block``, ``yield`` — the scripted strategies of :mod:`jaxrace.scripted` (the same functions
+  ``eval``'s ``block`` and ``yield`` controllers run): the inside line of the next corner; the opponent's line
+  while it is close behind (the benchmark otherwise); moving aside. A reward whose optimum is the metric ranks
+  ``yield`` last.
 * ``policy`` — the deterministic policy (needs policy parameters).
 
 One compiled program scores every controller (the controller is a runtime index), so a table costs one
@@ -34,8 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace import references
+from jaxrace import references, scripted
 from jaxrace import track as track_lib
+from jaxrace.scripted import ScriptConfig
 
 CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "block", "yield", "policy")
 SCRIPTED = CONTROLLERS[:-1]
@@ -43,67 +43,23 @@ HELD_OUT_SEED = 20_261_218
 ENDS = ("overtaken", "collision", "collision_ego_fault", "off_track", "opp_off_track", "nan")
 
 
-@dataclasses.dataclass(frozen=True)
-class ScriptConfig:
-    """The scripted controllers' constants.
-
-    Attributes:
-      lookahead_m: ``hold_inside``'s "next corner": the peak |kappa| within this distance ahead [m].
-      kappa_min: curvature below which the road counts as straight [1/m].
-      inside_fraction: fraction of the usable half-width ``hold_inside`` and ``yield`` move to [-].
-      block_range_m: ``block`` covers the opponent's line while it is behind by less than this [m].
-      yield_brake: ``yield``'s longitudinal action (a fraction of ``ReferenceConfig.accel_max`` behind the
-        plan) [-].
-    """
-
-    lookahead_m: float = 150.0
-    kappa_min: float = 0.004
-    inside_fraction: float = 0.8
-    block_range_m: float = 30.0
-    yield_brake: float = -0.25
-
-
-def _usable(track, s, vp, ref_cfg):
-    c = track_lib.interp(track, s)
-    half = 0.5 * vp.width + ref_cfg.edge_margin
-    return c["w_left"] - half, c["w_right"] - half
-
-
-def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig = ScriptConfig()) -> dict:
-    """The scripted controllers' actions (:func:`jaxrace.references.action_dim`,) of one lane, for the
-    residual mapping (a paper-mapping env gets ``zero`` only, the others are the same zeros)."""
-    mcfg, rcfg, vp = env_cfg.ego_mpc, env_cfg.refs, env_cfg.ego_vehicle
-    npts = mcfg.num_refs
+def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig | None = None) -> dict:
+    """The scripted controllers' actions (:func:`jaxrace.references.action_dim`,) of one lane
+    (:func:`jaxrace.scripted.actions` on the ego's shifted plan), plus ``benchmark`` and ``gate0`` (zeros); a
+    paper-mapping env gets zeros for every controller but ``zero``."""
+    mcfg, rcfg = env_cfg.ego_mpc, env_cfg.refs
     n = references.action_dim(mcfg, rcfg)
     zeros = jnp.zeros(n, jnp.float32)
-    open_gate = zeros.at[-1].set(1.0) if rcfg.gated else zeros
-    out = {"benchmark": zeros, "gate0": zeros, "zero": open_gate}
-    if not rcfg.gated:
-        out["hold_inside"] = out["yield"] = out["block"] = zeros
+    out = {"benchmark": zeros, "gate0": zeros}
+    if not rcfg.gated or rcfg.mapping != "residual":
+        out["zero"] = zeros.at[-1].set(1.0) if rcfg.gated else zeros
+        out.update({k: zeros for k in scripted.STRATEGIES if k != "zero"})
         return out
-    track = race.track
-    nominal = references.plan_nominal(track, race.ego.X_warm, race.ego.s_warm, fr_e["s"], mcfg)
-    wl, wr = _usable(track, nominal["s"], vp, rcfg)
-
-    def lateral(target):
-        return jnp.clip((target - nominal["d"]) / rcfg.dd_max, -1.0, 1.0)
-
-    ds = jnp.linspace(0.0, 1.0, 151) * scfg.lookahead_m
-    kappa = track_lib.interp(track, fr_e["s"] + ds)["kappa"]
-    peak = kappa[jnp.argmax(jnp.abs(kappa))]
-    sign = jnp.where(jnp.abs(peak) > scfg.kappa_min, jnp.sign(peak), 0.0)
-    inside = jnp.where(sign > 0, scfg.inside_fraction * wl, -scfg.inside_fraction * wr)
-    inside = jnp.where(sign == 0, nominal["d"], inside)
-    hold = jnp.concatenate([jnp.zeros(npts), lateral(inside), jnp.ones(1)])
-    away = jnp.where(fr_o["d"] > fr_e["d"], -1.0, 1.0)  # the side away from the attacker
-    aside = jnp.where(away > 0, scfg.inside_fraction * wl, -scfg.inside_fraction * wr)
-    yld = jnp.concatenate([jnp.full(npts, scfg.yield_brake), lateral(aside), jnp.ones(1)])
-    gap = track_lib.delta_s(track, fr_e["s"], fr_o["s"])  # > 0: the opponent is behind
-    near = ((gap > 0) & (gap < scfg.block_range_m)).astype(jnp.float32)
-    cover = jnp.clip(fr_o["d"], -wr, wl)
-    blk = jnp.concatenate([jnp.zeros(npts), lateral(cover), near[None]])
-    out["hold_inside"], out["yield"] = hold.astype(jnp.float32), yld.astype(jnp.float32)
-    out["block"] = blk.astype(jnp.float32)
+    out.update(
+        scripted.actions(
+            race.track, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, mcfg, rcfg, env_cfg.ego_vehicle, scfg
+        )
+    )
     return out
 
 
