@@ -251,7 +251,7 @@ def run_duel(
       (T+1,) unwrapped progress [m]; ``d_ego``, ``d_opp``, ``wl_ego``, ``wr_ego``, ``wl_opp``, ``wr_opp``
       (T+1,) [m]; ``u_ego``, ``u_opp`` (T, 2); ``plan_ego``, ``plan_opp`` (T, N+1, 2) planned XY [m];
       ``ref_xy`` (T, N_p, 2) (NaN without references); ``ref_sd`` (T, N_p, 2); ``solve_ms_*``, ``cpu_ms_*``,
-      ``iters_*`` (T,), ``fallback_*``, ``success_*``, ``partial_*`` (T,) bool, ``init_*`` (T,) bool (the
+      ``iters_*`` (T,), ``fallback_*``, ``success_*``, ``partial_*``, ``guided_failed_ego`` (T,) bool, ``init_*`` (T,) bool (the
       initialisation solve of step 0), ``opp_choice`` (T,) (0 follow, +-1 passing side), ``status_*`` lists.
     """
     sim.check(cars.cfg_ego, cars.cfg_opp)
@@ -261,6 +261,8 @@ def run_duel(
     npts = cars.cfg_ego.num_refs
     x_e, x_o = start_states(track, start_s, cars.vp_ego, cars.vp_opp, start)
     ego = planner_lib.Planner(cars.ocp_ego, track)
+    ref_cfg = getattr(controller, "ref_cfg", None)
+    two_stage = bool(ref_cfg is not None and ref_cfg.two_stage)
     opp = opponent_lib.Opponent(cars.ocp_opp, track, cars.opp_cfg)
     preview = opp.preview_steps
     u_e, u_o = np.zeros(2), np.zeros(2)
@@ -303,6 +305,7 @@ def run_duel(
             "success_opp",
             "partial_ego",
             "partial_opp",
+            "guided_failed_ego",
             "status_ego",
             "status_opp",
             "opp_choice",
@@ -322,19 +325,28 @@ def run_duel(
     record_state()
     for t in range(T):
         # --- ego: references, then its MPC against the opponent's constant-speed prediction ---
-        refs = controller.references(x_e, fr_e, fr_o, ego.warm_plan(x_e))
-        lambda_ref = 0.0 if refs is None else controller.lambda_ref
-        if refs is None:
-            ref = np.zeros((npts, mpc.REF_DIM))
-            ref_xy = np.full((npts, 2), np.nan)
-            ref_sd = np.full((npts, 2), np.nan)
-        else:
-            ref = refs["ref"]
-            ref_xy = ref[:, :2]
-            ref_sd = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
         fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
         other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
-        sol_e = ego.step(x_e, u_e, other_e, ref, lambda_ref)
+        shown = {"ref_xy": np.full((npts, 2), np.nan), "ref_sd": np.full((npts, 2), np.nan)}
+
+        def points(plan, x_e=x_e, fr_e=fr_e, fr_o=fr_o, s_e=s_e, shown=shown):
+            refs = controller.references(x_e, fr_e, fr_o, plan)
+            if refs is None:
+                return None
+            shown["ref_xy"] = refs["ref"][:, :2]
+            shown["ref_sd"] = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
+            return refs["ref"], controller.lambda_ref
+
+        if two_stage:
+            # The benchmark first; the points are offsets from its solution (ReferenceConfig.nominal).
+            sol_e = ego.step(
+                x_e, u_e, other_e, np.zeros((npts, mpc.REF_DIM)), 0.0, guide=lambda X, s: points((X, s))
+            )
+        else:
+            g = points(ego.warm_plan(x_e))
+            ref, lambda_ref = g if g is not None else (np.zeros((npts, mpc.REF_DIM)), 0.0)
+            sol_e = ego.step(x_e, u_e, other_e, ref, lambda_ref)
+        ref_xy, ref_sd = shown["ref_xy"], shown["ref_sd"]
         # --- opponent: its MPC against the ego's latest plan (1.0 s preview) ---
         other_o = np.asarray(
             mpc.with_activity(
@@ -360,6 +372,7 @@ def run_duel(
             steprec[f"success_{tag}"].append(sol.success)
             steprec[f"partial_{tag}"].append(sol.partial)
             steprec[f"status_{tag}"].append(sol.status)
+        steprec["guided_failed_ego"].append(sol_e.guided_failed)
         steprec["ref_xy"].append(ref_xy)
         steprec["ref_sd"].append(ref_sd)
         steprec["opp_choice"].append(info["choice"])
@@ -583,6 +596,8 @@ def run_task(task: dict, progress=None) -> dict:
     # steps that applied the last iterate of an out-of-budget solve (Solution.partial; not fallbacks)
     summary["partial"] = int(np.sum(rec["partial_ego"]))
     summary["partial_opponent"] = int(np.sum(rec["partial_opp"]))
+    # two-stage steps whose guided solve failed, the benchmark solution applied (Solution.guided_failed)
+    summary["guided_failed"] = int(np.sum(rec["guided_failed_ego"]))
     summary["mean_iters"] = float(np.mean(rec["iters_ego"][1:]))
     summary["mean_iters_opponent"] = float(np.mean(rec["iters_opp"][1:]))
     summary["cpu_ms"] = _stats(rec["cpu_ms_ego"][1:])

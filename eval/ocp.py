@@ -230,6 +230,8 @@ class Solution:
       guess: primal-dual point to warm-start the next solve from (before shifting): the solution, or on a
         failure IPOPT's last finite iterate (applied only when ``partial``).
       has_plan: ``X, U`` is an optimal (possibly shifted) plan; False while only the neutral input exists.
+      guided_failed: (a two-stage step, :meth:`eval.planner.Planner.step` with ``guide``) the guided solve
+        failed and the benchmark solution of the same step is applied (not a fallback: that plan is new).
     """
 
     X: np.ndarray
@@ -246,6 +248,7 @@ class Solution:
     has_plan: bool = True
     partial: bool = False
     violation: float = float("nan")
+    guided_failed: bool = False
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -148,7 +148,7 @@ class Planner:
         warm = self._shifted_guess(np.asarray(x0, np.float64))
         return np.asarray(warm.X), np.asarray(warm.s_bar)
 
-    def step(self, x0, u_prev, other, ref, lambda_ref: float | None = None) -> Solution:
+    def step(self, x0, u_prev, other, ref, lambda_ref: float | None = None, guide=None) -> Solution:
         """One MPC step from state ``x0`` (8,); ``Solution.U[0]`` is the input to apply.
 
         Args:
@@ -156,6 +156,12 @@ class Planner:
           other: the other car's predicted pose per node (N+1, 4).
           ref: reference points (N_p, 5) (inactive rows for the benchmark).
           lambda_ref: J_ref weight (None: ``cfg.lambda_ref``).
+          guide: a two-stage step (:attr:`jaxrace.references.ReferenceConfig.nominal` ``"solution"``):
+            ``ref`` and ``lambda_ref`` are the benchmark's (J_ref off), and once its solve has a new plan,
+            ``guide(X (N+1, 8), s (N+1,)) -> (ref, lambda_ref) or None`` gives the points offset from it; the
+            step then solves again from the benchmark solution (primal and dual) with them. None (a closed
+            gate) keeps the benchmark solution. Times and iterations are the two solves' sums; a failed
+            guided solve applies the benchmark solution (:attr:`Solution.guided_failed`).
         """
         x0 = np.asarray(x0, np.float64)
         init = self.num_steps == 0
@@ -194,6 +200,8 @@ class Planner:
             if not sol2.success:
                 sol2 = dataclasses.replace(sol, solve_ms=sol2.solve_ms, cpu_ms=sol2.cpu_ms, iters=sol2.iters)
             sol = sol2
+        if guide is not None and (sol.success or sol.partial):
+            sol = self._guided(sol, params, guide)
         self.num_steps += 1
         self.num_fallbacks += int(sol.fallback)
         if sol.success or sol.partial:
@@ -210,3 +218,19 @@ class Planner:
                 dataclasses.replace(self.guess, X=sol.X, U=sol.U) if self.guess is not None else sol.guess
             )
         return sol
+
+    def _guided(self, sol: Solution, params, guide) -> Solution:
+        """The second solve of a two-stage step, from the benchmark solution ``sol`` (see :meth:`step`)."""
+        g = guide(sol.X, sol.lin[:, 4])
+        if g is None:
+            return sol
+        ref, lam = g
+        params2 = dataclasses.replace(params, ref=np.asarray(ref, np.float64))
+        sol2 = self.ocp.solve(params2, sol.guess, lam, fallback_plan=(sol.X, sol.U))
+        total = {"solve_ms": sol.solve_ms + sol2.solve_ms, "cpu_ms": sol.cpu_ms + sol2.cpu_ms}
+        total["iters"] = sol.iters + sol2.iters
+        if sol2.success or sol2.partial:
+            return dataclasses.replace(sol2, **total)
+        return dataclasses.replace(
+            sol, **total, guided_failed=True, status=f"{sol.status}/guided:{sol2.status}"
+        )

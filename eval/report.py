@@ -260,8 +260,12 @@ def table_md(summary: dict) -> str:
                 steps = sum(r.get("steps", 0) for r in rows)
                 ego = _count_share(sum(r["partial"] for r in rows), steps)
                 opp = _count_share(sum(r.get("partial_opponent", 0) for r in rows), steps)
+                guided = ""
+                if any(r.get("guided_failed", 0) for r in rows):
+                    n_g = _count_share(sum(r.get("guided_failed", 0) for r in rows), steps)
+                    guided = f"; guided solves failed (the benchmark solution applied) {n_g}"
                 lines.append(
-                    f"- {CTRL_LABEL.get(c, c)}: timed-out iterates applied, ego {ego}, opponent {opp}."
+                    f"- {CTRL_LABEL.get(c, c)}: timed-out iterates applied, ego {ego}, opponent {opp}{guided}."
                 )
         lines += ["", "Why the solves fell back, over all runs (the status of each fallback step):", ""]
     for c in ctrls:

@@ -127,12 +127,14 @@ def diff(a, b, prefix: str = "") -> list[str]:
 # What a field added since a policy file or checkpoint record was written meant when it was written: records
 # without ``refs.mapping`` were trained with the paper's mapping, without ``reward.kind`` with its reward,
 # without ``reward.opp_contact_penalty`` they blamed the ego for every contact, and without
-# ``refs.gate_threshold`` the gate opened from a raw action of 0.
+# ``refs.gate_threshold`` the gate opened from a raw action of 0, and without ``refs.nominal`` the residual
+# points were offsets from the shifted previous plan.
 LEGACY_VALUES = {
     ("refs", "mapping"): "paper",
     ("reward", "kind"): "paper",
     ("reward", "opp_contact_penalty"): 20.0,
     ("refs", "gate_threshold"): 0.0,
+    ("refs", "nominal"): "plan",
 }
 
 

@@ -587,10 +587,29 @@ class RaceEnv(brax_base.Env):
                 j += 1
         lams = [c.lam_warm for c in cars]
 
+        two = cfg.refs.two_stage
+        p_bench = p_e.replace(ref=p_e.ref.at[:, 4].set(0.0))  # stage 1 of a two-stage ego: J_ref off
+
+        def guided(X_nom):
+            """The ego's problem with the points offset from its benchmark solution ``X_nom``."""
+            with jax.named_scope("problem_setup"):
+                refs = references.references_for(
+                    action, fr_e, track, X_nom, p_e.lin[:, 4], cfg.ego_mpc, cfg.refs, cfg.ego_vehicle
+                )
+                ref = refs["ref"].astype(p_e.ref.dtype)
+                return ref.at[:, 4].multiply(jnp.asarray(jref_scale, ref.dtype))
+
         if not self._fusable():
-            sol_e = self._solve(p_e, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
-            U_e = jnp.where(sol_e.finite, sol_e.U, ego.U_warm)
-            X_e = jnp.where(sol_e.finite, sol_e.X, ego.X_warm)
+            U0, X0, lam0 = ego.U_warm, ego.X_warm, ego.lam_warm
+            if two:
+                sol_b = self._solve(p_bench, U0, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, lam0)
+                U0 = jnp.where(sol_b.finite, sol_b.U, U0)
+                X0 = jnp.where(sol_b.finite, sol_b.X, X0)
+                lam0 = jnp.where(sol_b.finite, sol_b.multipliers, lam0)
+                p_e = p_e.replace(ref=guided(X0))
+            sol_e = self._solve(p_e, U0, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, lam0)
+            U_e = jnp.where(sol_e.finite, sol_e.U, U0)
+            X_e = jnp.where(sol_e.finite, sol_e.X, X0)
             cands = []
             for on, side, car in zip(attack_flags, sides, cars):
                 with jax.named_scope("problem_setup"):
@@ -606,41 +625,51 @@ class RaceEnv(brax_base.Env):
             return (p_e, sol_e, U_e, X_e), opp_out, cands
 
         mcfg = cfg.ego_mpc
-        n_cars = 1 + len(attack_flags)
+        n_ego = 2 if two else 1  # a two-stage ego: its benchmark solve, then the guided one from it
+        n_cars = n_ego + len(attack_flags)
         stack = lambda *trees: jax.tree_util.tree_map(
             lambda *v: jnp.stack([jnp.asarray(a) for a in v]), *trees
         )  # noqa: E731
         xs = (
             jnp.arange(n_cars),
-            stack(ego, *cars),
-            stack(cfg.ego_vehicle, *([cfg.opp_vehicle] * len(attack_flags))),
-            jnp.stack([jnp.asarray(False), *attack_flags]),
-            jnp.stack([side_h, *sides]),
+            stack(*([ego] * n_ego), *cars),
+            stack(*([cfg.ego_vehicle] * n_ego), *([cfg.opp_vehicle] * len(attack_flags))),
+            jnp.stack([jnp.asarray(False)] * n_ego + list(attack_flags)),
+            jnp.stack([side_h] * n_ego + list(sides)),
         )
+        p_first = p_bench if two else p_e
 
-        def one(ego_plan, inp):
+        def one(carry, inp):
+            ego_plan, ego_U, ego_lam = carry
             i, car, vp, on, side = inp
+            is_ego = i < n_ego
             with jax.named_scope("problem_setup"):
                 preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
-                other = jnp.where(i == 0, p_e.other, mpc.with_activity(preview))
+                other = jnp.where(is_ego, p_e.other, mpc.with_activity(preview))
                 ref_o = duel.opponent_references(track, preview, on, side, oc.passing, mcfg, vp)
-                ref = jnp.where(i == 0, p_e.ref, ref_o.astype(p_e.ref.dtype))
-                lam = jnp.where(i == 0, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
+                ref_e = jnp.where(i == 0, p_first.ref, guided(ego_plan)) if two else p_e.ref
+                ref = jnp.where(is_ego, ref_e, ref_o.astype(p_e.ref.dtype))
+                lam = jnp.where(is_ego, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
                 lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
-                lin = jnp.where(i == 0, p_e.lin, lin_o)
-                v_term = jnp.where(i == 0, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
+                lin = jnp.where(is_ego, p_e.lin, lin_o)
+                v_term = jnp.where(is_ego, p_e.v_term, v_term_o.astype(p_e.v_term.dtype))
                 params = duel.car_problem(
                     track, car.x, car.u_prev, None, None, other, ref, lam, vp, mcfg, frames=(lin, v_term)
                 )
-            sol = self._solve(params, car.U_warm, vp, mcfg, cfg.ego_solver, car.lam_warm)
-            U = jnp.where(sol.finite, sol.U, car.U_warm)
-            X = jnp.where(sol.finite, sol.X, car.X_warm)
-            return jnp.where(i == 0, X, ego_plan), (params, sol, U, X)
+            U0 = jnp.where(i == 1, ego_U, car.U_warm) if two else car.U_warm
+            lam0 = jnp.where(i == 1, ego_lam, car.lam_warm) if two else car.lam_warm
+            X0 = jnp.where(i == 1, ego_plan, car.X_warm) if two else car.X_warm
+            sol = self._solve(params, U0, vp, mcfg, cfg.ego_solver, lam0)
+            U = jnp.where(sol.finite, sol.U, U0)
+            X = jnp.where(sol.finite, sol.X, X0)
+            lam_out = jnp.where(sol.finite, sol.multipliers, lam0)
+            new = tuple(jnp.where(is_ego, a, b) for a, b in zip((X, U, lam_out), carry))
+            return new, (params, sol, U, X)
 
-        _, out = jax.lax.scan(one, ego.X_warm, xs)
+        _, out = jax.lax.scan(one, (ego.X_warm, ego.U_warm, ego.lam_warm), xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
-        cands = [pick(out, i) for i in range(1, n_cars)]
-        return pick(out, 0), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams), cands
+        cands = [pick(out, i) for i in range(n_ego, n_cars)]
+        return pick(out, n_ego - 1), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams), cands
 
     def _choose(self, cands, vp, mpc_cfg, solver_cfg, lams=None):
         """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has

@@ -6,13 +6,24 @@ One mapping, used by the training env and by ``eval``'s policy controllers alike
 **``residual``** (default): the points are offsets from the ego MPC's own plan, and a gate scales J_ref::
 
     mu_t = [ds_1 .. ds_Np, dd_1 .. dd_Np, g_raw] in [-1, 1]^(2 N_p + 1)         (SAC's tanh-squashed action)
-    (s_bar_i, d_bar_i) = Frenet point of the shifted previous plan at node k_i      (what the MPC would do)
+    (s_bar_i, d_bar_i) = Frenet point of the nominal plan at node k_i              (what the MPC would do)
     s_i = s_bar_i + 0.5 accel_max t_i^2 ds_i,   t_i = k_i dt                        (at most accel_max of
                                                                                       extra braking/driving)
     d_i = clip(d_bar_i + dd_max dd_i, track limits)
     g   = clip((g_raw - tau) / (1 - tau), 0, 1)                                     (the gate, tau =
                                                                                       gate_threshold)
     R   = {(s_i, d_i, w_i g)}
+
+The nominal plan (:attr:`ReferenceConfig.nominal`) is ``"solution"`` (default): this step's solution of the
+benchmark problem (J_ref off), solved first; the ego then solves again from it with J_ref on. J_ref is a
+quadratic that vanishes with its gradient at the nominal, so with ``mu = 0`` the benchmark's optimum is a KKT
+point of the guided problem too: action 0 *is* the benchmark (up to the solver's tolerance; a solver stopped
+early takes one more regularised step), and every action is an offset from what the MPC would do now. Points
+are clipped to the usable width and the reachable arc length only as far as they go beyond the nominal's own,
+so the clip never moves a point off an action-0 nominal. ``"plan"``: the shifted previous plan (one solve per
+step; the policies trained before ``"solution"`` existed). There J_ref anchors the new plan to the old one, so
+the plan changes slowly: measured in the training world, action 0 with the gate open is passed 5 s sooner than
+the benchmark.
 
 ``mu = 0`` with ``g = 1`` asks for the plan the MPC already holds; ``g = 0`` switches J_ref off, which is the
 benchmark problem exactly (``eval`` then solves with ``lambda_ref = 0`` and no points; the env multiplies
@@ -49,6 +60,7 @@ from jaxrace import mpc, vehicle
 from jaxrace import track as track_lib
 
 MAPPINGS = ("residual", "paper")
+NOMINALS = ("solution", "plan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +79,9 @@ class ReferenceConfig:
       pace_floor: (paper) smallest speed of the nominal nodes ``s_bar_i`` [m/s].
       gate_threshold: (residual) the gate's knee ``tau`` in [0, 1): the raw gate action at and below which
         J_ref is off (module docstring).
+      nominal: (residual) what the offsets are taken from (:data:`NOMINALS`, module docstring):
+        ``"solution"``, this step's benchmark solution (two ego solves per step), or ``"plan"``, the shifted
+        previous plan (one solve).
     """
 
     mapping: str = "residual"
@@ -77,11 +92,16 @@ class ReferenceConfig:
     min_ahead: float = 2.0
     pace_floor: float = 10.0
     gate_threshold: float = 0.5
+    nominal: str = "solution"
 
     def __post_init__(self):
         if self.mapping not in MAPPINGS:
             raise ValueError(
                 f"ReferenceConfig.mapping={self.mapping!r}; expected one of {', '.join(MAPPINGS)}"
+            )
+        if self.nominal not in NOMINALS:
+            raise ValueError(
+                f"ReferenceConfig.nominal={self.nominal!r}; expected one of {', '.join(NOMINALS)}"
             )
         if not self.accel_max > 0:
             raise ValueError(f"ReferenceConfig.accel_max must be > 0 m/s^2, got {self.accel_max}")
@@ -100,6 +120,11 @@ class ReferenceConfig:
         """Whether the action carries a gate (the last entry)."""
         return self.mapping == "residual"
 
+    @property
+    def two_stage(self) -> bool:
+        """Whether the ego solves the benchmark first and offsets the points from its solution."""
+        return self.mapping == "residual" and self.nominal == "solution"
+
 
 def action_dim(mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig | None = None) -> int:
     """Size of the policy action: 2 N_p, plus the gate for the residual mapping."""
@@ -116,11 +141,14 @@ def gate(action, mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig):
     return jnp.clip((a[..., 2 * mpc_cfg.num_refs] - tau) / (1.0 - tau), 0.0, 1.0)
 
 
-def plan_nominal(track: track_lib.Track, X_plan, s_plan, ego_s, mpc_cfg: mpc.MPCConfig) -> dict:
+def plan_nominal(
+    track: track_lib.Track, X_plan, s_plan, ego_s, mpc_cfg: mpc.MPCConfig, shifted: bool = True
+) -> dict:
     """The residual mapping's nominal points: the Frenet coordinates of a plan (N+1, >= 2) at the reference
     nodes, ``s`` unwrapped ahead of ``ego_s`` [m] and ``d`` [m]. ``s_plan`` (N+1,) seeds the windowed
-    projection. The plan is the *shifted* previous one, whose last node repeats: a reference at node N is
-    extrapolated by the plan's last interval so that it does not ask the car to lose 0.1 s of progress."""
+    projection. A ``shifted`` plan is the previous one shifted by a node, whose last node repeats: a reference
+    at node N is extrapolated by the plan's last interval so that it does not ask the car to lose 0.1 s of
+    progress. This step's own solution (``shifted=False``) is taken as it is."""
     N = mpc_cfg.horizon
     nodes = jnp.asarray(mpc_cfg.ref_nodes)
     X_plan = jnp.asarray(X_plan)
@@ -135,7 +163,7 @@ def plan_nominal(track: track_lib.Track, X_plan, s_plan, ego_s, mpc_cfg: mpc.MPC
     s_rel = track_lib.delta_s(track, s_p, ego_s)
     last_step = jnp.maximum(s_rel[-1] - s_rel[-2], 0.0)
     npts = mpc_cfg.num_refs
-    s_nom = s_rel[:npts] + jnp.where(nodes == N, last_step, 0.0)
+    s_nom = s_rel[:npts] + (jnp.where(nodes == N, last_step, 0.0) if shifted else 0.0)
     return {"s": ego_s + s_nom, "d": d_p[:npts]}
 
 
@@ -180,14 +208,23 @@ def action_to_references(
         s_ref = s_nominal + ref_cfg.ds_max * a[:npts]
         d_base = ego_frenet["d"]
     reach = jnp.maximum(ref_cfg.min_ahead, mpc_cfg.v_min * t)  # what the speed bound covers by node k_i
-    s_ref = jnp.maximum(s_ref, ego_frenet["s"] + reach)
+    s_floor = ego_frenet["s"] + reach
+    exact = ref_cfg.two_stage  # never clip a point beyond where the nominal itself lies
+    if exact:
+        s_floor = jnp.minimum(s_floor, nominal["s"])
+    s_ref = jnp.maximum(s_ref, s_floor)
     if ref_cfg.mapping == "residual":
         # Never backwards: s_i - v_min t_i is non-decreasing along the set.
         lead = s_ref - mpc_cfg.v_min * t
-        s_ref = jax.lax.cummax(lead, axis=lead.ndim - 1) + mpc_cfg.v_min * t
+        s_mono = jax.lax.cummax(lead, axis=lead.ndim - 1) + mpc_cfg.v_min * t
+        # ... unless the nominal itself is slower than v_min there (two-stage: action 0 stays on it).
+        s_ref = jnp.minimum(s_mono, jnp.maximum(s_ref, nominal["s"])) if exact else s_mono
     c = track_lib.interp(track, s_ref)
     half = 0.5 * vp.width + ref_cfg.edge_margin
-    d_ref = jnp.clip(d_base + ref_cfg.dd_max * a[npts : 2 * npts], -(c["w_right"] - half), c["w_left"] - half)
+    d_lo, d_hi = -(c["w_right"] - half), c["w_left"] - half
+    if exact:
+        d_lo, d_hi = jnp.minimum(d_lo, d_base), jnp.maximum(d_hi, d_base)
+    d_ref = jnp.clip(d_base + ref_cfg.dd_max * a[npts : 2 * npts], d_lo, d_hi)
     x, y = track_lib.frenet_to_cartesian(track, s_ref, d_ref)
     g = gate(a, mpc_cfg, ref_cfg)
     ones = jnp.ones_like(x)
@@ -205,11 +242,14 @@ def references_for(
     ref_cfg: ReferenceConfig,
     vp: vehicle.VehicleParams,
 ) -> dict:
-    """:func:`action_to_references` of the ego whose shifted previous plan is ``X_plan`` (N+1, 8) with arc
-    lengths ``s_plan`` (N+1,): the one call of the training env and of ``eval``'s policy controllers."""
+    """:func:`action_to_references` of the ego whose nominal plan is ``X_plan`` (N+1, 8) with arc lengths
+    ``s_plan`` (N+1,): the shifted previous plan or this step's benchmark solution, as
+    :attr:`ReferenceConfig.nominal` says. The one call of the training env and of ``eval``'s controllers."""
     nominal = None
     if ref_cfg.mapping == "residual":
-        nominal = plan_nominal(track, X_plan, s_plan, ego_frenet["s"], mpc_cfg)
+        nominal = plan_nominal(
+            track, X_plan, s_plan, ego_frenet["s"], mpc_cfg, shifted=ref_cfg.nominal == "plan"
+        )
     return action_to_references(action, ego_frenet, track, mpc_cfg, ref_cfg, vp, nominal)
 
 

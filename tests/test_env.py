@@ -590,12 +590,13 @@ def test_shared_wiring_matches_references_module(env):
     fr_o = track_lib.frenet_state(tr, race.opp.x)
     a = jnp.array([0.5, -0.5, 0.2, -0.8, 0.6])
     cfg = env.cfg
+    plan_refs = dataclasses.replace(cfg.refs, nominal="plan")
     params, refs = duel.ego_problem(
-        tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs,
+        tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, plan_refs,
         cfg.ego_vehicle,
     )  # fmt: skip
     nominal = references.plan_nominal(tr, race.ego.X_warm, race.ego.s_warm, fr_e["s"], cfg.ego_mpc)
-    direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle, nominal)
+    direct = references.action_to_references(a, fr_e, tr, cfg.ego_mpc, plan_refs, cfg.ego_vehicle, nominal)
     np.testing.assert_allclose(np.asarray(params.ref), np.asarray(direct["ref"]), rtol=1e-6)
     # The gate weighs every point: raw 0.6 above the knee 0.5 -> g = 0.1 / 0.5.
     np.testing.assert_allclose(np.asarray(params.ref[:, 3]), 0.2, rtol=1e-5)
@@ -607,6 +608,39 @@ def test_shared_wiring_matches_references_module(env):
     assert 0.0 < float(v_term) <= float(cfg.ego_vehicle.v_max)
     assert params.other.shape == (cfg.ego_mpc.horizon + 1, mpc.OTHER_DIM)
     assert float(jnp.min(params.other[:, 3])) == 1.0
+
+
+def test_two_stage_ego_offsets_its_points_from_its_benchmark_solution(env):
+    """With the default nominal (``ReferenceConfig.nominal = "solution"``) the ego solves the benchmark first,
+    then the guided problem whose points are :func:`jaxrace.references.references_for` of that solution; the
+    guided solve starts from it. The benchmark (``jref_scale`` 0) solves twice with the points inactive."""
+    cfg = env.cfg
+    assert cfg.refs.two_stage and env._fusable()
+    race = handmade_state(env, 100.0, 1.0, 90.0, -1.0).info["race"]
+    tr = race.track
+    fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
+    a = jnp.array([0.5, -0.5, 0.2, -0.8, 0.9])
+    (p_e, sol_e, U_e, X_e), _, _ = env._plan(tr, race.ego, race.opp, fr_e, fr_o, a)
+    p1, _ = duel.ego_problem(
+        tr, race.ego.x, race.ego.u_prev, race.ego.X_warm, race.ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs,
+        cfg.ego_vehicle,
+    )  # fmt: skip
+    p1 = p1.replace(ref=p1.ref.at[:, 4].set(0.0))
+    sol1 = standin_solve(p1, race.ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, race.ego.lam_warm)
+    want = references.references_for(
+        a, fr_e, tr, sol1.X, p1.lin[:, 4], cfg.ego_mpc, cfg.refs, cfg.ego_vehicle
+    )["ref"]
+    np.testing.assert_allclose(np.asarray(p_e.ref), np.asarray(want), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(p_e.ref[:, 3]), 0.8, rtol=1e-5)  # the gate
+    np.testing.assert_allclose(np.asarray(p_e.lin), np.asarray(p1.lin))
+    # The points sit on stage 1's solution (the lane-keeping stand-in), not on the shifted previous plan.
+    plan_pts = references.references_for(
+        a, fr_e, tr, race.ego.X_warm, race.ego.s_warm, cfg.ego_mpc, dataclasses.replace(cfg.refs, nominal="plan"),
+        cfg.ego_vehicle,
+    )["ref"]  # fmt: skip
+    assert np.abs(np.asarray(plan_pts[:, :2]) - np.asarray(p_e.ref[:, :2])).max() > 1e-3
+    (p_b, _, _, _), _, _ = env._plan(tr, race.ego, race.opp, fr_e, fr_o, a, jnp.float32(0.0))
+    np.testing.assert_array_equal(np.asarray(p_b.ref[:, 4]), 0.0)
 
 
 @pytest.mark.slow  # ~60 s of compiling a second env step on 2 cores

@@ -316,24 +316,38 @@ def test_fallback_statuses_and_timed_out_iterates_are_counted_per_run_and_report
     )
 
 
-def test_gate0_is_the_benchmark_bit_for_bit_and_zero_is_not():
+def test_gate0_is_the_benchmark_bit_for_bit_and_zero_is_next_to_it():
     """``gate0`` runs the committed policy and closes its gate: the ego must solve the benchmark's NLP with
     the benchmark's parameters at every step, so without time limits the two runs are identical to the bit.
-    ``zero`` (points on the ego's own shifted plan, the gate open) is a different controller."""
+    ``zero`` (action 0, the gate open) solves the benchmark, then again with J_ref's points on that solution:
+    J_ref and its gradient vanish there, so the guided solve stays at the benchmark's optimum up to IPOPT's
+    tolerance. With the points on the shifted previous plan instead (the policies' older nominal), J_ref
+    anchors the plan to the old one and the run departs from the benchmark's."""
+    from jaxrace import references
+
     with jax.enable_x64(True):
         track = trackio.load("thunderhill_west")
         seg = {g.id: g for g in trackio.load_segments("thunderhill_west")}[7]
         cars = closed_loop.build_cars(track, DETERMINISTIC)
         sim = closed_loop.SimConfig(duration_s=0.5)
-        runs = {
-            name: closed_loop.run_duel(cars, closed_loop.make_controller(name, cars), seg.start_s, sim)
-            for name in ("benchmark", "gate0", "zero")
-        }
+        ctrls = {name: closed_loop.make_controller(name, cars) for name in ("benchmark", "gate0", "zero")}
+        ctrls["zero_plan"] = controllers.FixedAction(
+            "zero_plan", track, cars.vp_ego, cars.cfg_ego, ref_cfg=references.ReferenceConfig(nominal="plan")
+        )
+        runs = {name: closed_loop.run_duel(cars, c, seg.start_s, sim) for name, c in ctrls.items()}
     for key in ("x_ego", "x_opp", "u_ego", "u_opp", "plan_ego", "iters_ego", "iters_opp"):
         assert np.array_equal(runs["benchmark"][key], runs["gate0"][key]), key
     assert np.all(np.isnan(runs["gate0"]["ref_xy"]))  # no points reach the solver
-    assert np.all(np.isfinite(runs["zero"]["ref_xy"]))
-    assert not np.array_equal(runs["benchmark"]["u_ego"], runs["zero"]["u_ego"])
+    zero, bench = runs["zero"], runs["benchmark"]
+    assert np.all(np.isfinite(zero["ref_xy"]))
+    assert np.all(zero["iters_ego"][1:] > bench["iters_ego"][1:])  # two solves per step
+    assert not np.any(zero["guided_failed_ego"])
+    assert np.abs(zero["x_ego"][:, :2] - bench["x_ego"][:, :2]).max() < 0.01  # [m], after 0.5 s
+    plan = runs["zero_plan"]
+    assert (
+        np.abs(plan["x_ego"][:, :2] - bench["x_ego"][:, :2]).max()
+        > 10 * np.abs(zero["x_ego"][:, :2] - bench["x_ego"][:, :2]).max()
+    )
 
 
 def test_the_loop_refuses_an_mpc_planning_with_another_interval():

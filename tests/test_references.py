@@ -13,7 +13,9 @@ from jaxrace import track as track_lib
 VP = vehicle.ego_params()
 CFG = mpc.ego_config()  # ref_nodes (10, 20, 30), dt 0.1 s: t_i = 1, 2, 3 s; v_min 3 m/s
 REFS = references.ReferenceConfig(mapping="paper")  # ds_max 25 m, dd_max 6 m, min_ahead 2 m, pace_floor 10
-RESIDUAL = references.ReferenceConfig()  # accel_max 10 m/s^2: shifts 5, 20, 45 m at t = 1, 2, 3 s
+# accel_max 10 m/s^2: shifts 5, 20, 45 m at t = 1, 2, 3 s; offsets from the shifted previous plan
+RESIDUAL = references.ReferenceConfig(nominal="plan")
+SOLUTION = references.ReferenceConfig()  # the default: offsets from this step's benchmark solution
 T = np.asarray(CFG.ref_nodes) * CFG.dt
 
 
@@ -158,3 +160,57 @@ def test_residual_nominal_is_unwrapped_across_the_finish_line():
     a[-1] = 1.0
     out = _residual(a, track=ring, s_e=s_e, v=20.0, d=0.0)
     np.testing.assert_allclose(out["s"], s_e + 20.0 * T, atol=0.05)  # beyond L, continuous
+
+
+# ---- the two-stage nominal: offsets from this step's benchmark solution ----------------------------------
+
+
+def _solution(action, d=1.0, v=20.0, s_e=100.0, half_width=6.0):
+    """The mapping of ``action`` about a solution at constant Frenet speed ``v`` on offset ``d`` from the
+    ego's arc length ``s_e`` (node k is k steps from now, no repeated node)."""
+    x = np.linspace(0.0, 800.0, 801)
+    w = np.full_like(x, half_width)
+    track = track_lib.from_centerline(x, np.zeros_like(x), w, w, closed=False, name="straight")
+    s = s_e + v * CFG.dt * np.arange(CFG.horizon + 1)
+    xs, ys = track_lib.frenet_to_cartesian(track, jnp.asarray(s), jnp.full(s.shape, d))
+    X = np.zeros((CFG.horizon + 1, vehicle.STATE_DIM))
+    X[:, 0], X[:, 1], X[:, 3] = np.asarray(xs), np.asarray(ys), v
+    fr = {"s": jnp.asarray(s_e), "d": jnp.asarray(d), "v_s": jnp.asarray(v)}
+    out = references.references_for(jnp.asarray(action), fr, track, X, s, CFG, SOLUTION, VP)
+    return {k: np.asarray(val) for k, val in out.items()}
+
+
+def test_solution_nominal_action_zero_is_the_solution_itself():
+    assert SOLUTION.nominal == "solution" and SOLUTION.two_stage and not RESIDUAL.two_stage
+    a = np.zeros(7)
+    a[-1] = 1.0
+    out = _solution(a)
+    # Node k_i of the solution as it is: no extrapolated last node (the plan nominal adds one interval).
+    np.testing.assert_allclose(out["s"], 100.0 + 20.0 * T, atol=1e-3)
+    np.testing.assert_allclose(out["d"], 1.0, atol=1e-5)
+    # The solution hugging the edge closer than the points' margin allows: the clip leaves it where it is,
+    # so J_ref stays zero (with its gradient) at the benchmark's optimum.
+    usable = 6.0 - (0.5 * VP.width + SOLUTION.edge_margin)
+    out = _solution(a, d=usable + 0.2)
+    np.testing.assert_allclose(out["d"], usable + 0.2, atol=1e-5)
+    # ... and a crawl below v_min: the points stay on the solution, behind the v_min reach.
+    out = _solution(a, v=1.0)
+    np.testing.assert_allclose(out["s"], 100.0 + 1.0 * T, atol=1e-3)
+
+
+def test_solution_nominal_offsets_are_still_clipped_to_the_usable_width():
+    usable = 6.0 - (0.5 * VP.width + SOLUTION.edge_margin)
+    a = np.zeros(7)
+    a[3:6], a[-1] = 1.0, 1.0  # 6 m to the left of a line 1 m left of the centre
+    np.testing.assert_allclose(_solution(a)["d"], usable, atol=1e-5)
+    a[3:6] = -1.0  # 6 m to the right of a line beyond the left margin: inside the usable width
+    out = _solution(a, d=usable + 0.2)
+    np.testing.assert_allclose(out["d"], usable + 0.2 - SOLUTION.dd_max, atol=1e-5)
+    a[:3], a[3:6] = -1.0, 0.0  # full brake at a crawl: still never behind what v_min reaches
+    out = _solution(a, v=10.0)
+    assert np.all(out["s"] >= 100.0 + np.maximum(SOLUTION.min_ahead, CFG.v_min * T) - 1e-3)
+
+
+def test_nominal_is_checked_by_name():
+    with pytest.raises(ValueError, match="ReferenceConfig.nominal='previous'"):
+        references.ReferenceConfig(nominal="previous")

@@ -21,16 +21,17 @@ def _straight():
 
 
 def _plan(track, s0, v, d, n=CFG.horizon):
+    """The nominal of the default (two-stage) mapping: this step's solution from ``s0``, node k at k dt."""
     s = s0 + v * CFG.dt * np.arange(n + 1)
     x, y = track_lib.frenet_to_cartesian(track, jnp.asarray(s), jnp.full(s.shape, d))
     X = np.zeros((n + 1, vehicle.STATE_DIM))
     X[:, 0], X[:, 1], X[:, 3] = np.asarray(x), np.asarray(y), v
-    return np.concatenate([X[1:], X[-1:]]), np.concatenate([s[1:], s[-1:]])
+    return X, s
 
 
 def _points(name, s_o, d_o, d_e=1.0, s_e=100.0, v=20.0, scfg=None):
     track = _straight()
-    X, s_plan = _plan(track, s_e - v * CFG.dt, v, d_e)
+    X, s_plan = _plan(track, s_e, v, d_e)
     fe = {"s": jnp.asarray(s_e), "d": jnp.asarray(d_e), "v_s": jnp.asarray(v)}
     fo = {"s": jnp.asarray(s_o), "d": jnp.asarray(d_o), "v_s": jnp.asarray(v)}
     a = scripted.actions(track, X, s_plan, fe, fo, CFG, RESIDUAL, VP, scfg)[name]
@@ -80,7 +81,7 @@ def test_hold_inside_keeps_the_line_on_a_straight_and_zero_the_plan():
 
 def test_strategies_refuse_the_paper_mapping_and_bad_constants():
     track = _straight()
-    X, s = _plan(track, 98.0, 20.0, 0.0)
+    X, s = _plan(track, 100.0, 20.0, 0.0)
     fr = {"s": jnp.asarray(100.0), "d": jnp.asarray(0.0), "v_s": jnp.asarray(20.0)}
     paper = references.ReferenceConfig(mapping="paper")
     with pytest.raises(ValueError, match="gated residual mapping"):
@@ -95,7 +96,7 @@ def test_eval_block_controller_gives_the_same_points_or_the_benchmark():
     from eval import controllers
 
     track = _straight()
-    X, s_plan = _plan(track, 98.0, 20.0, 1.0)
+    X, s_plan = _plan(track, 100.0, 20.0, 1.0)
     ctrl = controllers.make("block", track, VP, CFG)
     fe = {"s": 100.0, "d": 1.0, "v_s": 20.0}
     out = ctrl.references(None, fe, {"s": 90.0, "d": -2.5, "v_s": 20.0}, (X, s_plan))
