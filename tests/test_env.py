@@ -869,9 +869,14 @@ def test_multipliers_are_carried_from_solve_to_solve_and_shifted_with_the_plan(p
     s2 = step(s1, a)
     assert all(seen)
     k = jnp.arange(1.0, N + 1.0)
-    once = jnp.concatenate([k[1:], k[-1:]])  # shift(0 + bump)
-    twice = jnp.concatenate([once[1:] + k[1:], once[-1:] + k[-1:]])  # shift(shift(bump) + bump)
-    for car in (s2.info["race"].ego, s2.info["race"].opp):
+    # A two-stage ego (ReferenceConfig.nominal "solution") solves twice per step, the guided solve from the
+    # benchmark solve's multipliers unshifted: two bumps per step.
+    stages = {"ego": 2 if env.cfg.refs.two_stage else 1, "opp": 1}
+    for name in ("ego", "opp"):
+        bump = stages[name] * k
+        once = jnp.concatenate([bump[1:], bump[-1:]])  # shift(0 + bump)
+        twice = jnp.concatenate([once[1:] + bump[1:], once[-1:] + bump[-1:]])  # shift(shift(bump) + bump)
+        car = getattr(s2.info["race"], name)
         np.testing.assert_allclose(np.asarray(car.lam_warm[:, 0]), np.asarray(twice), rtol=1e-6)
     # A failed solve hands on zeros.
     z = jnp.zeros(())
