@@ -20,7 +20,7 @@ lambda_ref J_ref + J_term(x_N)`` exactly as :func:`jaxrace.mpc.total_cost` sums 
 terminal speed limit of :func:`jaxrace.mpc.terminal_cost`, with ``v_term`` from
 :func:`jaxrace.mpc.terminal_speed_limit` at the warm start's last frame), plus the exact penalty of the slacks
 that soften the path constraints (friction, track edges) of the first ``SolverOptions.soft_nodes`` nodes (appended to ``w`` after
-the stage-ordered block). ``lambda_ref`` is a parameter, so the
+the stage-ordered block, node by node: one per row, or one per pair of rows, ``SolverOptions.shared_slacks``). ``lambda_ref`` is a parameter, so the
 benchmark (0) and the proposed controller share one compiled solver.
 
 Derivatives: IPOPT gets the exact objective gradient, the exact constraint Jacobian assembled per interval
@@ -98,6 +98,16 @@ class SolverOptions:
         ``python -m eval --controllers benchmark`` (9 segments, monotone barrier): slacks on nodes 1-2 only
         gave 78 and 113 off-track steps with 140 fallbacks in two segments (a cascade of failed solves).
       soft_weight: the slacks' penalty weight [-] (well above the constraints' multipliers).
+      shared_slacks: one slack per soft node for each pair of path-constraint rows that bound one quantity
+        from both sides (the front slip angle, the rear one, the lateral offset between the two track edges)
+        and one for each Fx row (:data:`SHARED_SLACK_OF_ROW`): 5 slacks per node instead of 8. Exact: the two
+        rows of a pair sum to ``-2 alpha_margin alpha_sl <= 0`` (slip) or ``(2 b - w_left - w_right) /
+        edge_scale`` (edges, ``b`` the body's half-width plus ``edge_clearance``), so where that sum is not
+        positive at most one row of the pair is violated, the cheapest shared slack is that row's violation,
+        and the penalty as a function of the states and inputs is the per-row one at every point: the same
+        optima, with the same multipliers of the constraint rows. The condition is ``alpha_margin >= 0``
+        (checked) and every track frame at least ``2 b`` wide (the shipped tracks: 7.4 m or more against
+        1.92 m). False: one slack per row.
       codegen: compile the NLP's functions to C (once per vehicle/MPC configuration, cached in
         ``cache_dir`` by the hash of the generated code) instead of running them in CasADi's SX virtual
         machine: about 2.5x less time per IPOPT iteration here. Falls back to the virtual machine when
@@ -147,6 +157,7 @@ class SolverOptions:
     init_max_iter: int = 500
     soft_nodes: int = 30
     soft_weight: float = 1e3
+    shared_slacks: bool = False
     codegen: bool = True
     compiler: str = "gcc"
     compiler_flags: tuple[str, ...] = ("-O1",)
@@ -187,6 +198,14 @@ class SolverOptions:
 
 
 PENALTY_HESSIANS = ("gauss-newton", "exact")
+# The slack of each path-constraint row (jaxrace.mpc.path_constraints) with SolverOptions.shared_slacks: the
+# two front slip rows, the two rear slip rows and the two edge rows share one; the Fx rows have their own.
+SHARED_SLACK_OF_ROW = (0, 0, 1, 1, 2, 3, 4, 4)
+
+
+def slacks_per_node(opts: SolverOptions) -> int:
+    """Slack variables per soft node: 5 with :attr:`SolverOptions.shared_slacks`, else one per row (8)."""
+    return max(SHARED_SLACK_OF_ROW) + 1 if opts.shared_slacks else NH
 
 
 @dataclasses.dataclass
@@ -604,6 +623,11 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
       solver_opts: IPOPT settings; default :class:`SolverOptions`.
     """
     opts = solver_opts or SolverOptions()
+    if opts.shared_slacks and cfg.alpha_margin < 0:
+        raise ValueError(
+            f"SolverOptions.shared_slacks needs MPCConfig.alpha_margin >= 0 (then the two slip rows of an axle "
+            f"are never violated together), got {cfg.alpha_margin}"
+        )
     xp = backend.CASADI
     N = cfg.horizon
     n_avoid = N if cfg.avoid_nodes is None else cfg.avoid_nodes
@@ -611,10 +635,13 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
 
     # ---- decision variables, stage-ordered: w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N] ----
     n_soft = min(opts.soft_nodes, N)
-    w = ca.MX.sym("w", N * stage + NX + n_soft * NH)
+    n_slack = slacks_per_node(opts)
+    w = ca.MX.sym("w", N * stage + NX + n_soft * n_slack)
     body = ca.reshape(w[: N * stage], stage, N)
     X = ca.horzcat(body[:NX, :], w[N * stage : N * stage + NX])  # (8, N+1)
-    slack = ca.reshape(w[N * stage + NX :], NH, n_soft)  # (NH, n_soft) >= 0, after the stage-ordered block
+    slack = ca.reshape(w[N * stage + NX :], n_slack, n_soft)  # (n_slack, n_soft) >= 0, after the stage block
+    # each row's slack (NH, n_soft): a pair of rows shares one (SolverOptions.shared_slacks)
+    slack_of_row = slack[list(SHARED_SLACK_OF_ROW), :] if opts.shared_slacks else slack
     U = body[NX:, :]  # (2, N)
     x_idx = np.array([[k * stage + i for i in range(NX)] for k in range(N + 1)])
     u_idx = np.array([[k * stage + NX + i for i in range(NU)] for k in range(N)])
@@ -644,7 +671,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     if n_soft:
         # Friction constraints of the first nodes are soft (exact L1 penalty): the current state alone may
         # violate them after a disturbance, which would make the NLP infeasible.
-        hs = ca.horzcat(hs[:, :n_soft] - slack, hs[:, n_soft:])
+        hs = ca.horzcat(hs[:, :n_soft] - slack_of_row, hs[:, n_soft:])
         J += opts.soft_weight * ca.sum1(ca.sum2(slack)) + opts.soft_weight * ca.sum1(ca.sum2(slack * slack))
     J += mpc.progress_cost(X[:, N], lin[:, N], X[:, 0], lin[:, 0], cfg, xp)  # J_prog
     for i, (k, wt) in enumerate(zip(cfg.ref_nodes, cfg.ref_weights)):
@@ -689,7 +716,7 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
     nlp = {"x": w, "p": P, "f": J, "g": g}
     solver_extra = {}
     if opts.structured_derivatives:
-        slack_part = ca.horzcat(-slack, ca.MX(NH, N - n_soft)) if n_soft else ca.MX(NH, N)
+        slack_part = ca.horzcat(-slack_of_row, ca.MX(NH, N - n_soft)) if n_soft else ca.MX(NH, N)
         g_rest = ca.vertcat(X[:, 0] - x_init, ca.vec(ca.vertcat(ca.MX(NX, N), slack_part)))
         solver_extra = _structured_derivatives(
             w,
@@ -703,7 +730,9 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
             u_idx,
             opts.penalty_hessian,
         )
-    tag = f"mpc_{_fingerprint(vp, cfg)}_{'gn' if opts.penalty_hessian == 'gauss-newton' else 'exact'}"
+    # One tag per layout and Hessian (a build deletes the older libraries of its own tag only).
+    layout = "_paired" if opts.shared_slacks else ""
+    tag = f"mpc_{_fingerprint(vp, cfg)}{layout}_{'gn' if opts.penalty_hessian == 'gauss-newton' else 'exact'}"
     lib = _compiled_library(nlp, tag, opts, solver_extra) if opts.codegen else None
 
     def make(name, limit_s, iters, warm_start):

@@ -124,13 +124,16 @@ def test_reference_cost_enters_with_lambda_ref(setup):
 def test_shift_duals_moves_each_stage_block_by_one():
     N = 4
     stage = ocp.NX + ocp.NU
-    lam_x = np.arange(N * stage + ocp.NX, dtype=float)
+    n_sigma = 3 * 5  # a slack block of either layout (3 soft nodes, 5 slacks each)
+    lam_x = np.arange(N * stage + ocp.NX + n_sigma, dtype=float)
     lam_g = np.arange(ocp.NX + N * (ocp.NX + ocp.NH), dtype=float)
     lx, lg = planner_lib.shift_duals(lam_x, lam_g, N)
     assert lx.shape == lam_x.shape and lg.shape == lam_g.shape
     np.testing.assert_array_equal(lx[:stage], lam_x[stage : 2 * stage])  # (x0,u0) <- old (x1,u1)
-    np.testing.assert_array_equal(lx[-ocp.NX :], lam_x[-ocp.NX :])  # x_N repeated
-    np.testing.assert_array_equal(lx[(N - 1) * stage : (N - 1) * stage + ocp.NX], lam_x[-ocp.NX :])
+    x_N = slice(N * stage, N * stage + ocp.NX)
+    np.testing.assert_array_equal(lx[x_N], lam_x[x_N])  # x_N repeated
+    np.testing.assert_array_equal(lx[(N - 1) * stage : (N - 1) * stage + ocp.NX], lam_x[x_N])
+    np.testing.assert_array_equal(lx[-n_sigma:], lam_x[-n_sigma:])  # the slacks' multipliers kept
     blk = ocp.NX + ocp.NH
     np.testing.assert_array_equal(lg[: ocp.NX], lam_g[ocp.NX : 2 * ocp.NX])  # init <- old first gap
     np.testing.assert_array_equal(lg[ocp.NX : ocp.NX + blk], lam_g[ocp.NX + blk : ocp.NX + 2 * blk])
@@ -261,13 +264,16 @@ def test_nan_parameters_are_rejected_at_the_boundary(setup):
             o.solve(params, warm, 0.0)
 
 
-def test_structured_derivatives_equal_casadis_automatic_ones(setup):
+@pytest.mark.parametrize("shared_slacks", [False, True], ids=["slack-per-row", "slack-per-pair"])
+def test_structured_derivatives_equal_casadis_automatic_ones(setup, shared_slacks):
     """The interval-block Jacobian and Hessian handed to IPOPT (``structured_derivatives``, with the exact
     penalty Hessian) equal CasADi's automatic derivatives of the same NLP: same sparsity, same values at the
-    solution and at random points (including the J_ref and slack terms outside the intervals)."""
+    solution and at random points (including the J_ref and slack terms outside the intervals), with one
+    slack per path row and with one per pair of rows; and the slack columns relax exactly the rows of
+    :data:`eval.ocp.SHARED_SLACK_OF_ROW` (or each its own row)."""
     with jax.enable_x64(True):
         track, _ = setup
-        exact = dataclasses.replace(OPTS, penalty_hessian="exact")
+        exact = dataclasses.replace(OPTS, penalty_hessian="exact", shared_slacks=shared_slacks)
         o = ocp.build_ocp(VP, CFG, exact)
         auto = ocp.build_ocp(VP, CFG, dataclasses.replace(exact, structured_derivatives=False))
         x0, other = _problem(track, o, other_s=25.0)
@@ -301,6 +307,17 @@ def test_structured_derivatives_equal_casadis_automatic_ones(setup):
             np.testing.assert_allclose(np.asarray(J_b.full()), np.asarray(J_a.full()), rtol=1e-12, atol=1e-10)
             H_a, H_b = ha(w, p, lam_f, lam_g).full(), hb(w, p, lam_f, lam_g).full()
             np.testing.assert_allclose(H_b, H_a, rtol=1e-10, atol=1e-9 * np.abs(H_a).max())
+        # The slack block: d(h_k,r - sigma)/d(sigma) = -1 for node k's row r and its own slack only.
+        n_slack = 5 if shared_slacks else ocp.NH
+        of_row = ocp.SHARED_SLACK_OF_ROW if shared_slacks else range(ocp.NH)
+        n_soft = min(OPTS.soft_nodes, CFG.horizon)
+        first = CFG.horizon * (ocp.NX + ocp.NU) + ocp.NX
+        assert o.n_w == first + n_soft * n_slack
+        want = np.zeros((o.n_g, n_soft * n_slack))
+        for k in range(n_soft):
+            for r, j in enumerate(of_row):
+                want[ocp.NX + k * (ocp.NX + ocp.NH) + ocp.NX + r, k * n_slack + j] = -1.0
+        np.testing.assert_array_equal(J_b.full()[:, first:], want)
 
 
 def test_gauss_newton_penalty_hessian_drops_only_the_penalties_curvature(setup):
@@ -359,3 +376,50 @@ def test_gauss_newton_needs_the_structured_derivatives():
         ocp.SolverOptions(structured_derivatives=False)
     with pytest.raises(ValueError, match="penalty_hessian must be one of"):
         ocp.SolverOptions(penalty_hessian="bfgs")
+
+
+def test_shared_slacks_reach_the_per_row_optimum(setup):
+    """One slack per pair of path rows (``SolverOptions.shared_slacks``) and one per row give the same optimum
+    (plan, objective, constraint multipliers) from the same cold start, also where the current state forces
+    path rows over their limits so that the slacks are active: a car ahead, a start 0.5 m outside the left
+    edge, a start sliding sideways (slip angles over the sliding angle).
+
+    Tight tolerance, no time limit, and IPOPT's bound relaxation off: by default IPOPT relaxes each bound by
+    1e-8, every inactive slack then ends 1e-8 below 0 and lowers the objective by ``soft_weight * 1e-8``,
+    9e-4 for the 90 slacks fewer."""
+    with jax.enable_x64(True):
+        track, _ = setup
+        tight = dataclasses.replace(
+            OPTS, tol=1e-9, acceptable_tol=1e-9, ipopt_extra=(("bound_relax_factor", 0.0),)
+        )
+        per_row, per_pair = (
+            ocp.build_ocp(VP, CFG, dataclasses.replace(tight, shared_slacks=s)) for s in (0, 1)
+        )
+        assert per_row.n_w - per_pair.n_w == CFG.horizon * (ocp.NH - 5)
+        ahead = _problem(track, per_row, other_s=25.0)
+        x_off, _ = _problem(track, per_row, d0=6.5)  # body 1.46 m over the edge of the 6 m half-width
+        x_slide, alone = _problem(track, per_row)
+        x_slide = np.array(x_slide)
+        x_slide[4] = 0.2 * x_slide[3]  # vy: slip angles of about 0.2 rad, over alpha_sl (0.14 / 0.11 rad)
+        refs = np.zeros((CFG.num_refs, mpc.REF_DIM))
+        violated = {}
+        for name, (x0, other) in {"ahead": ahead, "off": (x_off, alone), "slide": (x_slide, alone)}.items():
+            a, b = (
+                planner_lib.Planner(o, track, reproject_first=False).step(x0, np.zeros(2), other, refs, 0.0)
+                for o in (per_row, per_pair)
+            )
+            assert a.success and b.success, (name, a.status, b.status)
+            assert b.cost == pytest.approx(a.cost, rel=1e-8), name
+            np.testing.assert_allclose(b.X, a.X, rtol=0, atol=1e-7, err_msg=name)
+            np.testing.assert_allclose(b.U, a.U, rtol=0, atol=1e-6, err_msg=name)
+            lam = np.abs(a.guess.lam_g).max()
+            np.testing.assert_allclose(b.guess.lam_g, a.guess.lam_g, rtol=0, atol=1e-10 * lam, err_msg=name)
+            params = mpc.MPCParams(x0=x0, u_prev=np.zeros(2), lin=a.lin, other=other, ref=refs)
+            violated[name] = per_row.constraint_residuals(a.X, a.U, params)["path"]
+        assert violated["ahead"].max() == 0.0
+        assert violated["off"][0, 6] > 10.0  # node 1 past the left edge (units of edge_scale, 0.1 m)
+        assert violated["slide"][0, 0] > 1e-3 and violated["slide"][0, 2] > 1e-3  # front and rear slip
+    with pytest.raises(ValueError, match="alpha_margin"):
+        ocp.build_ocp(
+            VP, dataclasses.replace(CFG, alpha_margin=-0.1), dataclasses.replace(OPTS, shared_slacks=True)
+        )
