@@ -4,7 +4,8 @@ benchmark.
 The problem is the one :func:`eval.ocp.build_ocp` builds — the same :mod:`jaxrace.mpc` cost terms (including
 the soft terminal speed limit ``J_term`` with its parameter ``v_term``) and path constraints, the same :func:`jaxrace.vehicle.rk4_step` gaps, the same bounds and the same soft friction
 constraints on the first ``SolverOptions.soft_nodes`` nodes (slack ``sigma >= 0`` with the exact penalty
-``soft_weight (sum sigma + sum sigma^2)``) — so every formulation has the same optimum. What differs is how it
+``soft_weight (sum sigma + sum sigma^2)``, one per row or, with ``SolverOptions.shared_slacks``, one per pair of
+rows) — so every formulation has the same optimum. What differs is how it
 is handed to the solver:
 
 * **naive** — ``Opti`` on MX symbols, no ``expand``, every bound a general constraint, IPOPT's default
@@ -33,7 +34,7 @@ import numpy as np
 from eval import ocp as ocp_lib
 from jaxrace import backend, mpc, vehicle
 
-NX, NU, NH = vehicle.STATE_DIM, vehicle.INPUT_DIM, ocp_lib.NH
+NX, NU = vehicle.STATE_DIM, vehicle.INPUT_DIM
 NO_TERMINAL_LIMIT = 1e3  # [m/s] the v_term of a problem without one (eval.ocp.flatten_params' choice)
 
 
@@ -90,7 +91,7 @@ class OptiMPC:
         for k, uk in enumerate(self.U):
             o.set_initial(uk, np.asarray(U0, np.float64)[k])
         for s in self.slacks:
-            o.set_initial(s, np.zeros(NH))
+            o.set_initial(s, np.zeros(s.shape[0]))
         t0 = time.perf_counter()
         try:
             sol = o.solve()
@@ -133,6 +134,7 @@ def build(
     N = cfg.horizon
     n_avoid = N if cfg.avoid_nodes is None else cfg.avoid_nodes
     n_soft = min(opts.soft_nodes, N)
+    n_slack = ocp_lib.slacks_per_node(opts)
     o = ca.Opti()
 
     # ---- parameters ----
@@ -153,7 +155,7 @@ def build(
         if k < N:
             U.append(o.variable(NU))
         if 1 <= k <= n_soft:
-            slack_of[k] = o.variable(NH)
+            slack_of[k] = o.variable(n_slack)
             slacks.append(slack_of[k])
 
     xlo, xhi = mpc.state_bounds(vp, cfg)
@@ -182,7 +184,9 @@ def build(
                 *mpc.path_constraints(X[k], p["lin"][:, k], vp, cfg, xp)
             )  # friction, edges, eq. (16)
             if k in slack_of:
-                o.subject_to(h - slack_of[k] <= 0)  # soft on the first nodes
+                # soft on the first nodes; each row's slack (a pair of rows may share one)
+                of_row = slack_of[k][list(ocp_lib.SHARED_SLACK_OF_ROW)] if opts.shared_slacks else slack_of[k]
+                o.subject_to(h - of_row <= 0)
                 o.subject_to(slack_of[k] >= 0)
                 J += opts.soft_weight * (ca.sum1(slack_of[k]) + ca.sumsqr(slack_of[k]))
             else:

@@ -402,11 +402,12 @@ def test_hausdorff_of_parallel_and_offset_paths():
 # --------------------------------------------------------------------------------------------------------
 
 
-def test_opti_objective_equals_the_tuned_nlp_objective():
-    """At random points (slacks 0, inside the soft nodes) the Opti problem's objective is the tuned NLP's:
-    both are jaxrace.mpc's terms."""
+@pytest.mark.parametrize("shared_slacks", [False, True], ids=["slack-per-row", "slack-per-pair"])
+def test_opti_objective_equals_the_tuned_nlp_objective(shared_slacks):
+    """At random points (random slacks on the soft nodes) the Opti problem's objective is the tuned NLP's:
+    both are jaxrace.mpc's terms and the same slack penalty, with one slack per path row or per pair."""
     vp, cfg = vehicle.ego_params(), mpc.ego_config()
-    opts = ocp.SolverOptions(codegen=False)
+    opts = ocp.SolverOptions(codegen=False, shared_slacks=shared_slacks)
     tuned = ocp.build_ocp(vp, cfg, opts)
     naive = opti_mpc.build(vp, cfg, "ipopt", opts)
     rng = np.random.default_rng(0)
@@ -425,10 +426,13 @@ def test_opti_objective_equals_the_tuned_nlp_objective():
         v_term = 22.0  # below X[N]'s speed: J_term active
         params = mpc.MPCParams(x0=X[0], u_prev=U[0] * 0.5, lin=lin, other=other, ref=ref, v_term=v_term)
         p = ocp.flatten_params(params, 1.0, cfg)
-        expected = float(tuned.cost_fn(tuned.pack(X, U), p))
+        sigma = rng.uniform(0.0, 0.1, size=(len(naive.slacks), ocp.slacks_per_node(opts)))  # node by node
+        w = tuned.pack(X, U)
+        w[-sigma.size :] = sigma.reshape(-1)
+        expected = float(tuned.cost_fn(w, p))
         o = naive.opti
         assign = [x == X[k] for k, x in enumerate(naive.X)] + [u == U[k] for k, u in enumerate(naive.U)]
-        assign += [s == np.zeros(ocp.NH) for s in naive.slacks]
+        assign += [s == sigma[k] for k, s in enumerate(naive.slacks)]
         for name, value in (
             ("x_init", X[0]),
             ("u_prev", U[0] * 0.5),
