@@ -107,7 +107,8 @@ class SolverOptions:
         and the penalty as a function of the states and inputs is the per-row one at every point: the same
         optima, with the same multipliers of the constraint rows. The condition is ``alpha_margin >= 0``
         (checked) and every track frame at least ``2 b`` wide (the shipped tracks: 7.4 m or more against
-        1.92 m). False: one slack per row.
+        1.92 m). The smaller KKT system makes an IPOPT iteration a little cheaper, at about the same iteration
+        counts (measured on recorded ego problems: docs/notes.md, "Shared slacks"). False: one slack per row.
       codegen: compile the NLP's functions to C (once per vehicle/MPC configuration, cached in
         ``cache_dir`` by the hash of the generated code) instead of running them in CasADi's SX virtual
         machine: about 2.5x less time per IPOPT iteration here. Falls back to the virtual machine when
@@ -157,7 +158,7 @@ class SolverOptions:
     init_max_iter: int = 500
     soft_nodes: int = 30
     soft_weight: float = 1e3
-    shared_slacks: bool = False
+    shared_slacks: bool = True
     codegen: bool = True
     compiler: str = "gcc"
     compiler_flags: tuple[str, ...] = ("-O1",)

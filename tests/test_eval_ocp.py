@@ -80,7 +80,7 @@ def test_solution_satisfies_every_constraint_and_matches_the_shared_cost(setup):
         assert res["state_bounds"].max() < 1e-6
         assert res["input_bounds"].max() < 1e-6
         # The NLP's objective is jaxrace.mpc.total_cost (NumPy backend) of the same trajectory: exactly, with
-        # the slacks of the soft nodes at 0, and up to their exact penalty for the reported cost (240 slacks of
+        # the slacks of the soft nodes at 0, and up to their exact penalty for the reported cost (150 slacks of
         # order 1e-8 at IPOPT's interior-point solution, weight 1e3: a few 1e-3 in all).
         cfg0 = dataclasses.replace(CFG, lambda_ref=0.0)
         ref_cost = float(mpc.total_cost(sol.X, sol.U, params, VP, cfg0, backend.NUMPY))
