@@ -610,6 +610,8 @@ class RaceEnv(brax_base.Env):
             sol_e = self._solve(p_e, U0, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, lam0)
             U_e = jnp.where(sol_e.finite, sol_e.U, U0)
             X_e = jnp.where(sol_e.finite, sol_e.X, X0)
+            if two:  # a failed benchmark solve counts as the step's failure (mpc_fail_ego) though stage 2 ran
+                sol_e = sol_e.replace(finite=sol_e.finite & sol_b.finite)
             cands = []
             for on, side, car in zip(attack_flags, sides, cars):
                 with jax.named_scope("problem_setup"):
@@ -669,7 +671,11 @@ class RaceEnv(brax_base.Env):
         _, out = jax.lax.scan(one, (ego.X_warm, ego.U_warm, ego.lam_warm), xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
         cands = [pick(out, i) for i in range(n_ego, n_cars)]
-        return pick(out, n_ego - 1), self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams), cands
+        p_e, sol_e, U_e, X_e = pick(out, n_ego - 1)
+        if two:  # a failed benchmark solve counts as the step's failure (mpc_fail_ego) though stage 2 ran
+            sol_e = sol_e.replace(finite=sol_e.finite & pick(out, 0)[1].finite)
+        opp_out = self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams)
+        return (p_e, sol_e, U_e, X_e), opp_out, cands
 
     def _choose(self, cands, vp, mpc_cfg, solver_cfg, lams=None):
         """The opponent candidate ``(params, sol, U, X)`` to apply: the only one, or the one whose plan has
