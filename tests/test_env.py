@@ -643,6 +643,24 @@ def test_two_stage_ego_offsets_its_points_from_its_benchmark_solution(env):
     np.testing.assert_array_equal(np.asarray(p_b.ref[:, 4]), 0.0)
 
 
+def test_a_failed_benchmark_solve_of_a_two_stage_ego_is_counted():
+    """Stage 1 (the benchmark problem, every reference row inactive) fails; the guided solve still runs from the
+    shifted plan and is applied, and the step counts the ego's solver failure."""
+
+    def failing_solve(params, U_warm, vp, cfg, solver=None, lam=None):
+        sol = standin_solve(params, U_warm, vp, cfg, solver, lam)
+        bench = jnp.all(params.ref[:, 4] == 0.0)  # stage 1, or an opponent's inactive candidate
+        return sol.replace(finite=sol.finite & ~bench)
+
+    env = env_lib.RaceEnv(small_config(), solve_fn=failing_solve, track_fn=standin_track)
+    st = handmade_state(env, 100.0, 1.0, 60.0, -1.0)  # the opponent out of attack range: one candidate
+    a = jnp.zeros(env.action_size).at[-1].set(1.0)
+    nst = jax.jit(env.step)(st, a)
+    assert float(nst.metrics["mpc_fail_ego_per_step"]) == 1.0
+    assert float(nst.metrics["nan"]) == 0.0
+    assert np.all(np.isfinite(np.asarray(nst.info["race"].ego.X_warm)))
+
+
 @pytest.mark.slow  # ~60 s of compiling a second env step on 2 cores
 def test_fused_and_separate_solves_agree(env):
     """The length-2 scan over the cars gives the same plans as two separate solves."""
