@@ -4,8 +4,11 @@ policy action -> reference points -> both cars' MPC problems, is :mod:`jaxrace.d
 One control step (``dt = 0.1 s``) of :meth:`RaceEnv.step`::
 
     ξ_t --policy--> μ_t                                             (the action, outside the env)
-    R   = references.references_for(μ_t, ego Frenet state, ego's shifted plan)   (N_p points and the gate)
-    ego: MPC with J_ref(R), other car = constant-speed prediction of the opponent      -> U^e, X^e
+    ego: MPC without J_ref (the benchmark), other car = constant-speed prediction      -> X^b
+    R   = references.references_for(μ_t, ego Frenet state, X^b)     (N_p points and the gate; with
+                                                                      refs.nominal "plan": the shifted
+                                                                      previous plan, and no first solve)
+    ego: MPC with J_ref(R) from X^b (primal and dual), the same prediction             -> U^e, X^e
     opp: its own MPC (no J_ref), other car = 1.0 s preview of X^e, then constant speed -> U^o, X^o
          (within the attack window: duel.OpponentConfig.candidates, by default a follow and a
          passing-side-biased solve; the lower unbiased cost wins)
@@ -537,8 +540,10 @@ class RaceEnv(brax_base.Env):
         return same and c.ego_solver == c.opp_solver
 
     def _plan(self, track, ego: CarState, opp: CarState, fr_e, fr_o, action, jref_scale=1.0, opp_alt=None):
-        """Both MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed),
-        then the opponent's (a preview of the ego's NEW plan). A non-finite solution falls back to the
+        """Both cars' MPC solves of one step: the ego's (J_ref from ``action``, the opponent at constant speed;
+        with :attr:`jaxrace.references.ReferenceConfig.two_stage`, first the benchmark problem and then the
+        guided one from its solution, whose points are offsets from it), then the opponent's (a preview of the
+        ego's NEW plan). A non-finite solution falls back to the
         shifted previous plan. ``opp_alt`` (:attr:`RaceState.opp_alt`): the passing candidates' own warm starts,
         else every candidate starts from ``opp``'s. Returns ``((params, sol, U, X) ego, (params, sol, U, X)
         opponent, [(params, sol, U, X) per opponent candidate])``.
