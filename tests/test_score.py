@@ -51,3 +51,25 @@ def test_rank_agreement_and_advantage():
     adv = score.advantage(pol, base)
     assert adv["ot_ratio"] == pytest.approx(2.0) and adv["ot_diff_s"] == pytest.approx(7.5)
     assert adv["ot_ratio_ci95"] == [pytest.approx(2.0), pytest.approx(2.0)]
+
+
+def test_env_overrides_replace_world_fields_and_refuse_action_fields():
+    cfg = env_lib.EnvConfig()
+    out = score.env_overrides(
+        cfg, ["opp_own_chains=true", "env.opp_solver.iterations=3", "opponent.candidates=follow+both"]
+    )
+    assert out.opp_own_chains is True and out.opp_solver.iterations == 3
+    assert out.opponent.candidates == "follow+both" and out.ego_solver == cfg.ego_solver
+    for item, words in [
+        ("refs.gated=false", "what an action means"),
+        ("ego_mpc.q_s=1", "what an action means"),
+        ("nope=1", "not a field"),
+        ("opp_solver=3", "a group"),
+        ("opp_solver.iterations=three", "expected a int"),
+        ("opp_own_chains=maybe", "expected a bool"),
+        ("opp_own_chains", "FIELD=VALUE"),
+    ]:
+        with pytest.raises(ValueError, match=words):
+            score.env_overrides(cfg, [item])
+    with pytest.raises(ValueError, match="candidates"):  # the nested config validates itself
+        score.env_overrides(cfg, ["opponent.candidates=sideways"])

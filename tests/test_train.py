@@ -435,6 +435,26 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     assert again["steady_env_steps_per_s"] == summary["steady_env_steps_per_s"]
     assert [r["step"] for r in plot_lib.read_jsonl(os.path.join(out, layout.METRICS))] == [256, 512, 768]
 
+    # A new run started from this run's networks (--init_from): its step count and episodes start afresh,
+    # its SGD continues from the checkpoint's state; a checkpoint whose networks mean something else is
+    # refused before anything is written.
+    ckpt = layout.read_record(out)["path"]
+    ft = dataclasses.replace(
+        cfg, out_dir=str(tmp_path / "ft"), export_path="", num_timesteps=256, eval_every=-1, init_from=ckpt
+    )
+    for bad, words in [
+        (dataclasses.replace(ft, hidden_layer_sizes=(8,)), "hidden_layer_sizes: the checkpoint has"),
+        (dataclasses.replace(ft, init_from=str(tmp_path / "none.npz")), "no such file"),
+        (dataclasses.replace(ft, init_from=os.path.join(out, layout.METRICS)), "not a training checkpoint"),
+    ]:
+        with pytest.raises(cli.UsageError, match=words):
+            run_lib.run(bad, **kw)
+        assert not os.path.exists(ft.out_dir)
+    tuned = run_lib.run(ft, **kw)
+    ft_rows = plot_lib.read_jsonl(os.path.join(ft.out_dir, layout.METRICS))
+    assert tuned["steps"] == 256 and [r["step"] for r in ft_rows] == [256]
+    assert ft_rows[0]["training/gradient_steps"] > rows[-1]["training/gradient_steps"]
+
 
 # python -m train on the point-mass env of benchmarks.standin (compiles in seconds).
 TOY_TRAIN = (

@@ -64,6 +64,11 @@ class TrainConfig:
         train.score, paired with the benchmark on the same episodes (0: every 5 % of num_timesteps; -1:
         never). Each is a metrics.jsonl row ("eval/..." keys) and a panel of the learning curve.
       eval_episodes: held-out episodes of each scoring (train.score.HELD_OUT_SEED).
+      init_from: a training checkpoint (``.npz`` under another run's ``checkpoints/``) whose networks, target
+        critics, optimiser states, entropy temperature and observation normaliser start this run ("" = fresh
+        networks): a curriculum, e.g. the same policy against a stronger opponent. The step count, replay
+        buffer, episodes and held-out best start afresh. Refused unless the checkpoint's observation,
+        mapping and ego MPC (what an action means) and its network sizes equal this run's.
       env: the environment.
     """
 
@@ -90,6 +95,7 @@ class TrainConfig:
     compilation_cache: str = os.path.join("build", "jax_cache")
     eval_every: int = 0
     eval_episodes: int = 32
+    init_from: str = ""
     env: env_lib.EnvConfig = env_lib.EnvConfig()
 
 

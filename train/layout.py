@@ -175,10 +175,15 @@ def _check_writable(d: str):
         raise cli.UsageError(f"--out_dir {d!r}: the folder is not writable")
 
 
+# Training fields added after checkpoints were written, with the value that reproduces those runs: a record
+# without one resumes as if it had been given.
+LEGACY_TRAIN_VALUES = {"init_from": ""}
+
+
 def check_resume_config(record: dict, values: dict, out_dir) -> None:
     """Refuse a resume whose configuration (``values``: dotted names, or a nested dict) differs from the
     checkpointed run's in a field other than :data:`train.flags.RESUME_FREE`, naming each field."""
-    config = dict(record["config"])
+    config = {**LEGACY_TRAIN_VALUES, **record["config"]}
     if isinstance(config.get("env"), dict):
         config["env"] = config_io.upgrade_env(config["env"])
     stored = config_io.flatten(config)

@@ -103,6 +103,8 @@ def run(
         layout.check_resume_config(plan.record, config_io.to_dict(cfg), out_dir)
     if cfg.export_path:
         cli.check_out_file(cfg.export_path, "--export_path")
+    if cfg.init_from and plan.mode != "resume":
+        check_init_from(cfg)
     layout.prepare(plan)
     enable_compilation_cache(cfg.compilation_cache)
     metrics_path = os.path.join(out_dir, layout.METRICS)
@@ -120,6 +122,9 @@ def run(
         cli.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         carry, step, wall_before = trainer.init(key), 0, 0.0
+        if cfg.init_from:
+            template = jax.eval_shape(trainer.init, key)
+            carry = carry.replace(training=sac_lib.load_state(cfg.init_from, template).training)
     start = step
     cfg_dict = config_io.to_dict(cfg)
     chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs
@@ -225,6 +230,40 @@ def run(
     summary["policy"] = cfg.export_path or policy_path
     _write_json(os.path.join(out_dir, layout.SUMMARY), summary)
     return summary
+
+
+# What must agree between a run and the checkpoint it starts from (``--init_from``): the networks' input,
+# output and sizes, i.e. what an observation and an action mean.
+INIT_FROM_FIELDS = ("hidden_layer_sizes", "normalize_observations", "env.obs", "env.refs", "env.ego_mpc")
+
+
+def check_init_from(cfg: config_lib.TrainConfig) -> None:
+    """Raise :class:`jaxrace.cli.UsageError` unless ``cfg.init_from`` is a readable training checkpoint whose
+    :data:`INIT_FROM_FIELDS` equal ``cfg``'s, naming each field that differs (cheap: reads the record only)."""
+    path = cfg.init_from
+    if not os.path.isfile(path):
+        raise cli.UsageError(f"--init_from {path!r}: no such file (expected a checkpoint .npz of a training run)")
+    try:
+        meta = sac_lib.read_state_meta(path)
+    except (OSError, ValueError, KeyError) as e:
+        raise cli.UsageError(f"--init_from {path!r}: not a training checkpoint ({e})") from None
+    if meta.get("format") != sac_lib.STATE_FORMAT or "config" not in meta:
+        raise cli.UsageError(f"--init_from {path!r}: not a {sac_lib.STATE_FORMAT} training checkpoint")
+    theirs = dict(meta["config"])
+    theirs["env"] = config_io.upgrade_env(theirs.get("env", {}))
+    mine = config_io.to_dict(cfg)
+    flat_theirs, flat_mine = config_io.flatten(theirs), config_io.flatten(mine)
+    bad = []
+    for name in sorted(flat_mine):
+        if not any(name == f or name.startswith(f + ".") for f in INIT_FROM_FIELDS):
+            continue
+        have, want = flat_theirs.get(name), flat_mine[name]
+        if not config_io.same(have, want):
+            bad.append(f"{name}: the checkpoint has {have!r}, this run {want!r}")
+    if bad:
+        raise cli.UsageError(
+            f"--init_from {path!r}: its networks mean something else in this run ({'; '.join(bad)})"
+        )
 
 
 def eval_interval(cfg: config_lib.TrainConfig) -> int:

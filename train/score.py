@@ -247,6 +247,60 @@ def table(rows: dict, agreement: dict, gamma: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Fields whose change alters what a policy's action means (the mapping and the ego's problem): refused by
+# :func:`env_overrides`, as :func:`jaxrace.policy.load` refuses a mismatch.
+ACTION_FIELDS = ("refs", "ego_mpc", "obs")
+
+
+def _coerce(field: str, text: str, current):
+    """``text`` as a value of ``current``'s type (bool, int, float, str or a tuple of them); raises
+    ``ValueError`` naming ``field``."""
+    try:
+        if isinstance(current, bool):
+            low = text.strip().lower()
+            if low not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError
+            return low in ("true", "1", "yes")
+        if isinstance(current, tuple):
+            items = [t for t in text.split(",") if t.strip()]
+            kind = type(current[0]) if current else float
+            return tuple(_coerce(field, t, kind()) for t in items)
+        if current is None:
+            return float(text)
+        return type(current)(text)
+    except ValueError:
+        raise ValueError(
+            f"--env {field}={text!r}: expected a {type(current).__name__} like the current value {current!r}"
+        ) from None
+
+
+def env_overrides(cfg, items):
+    """``cfg`` (an :class:`jaxrace.env.EnvConfig`) with each ``"dotted.field=value"`` of ``items`` replaced,
+    the value parsed as the field's current type. Raises ``ValueError`` naming the item for a malformed item,
+    an unknown field, a value of the wrong type, or a field of :data:`ACTION_FIELDS`."""
+    from train.config import replace_dotted
+
+    updates = {}
+    for item in items:
+        name, eq, text = item.partition("=")
+        name = name.strip().removeprefix("env.")
+        if not eq or not name:
+            raise ValueError(f"--env {item!r}: expected FIELD=VALUE, e.g. opp_own_chains=true")
+        if name.split(".")[0] in ACTION_FIELDS:
+            raise ValueError(
+                f"--env {item!r}: {name.split('.')[0]} changes what an action means; train a policy in that world"
+            )
+        node = cfg
+        for part in name.split("."):
+            if not dataclasses.is_dataclass(node) or part not in {f.name for f in dataclasses.fields(node)}:
+                raise ValueError(f"--env {item!r}: {name!r} is not a field of EnvConfig")
+            node = getattr(node, part)
+        if dataclasses.is_dataclass(node):
+            raise ValueError(f"--env {item!r}: {name!r} is a group; name one of its fields")
+        updates[name] = _coerce(name, text, node)
+    return replace_dotted(cfg, updates)
+
+
 def main(argv=None) -> int:
     """``python -m train.score``: score controllers in the training world and write ``--out`` (JSON) and the
     markdown table beside it (``.md``)."""
@@ -269,6 +323,14 @@ def main(argv=None) -> int:
     p.add_argument("--policy", default="", help="policy file (its env config is used); needed for 'policy'")
     p.add_argument("--reward", default="", help="override the env's reward kind (lead_time or paper)")
     p.add_argument("--discounting", type=float, default=0.995, help="gamma of the discounted return")
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="replace a field of the env config (dotted, as train's --env.* flags: opp_own_chains=true, "
+        "opp_solver.iterations=3); repeatable; a field that changes what an action means is refused",
+    )
     p.add_argument(
         "--out", default="results/score/score.json", help="the JSON result; the table goes beside it"
     )
@@ -299,6 +361,11 @@ def main(argv=None) -> int:
         cfg = pol.env_cfg if pol is not None else env_lib.EnvConfig()
         if args.reward:
             cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, kind=args.reward))
+        if args.env:
+            try:
+                cfg = env_overrides(cfg, args.env)
+            except (ValueError, TypeError) as e:
+                raise cli.UsageError(str(e)) from None
         env = env_lib.RaceEnv(cfg)
         act = (lambda params, obs: pol.act_jax(obs)) if pol is not None else None
         scorer = Scorer(env, act, episodes=args.episodes, discounting=args.discounting)
@@ -320,6 +387,7 @@ def main(argv=None) -> int:
             "mapping": cfg.refs.mapping,
             "policy": args.policy,
             "ego_solver": dataclasses.asdict(cfg.ego_solver),
+            "env_overrides": list(args.env),
             "wall_s": round(time.time() - t0, 1),
         }
         md = table(rows, agreement, args.discounting)
