@@ -245,6 +245,11 @@ def test_out_dir_refusals_name_the_way_on(tmp_path, capsys):
     # there: layout.check is what main runs).
     plan = layout.check(run, resume=True)
     layout.check_resume_config(plan.record, {**plan.record["config"], "num_timesteps": 10**7}, run)
+    # A record written before a training field existed resumes with the value that reproduces it.
+    legacy = {**plan.record, "config": {k: v for k, v in plan.record["config"].items() if k != "init_from"}}
+    layout.check_resume_config(legacy, {**plan.record["config"], "init_from": ""}, run)
+    with pytest.raises(cli.UsageError, match="--init_from '' vs 'x.npz'"):
+        layout.check_resume_config(legacy, {**plan.record["config"], "init_from": "x.npz"}, run)
     assert plan.mode == "resume" and plan.record["step"] == 256
     assert sorted(p.name for p in run.rglob("*")) == before  # nothing touched by any of it
     assert (foreign / "thesis.tex").read_text() == "precious"
@@ -440,7 +445,13 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     # refused before anything is written.
     ckpt = layout.read_record(out)["path"]
     ft = dataclasses.replace(
-        cfg, out_dir=str(tmp_path / "ft"), export_path="", num_timesteps=256, eval_every=-1, init_from=ckpt
+        cfg,
+        out_dir=str(tmp_path / "ft"),
+        export_path="",
+        num_timesteps=256,
+        eval_every=-1,
+        init_from=ckpt,
+        env=dataclasses.replace(cfg.env, opp_own_chains=True),  # another world: more env-state arrays
     )
     for bad, words in [
         (dataclasses.replace(ft, hidden_layer_sizes=(8,)), "hidden_layer_sizes: the checkpoint has"),

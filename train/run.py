@@ -124,7 +124,7 @@ def run(
         carry, step, wall_before = trainer.init(key), 0, 0.0
         if cfg.init_from:
             template = jax.eval_shape(trainer.init, key)
-            carry = carry.replace(training=sac_lib.load_state(cfg.init_from, template).training)
+            carry = carry.replace(training=sac_lib.load_training(cfg.init_from, template))
     start = step
     cfg_dict = config_io.to_dict(cfg)
     chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs
@@ -242,7 +242,9 @@ def check_init_from(cfg: config_lib.TrainConfig) -> None:
     :data:`INIT_FROM_FIELDS` equal ``cfg``'s, naming each field that differs (cheap: reads the record only)."""
     path = cfg.init_from
     if not os.path.isfile(path):
-        raise cli.UsageError(f"--init_from {path!r}: no such file (expected a checkpoint .npz of a training run)")
+        raise cli.UsageError(
+            f"--init_from {path!r}: no such file (expected a checkpoint .npz of a training run)"
+        )
     try:
         meta = sac_lib.read_state_meta(path)
     except (OSError, ValueError, KeyError) as e:

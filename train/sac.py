@@ -388,15 +388,31 @@ def load_state(path: str, template: Carry) -> Carry:
     """Read a checkpoint into the structure of ``template`` (a fresh :meth:`Trainer.init` of the same
     config); every leaf's shape and dtype must match, else ``ValueError`` naming the file and the leaf."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
+    return jax.tree_util.tree_unflatten(treedef, _read_leaves(path, leaves, _buffer_leaf(template)))
+
+
+def load_training(path: str, template: Carry) -> TrainingState:
+    """The :class:`TrainingState` (networks, target critics, optimiser and temperature states, normaliser) of
+    a checkpoint written by any run whose networks have ``template``'s shapes, whatever its env state and
+    replay buffer; ``ValueError`` naming the file and the leaf on a mismatch. The training state's leaves
+    come first among a checkpoint's arrays (:class:`Carry`'s field order)."""
+    leaves, treedef = jax.tree_util.tree_flatten(template.training)
+    return jax.tree_util.tree_unflatten(treedef, _read_leaves(path, leaves))
+
+
+def _read_leaves(path: str, refs: list, data_leaf: int | None = None) -> list:
+    """The first ``len(refs)`` arrays of checkpoint ``path``, each checked against the shape and dtype of its
+    ``refs`` entry; all of them when ``data_leaf`` (the replay data's index, stored empty without the replay
+    buffer) is given."""
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
         if meta.get("format") != STATE_FORMAT or meta.get("format_version") != STATE_FORMAT_VERSION:
             raise ValueError(f"{path}: not a {STATE_FORMAT} v{STATE_FORMAT_VERSION} checkpoint")
         n = sum(1 for k in z.files if k.startswith("leaf_"))
-        if n != len(leaves):
-            raise ValueError(f"{path}: holds {n} arrays, the current configuration's state has {len(leaves)}")
-        loaded, data_leaf = [], _buffer_leaf(template)
-        for i, ref in enumerate(leaves):
+        if n < len(refs) or (data_leaf is not None and n != len(refs)):
+            raise ValueError(f"{path}: holds {n} arrays, the current configuration's state has {len(refs)}")
+        loaded = []
+        for i, ref in enumerate(refs):
             v = z[f"leaf_{i:05d}"]
             if i == data_leaf and not meta.get("include_replay", True):
                 v = np.zeros(ref.shape, ref.dtype)
@@ -406,7 +422,7 @@ def load_state(path: str, template: Carry) -> Carry:
                     f"{ref.shape} {ref.dtype}"
                 )
             loaded.append(jnp.asarray(v))
-    return jax.tree_util.tree_unflatten(treedef, loaded)
+    return loaded
 
 
 def _buffer_leaf(template: Carry) -> int:
