@@ -451,7 +451,6 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
         num_timesteps=256,
         eval_every=-1,
         init_from=ckpt,
-        env=dataclasses.replace(cfg.env, opp_own_chains=True),  # another world: more env-state arrays
     )
     for bad, words in [
         (dataclasses.replace(ft, hidden_layer_sizes=(8,)), "hidden_layer_sizes: the checkpoint has"),
@@ -461,6 +460,17 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
         with pytest.raises(cli.UsageError, match=words):
             run_lib.run(bad, **kw)
         assert not os.path.exists(ft.out_dir)
+    # The training state reads into a world whose env state has other arrays; the whole carry does not.
+    other = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, opp_own_chains=True))
+    _, other_env = sac_lib.make_env(other, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
+    other_template = jax.eval_shape(
+        sac_lib.Trainer(other_env, run_lib.settings(other)).init, jax.random.PRNGKey(cfg.seed)
+    )
+    with pytest.raises(ValueError, match="holds .* arrays"):
+        sac_lib.load_state(ckpt, other_template)
+    same = jax.tree_util.tree_leaves(sac_lib.load_state(ckpt, template).training)
+    read = jax.tree_util.tree_leaves(sac_lib.load_training(ckpt, other_template))
+    assert len(read) == len(same) and all(np.array_equal(a, b) for a, b in zip(read, same))
     tuned = run_lib.run(ft, **kw)
     ft_rows = plot_lib.read_jsonl(os.path.join(ft.out_dir, layout.METRICS))
     assert tuned["steps"] == 256 and [r["step"] for r in ft_rows] == [256]
