@@ -122,9 +122,8 @@ def run(
         cli.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         carry, step, wall_before = trainer.init(key), 0, 0.0
-        if cfg.init_from:
-            template = jax.eval_shape(trainer.init, key)
-            carry = carry.replace(training=sac_lib.load_training(cfg.init_from, template))
+        if cfg.init_from:  # the fresh carry is its own template: same networks, same shapes
+            carry = carry.replace(training=sac_lib.load_training(cfg.init_from, carry))
     start = step
     cfg_dict = config_io.to_dict(cfg)
     chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs
