@@ -460,6 +460,18 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
         with pytest.raises(cli.UsageError, match=words):
             run_lib.run(bad, **kw)
         assert not os.path.exists(ft.out_dir)
+
+
+@pytest.mark.slow
+def test_init_from_reads_the_training_state_into_another_world(tmp_path):
+    cfg = smoke_config(tmp_path, num_timesteps=256, eval_every=-1, export_path="")
+    kw = dict(solve_fn=test_env.standin_solve, track_fn=test_env.standin_track, progress=False)
+    run_lib.run(cfg, **kw)
+    rows = plot_lib.read_jsonl(os.path.join(cfg.out_dir, layout.METRICS))
+    ckpt = layout.read_record(cfg.out_dir)["path"]
+    _, env = sac_lib.make_env(cfg, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
+    template = jax.eval_shape(sac_lib.Trainer(env, run_lib.settings(cfg)).init, jax.random.PRNGKey(cfg.seed))
+    ft = dataclasses.replace(cfg, out_dir=str(tmp_path / "ft"), init_from=ckpt)
     # The training state reads into a world whose env state has other arrays; the whole carry does not.
     other = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, opp_own_chains=True))
     _, other_env = sac_lib.make_env(other, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
@@ -471,7 +483,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     same = jax.tree_util.tree_leaves(sac_lib.load_state(ckpt, template).training)
     read = jax.tree_util.tree_leaves(sac_lib.load_training(ckpt, other_template))
     assert len(read) == len(same) and all(np.array_equal(a, b) for a, b in zip(read, same))
-    tuned = run_lib.run(ft, **kw)
+    tuned = run_lib.run(dataclasses.replace(ft, env=other.env), **kw)
     ft_rows = plot_lib.read_jsonl(os.path.join(ft.out_dir, layout.METRICS))
     assert tuned["steps"] == 256 and [r["step"] for r in ft_rows] == [256]
     assert ft_rows[0]["training/gradient_steps"] > rows[-1]["training/gradient_steps"]
