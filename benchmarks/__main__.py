@@ -32,13 +32,13 @@ def run(cfg, state: dict | None = None) -> dict:
     written to ``cfg.out``, which is created and marked first). ``state`` (optional) receives what a stop
     needs to know: ``"saved"`` (the sections written so far) and ``"memory"`` (the training child)."""
     from benchmarks import config, machine, report
-    from train.run import enable_compilation_cache
+    from jaxrace import jitcache
 
     state = {} if state is None else state
     config.prepare_out(cfg.out)
     state["out"] = cfg.out
 
-    enable_compilation_cache(cfg.compilation_cache)
+    jitcache.enable(cfg.compilation_cache)
     t_start = time.perf_counter()
     notes = []
     if cfg.standin:

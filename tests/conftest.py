@@ -16,3 +16,6 @@ _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, 
 if _CACHE:
     os.makedirs(_CACHE, exist_ok=True)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    from jaxrace import jitcache
+
+    jitcache.install_guard()  # large executables are probed before they are stored (jaxrace.jitcache)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import jax
 
-from jaxrace import cli, config_io
+from jaxrace import cli, config_io, jitcache
 from jaxrace import policy as policy_lib
 from train import config as config_lib
 from train import layout
@@ -38,16 +38,6 @@ from train import sac as sac_lib
 
 def _write_json(path: str, obj):
     cli.atomic_write(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
-
-
-def enable_compilation_cache(path: str):
-    """Turn on JAX's persistent compilation cache in folder ``path`` ("" leaves it off); programs that take
-    under 2 s to compile are not stored."""
-    if not path:
-        return
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
 def settings(cfg: config_lib.TrainConfig) -> sac_lib.SACSettings:
@@ -106,7 +96,7 @@ def run(
     if cfg.init_from and plan.mode != "resume":
         check_init_from(cfg)
     layout.prepare(plan)
-    enable_compilation_cache(cfg.compilation_cache)
+    jitcache.enable(cfg.compilation_cache)
     metrics_path = os.path.join(out_dir, layout.METRICS)
     record = plan.record
 
