@@ -27,8 +27,9 @@ import subprocess
 import sys
 import tempfile
 
-PROBE_BYTES = 4 * 2**20
-"""Serialised size above which an executable is loaded back in a child process before it is stored."""
+PROBE_BYTES = int(os.environ.get("JAXRACE_CACHE_PROBE_BYTES", 4 * 2**20))
+"""Serialised size above which an executable is loaded back in a child process before it is stored
+(``JAXRACE_CACHE_PROBE_BYTES`` overrides it, for child processes too)."""
 
 MARK_SUFFIX = "-loads"
 PROBE_TIMEOUT_S = 600.0

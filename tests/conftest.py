@@ -16,6 +16,9 @@ _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, 
 if _CACHE:
     os.makedirs(_CACHE, exist_ok=True)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # The tier's programs are at most 12.8 MB serialised and load back (docs/notes.md): probing only above 16 MB
+    # keeps the child probes, and the misses of entries that unguarded subprocesses wrote, out of the tier.
+    os.environ.setdefault("JAXRACE_CACHE_PROBE_BYTES", str(16 * 2**20))
     from jaxrace import jitcache
 
     jitcache.install_guard()  # large executables are probed before they are stored (jaxrace.jitcache)
