@@ -355,8 +355,11 @@ def main(argv=None) -> int:
             raise cli.UsageError(f"--reward {args.reward!r}: expected lead_time or paper")
         cli.check_out_file(args.out, "--out")
         from jaxrace import env as env_lib
+        from jaxrace import jitcache
         from jaxrace import policy as policy_lib
 
+        # A cache that JAX_COMPILATION_CACHE_DIR turned on is guarded: the real env's rollouts are 31 MB.
+        jitcache.enable("")
         pol = policy_lib.load(args.policy) if args.policy else None
         cfg = pol.env_cfg if pol is not None else env_lib.EnvConfig()
         if args.reward:
