@@ -109,8 +109,9 @@ def install_guard() -> None:
             return put_original(cache_key, module_name, executable, backend, compile_time)
         if not loads_in_child(serialized):
             print(
-                f"jaxrace: {module_name!r} is not stored in the JAX compilation cache: its "
-                f"{len(serialized) / 2**20:.1f} MB executable crashes this jaxlib's loader; it compiles on every run",
+                f"jaxrace: {module_name!r} is not stored in the JAX compilation cache: a child process could not "
+                f"load its {len(serialized) / 2**20:.1f} MB executable back (jaxlib's CPU loader overflows a thread "
+                "stack on large ones); it compiles on every run",
                 file=sys.stderr,
             )
             return None
