@@ -394,11 +394,18 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     with pytest.raises(cli.UsageError, match="--learning_rate 0.0003 vs 0.001"):
         run_lib.run(dataclasses.replace(cfg, learning_rate=1e-3), resume=True, **kw)
 
-    # Run 2: resume to the end and export.
-    summary = run_lib.run(cfg, resume=True, command="pytest smoke", **kw)
+    # Run 2: resume to the end and export, waiting for 600 transitions in the buffer before SGD goes on
+    # (min_replay_size may change on a resume, without compiling the chunk again).
+    summary = run_lib.run(
+        dataclasses.replace(cfg, min_replay_size=600), resume=True, command="pytest smoke", **kw
+    )
     assert summary["resumed_from"] == 512 and summary["steps"] >= cfg.num_timesteps
     rows = [json.loads(x) for x in open(os.path.join(out, layout.METRICS))]
     assert [r["step"] for r in rows] == [256, 512, 768]
+    # The stored buffer held 512; 8 transitions per vector step reach 600 at the 11th of the chunk's 32.
+    steps_per_chunk = cfg.log_every // cfg.num_envs
+    assert rows[2]["training/gradient_steps"] - rows[1]["training/gradient_steps"] == steps_per_chunk - 10
+    assert rows[1]["training/gradient_steps"] - rows[0]["training/gradient_steps"] == steps_per_chunk
     # Held-out scorings at the 512 mark and at the end: the policy beside the benchmark, paired.
     scored = [r for r in rows if "eval/ot_ratio" in r]
     assert [r["step"] for r in scored] == [512, 768]

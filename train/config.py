@@ -35,7 +35,10 @@ class TrainConfig:
       learning_rate: Adam learning rate of actor and critic (the paper's Table I: 3e-4).
       batch_size: SGD minibatch (the paper's Table I: 256).
       replay_size: replay buffer capacity in transitions (the paper's Table I: 1e6).
-      min_replay_size: transitions collected before the first gradient step (by the initial random policy).
+      min_replay_size: transitions the replay buffer holds before gradient steps begin (collected by the
+        initial policy). It may change on ``--resume``: a resume without the stored buffer refills it, and
+        a larger value makes SGD wait for a fuller buffer instead of fitting the critics to the first few
+        thousand fresh transitions.
       grad_updates_per_step: SGD steps per vectorised env step (of num_envs transitions); the update-to-data
         ratio is grad_updates_per_step / num_envs.
       discounting: discount factor gamma per 0.1 s step (0.995: a 20 s time constant, the length of an
@@ -50,7 +53,7 @@ class TrainConfig:
         point each (episode statistics of the training episodes that finished in the chunk).
       checkpoint_every: env steps between checkpoints (taken at the first chunk boundary past each multiple).
       checkpoint_replay: store the replay buffer in checkpoints (1e6 transitions: ~0.3 GB per file), so a
-        resume continues exactly; without it a resume refills the buffer.
+        resume continues exactly; without it a resume refills the buffer (to min_replay_size before SGD).
       bank_size: fresh reset states kept ready per env batch (0: num_envs); see jaxrace.wrappers.FreshResetWrapper.
       resets_per_step: reset states generated per step when the bank is short (0: max(1, bank_size / 16)).
       out_dir: directory of metrics.jsonl, learning_curve.png, checkpoints/ and policy.npz.

@@ -38,6 +38,7 @@ RESUME_FREE = (
     "checkpoint_every",
     "eval_every",
     "eval_episodes",
+    "min_replay_size",
 )
 # The fields ``--help`` shows (``--help-all``: all of them).
 MAIN_FIELDS = (

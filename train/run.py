@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from jaxrace import cli, config_io, jitcache
 from jaxrace import policy as policy_lib
@@ -48,7 +49,6 @@ def settings(cfg: config_lib.TrainConfig) -> sac_lib.SACSettings:
         learning_rate=cfg.learning_rate,
         batch_size=cfg.batch_size,
         replay_size=cfg.replay_size,
-        min_replay_size=cfg.min_replay_size,
         grad_updates_per_step=cfg.grad_updates_per_step,
         discounting=cfg.discounting,
         tau=cfg.tau,
@@ -148,7 +148,7 @@ def run(
     compile_s, last = None, {}
     while step < cfg.num_timesteps:
         tc = time.time()
-        carry, stats = trainer.chunk(carry)
+        carry, stats = trainer.chunk(carry, np.int32(cfg.min_replay_size))
         row = sac_lib.summarize(stats)  # blocks until the chunk is done
         dt = time.time() - tc
         compiling = compile_s is None  # the first chunk of a call (a start or a resume) includes compiling it

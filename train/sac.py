@@ -114,7 +114,6 @@ class SACSettings:
       learning_rate: actor and critic Adam rate.
       batch_size: SGD minibatch.
       replay_size: replay capacity.
-      min_replay_size: transitions before the first SGD step.
       grad_updates_per_step: SGD steps per vectorised env step.
       discounting: gamma.
       tau: Polyak rate.
@@ -128,7 +127,6 @@ class SACSettings:
     learning_rate: float
     batch_size: int
     replay_size: int
-    min_replay_size: int
     grad_updates_per_step: int
     discounting: float
     tau: float
@@ -279,14 +277,18 @@ class Trainer:
         return ts, buffer, {"critic_loss": zero, "actor_loss": zero, "alpha_loss": zero, "alpha": zero}, zero
 
     # -- the chunk ------------------------------------------------------------------------------------------
-    def _chunk(self, carry: Carry):
-        """``steps_per_chunk`` x (collect ``num_envs`` transitions, then SGD once the replay is big enough).
+    def _chunk(self, carry: Carry, min_replay_size):
+        """``steps_per_chunk`` x (collect ``num_envs`` transitions, then SGD once the replay holds
+        ``min_replay_size`` of them, and at least one batch).
+
+        ``min_replay_size`` is an argument of the compiled program, not a constant of it, so that a resume
+        may wait for a refilled buffer of another size without compiling the chunk again.
 
         Returns ``(carry, stats)``: sums over the finished episodes and over the SGD steps, which
         :func:`summarize` turns into means."""
         names = tuple(carry.env_state.info["episode_metrics"].keys())
         per_step = tuple(n for n in names if n.endswith("per_step"))
-        ready = max(self.s.min_replay_size, self.s.batch_size)
+        ready = jnp.maximum(jnp.asarray(min_replay_size, jnp.int32), self.s.batch_size)
 
         def step(c, _):
             ts, env_state, buffer, key = c
