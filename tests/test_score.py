@@ -60,6 +60,8 @@ def test_env_overrides_replace_world_fields_and_refuse_action_fields():
     )
     assert out.opp_own_chains is True and out.opp_solver.iterations == 3
     assert out.opponent.candidates == "follow+both" and out.ego_solver == cfg.ego_solver
+    for text in ("10,20", "[10, 20]", "(10,20)"):  # a tuple as a comma list, brackets optional
+        assert score.env_overrides(cfg, [f"init.gap_range={text}"]).init.gap_range == (10.0, 20.0)
     for item, words in [
         ("refs.gated=false", "what an action means"),
         ("ego_mpc.q_s=1", "what an action means"),

@@ -253,8 +253,8 @@ ACTION_FIELDS = ("refs", "ego_mpc", "obs")
 
 
 def _coerce(field: str, text: str, current):
-    """``text`` as a value of ``current``'s type (bool, int, float, str or a tuple of them); raises
-    ``ValueError`` naming ``field``."""
+    """``text`` as a value of ``current``'s type (bool, int, float, str or a tuple of them: ``1,2`` or
+    ``[1,2]``); raises ``ValueError`` naming ``field``."""
     try:
         if isinstance(current, bool):
             low = text.strip().lower()
@@ -262,7 +262,7 @@ def _coerce(field: str, text: str, current):
                 raise ValueError
             return low in ("true", "1", "yes")
         if isinstance(current, tuple):
-            items = [t for t in text.split(",") if t.strip()]
+            items = [t for t in text.strip().strip("[]()").split(",") if t.strip()]
             kind = type(current[0]) if current else float
             return tuple(_coerce(field, t, kind()) for t in items)
         if current is None:
