@@ -33,6 +33,12 @@ def test_every_scripted_controller_scores_and_gate0_is_the_benchmark(scorer):
         np.testing.assert_allclose(d["overtake_time_s"] <= steps * scorer.cfg.dt + 1e-6, True)
     for k in out["benchmark"]:
         np.testing.assert_array_equal(out["gate0"][k], out["benchmark"][k], err_msg=k)
+    # the gate applied: shut for the benchmark, open on every step of `zero` (action 0, gate 1)
+    np.testing.assert_array_equal(out["benchmark"]["gate_steps"], 0.0)
+    np.testing.assert_allclose(out["zero"]["gate_steps"], out["zero"]["steps"])
+    np.testing.assert_allclose(out["zero"]["gate_open_steps"], out["zero"]["steps"])
+    m = score.summarize(out["zero"])
+    assert m["gate_mean"] == pytest.approx(1.0) and m["gate_open_share"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="needs policy parameters"):
         scorer.score("policy")
 

@@ -414,6 +414,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
             r["eval/episodes"] == 2 and r["eval/ot_ratio_lo"] <= r["eval/ot_ratio"] <= r["eval/ot_ratio_hi"]
         )
         assert r["eval/benchmark_overtake_time_s"] > 0
+        assert 0.0 <= r["eval/policy_gate"] <= r["eval/policy_gate_open"] <= 1.0
     # The best held-out policy so far is kept beside the last one.
     best = policy_lib.load(os.path.join(out, layout.BEST_POLICY))
     best_ratio = max(r["eval/ot_ratio"] for r in scored)

@@ -295,6 +295,8 @@ class HeldOut:
             row[f"eval/{name}_collision"] = m["collision_rate"]
             row[f"eval/{name}_collision_ego_fault"] = m["collision_ego_fault_rate"]
             row[f"eval/{name}_overtaken"] = m["overtaken_rate"]
+        pm = sl.summarize(pol)
+        row["eval/policy_gate"], row["eval/policy_gate_open"] = pm["gate_mean"], pm["gate_open_share"]
         adv = sl.advantage(pol, self.base)
         row["eval/ot_ratio"] = adv["ot_ratio"]
         row["eval/ot_ratio_lo"], row["eval/ot_ratio_hi"] = adv["ot_ratio_ci95"]

@@ -137,12 +137,15 @@ class Scorer:
             "overtake_time_s": jnp.zeros(B),
             "steps": jnp.zeros(B),
             "guard_steps": jnp.zeros(B),
+            "gate_steps": jnp.zeros(B),
+            "gate_open_steps": jnp.zeros(B),
             **{k: jnp.zeros(B) for k in ENDS},
         }
 
         def body(carry, t):
             st, alive, acc = carry
             action = self._actions(ctrl, params, st)
+            g = jref * jax.vmap(lambda u: references.gate(u, self.cfg.ego_mpc, self.cfg.refs))(action)
             nst = jax.vmap(env.step, in_axes=(0, 0, None))(st, action, jref)
             a = alive.astype(jnp.float32)
             acc = dict(acc)
@@ -151,6 +154,8 @@ class Scorer:
             acc["overtake_time_s"] = acc["overtake_time_s"] + a * nst.metrics["overtake_time_s"]
             acc["steps"] = acc["steps"] + a
             acc["guard_steps"] = acc["guard_steps"] + a * nst.metrics["opp_guard_per_step"]
+            acc["gate_steps"] = acc["gate_steps"] + a * g
+            acc["gate_open_steps"] = acc["gate_open_steps"] + a * (g > 0)
             for k in ENDS:
                 acc[k] = jnp.maximum(acc[k], a * nst.metrics[k])
             still = alive & (nst.done == 0)
@@ -164,8 +169,9 @@ class Scorer:
 
     def score(self, controller: str, params=None) -> dict:
         """Per-episode arrays (``episodes``,) of controller ``controller``: ``return``,
-                ``discounted_return``, ``overtake_time_s``, ``steps``, ``guard_steps`` (steps on which the opponent's brake
-        guard braked) and the 0/1 ends :data:`ENDS`."""
+        ``discounted_return``, ``overtake_time_s``, ``steps``, ``guard_steps`` (steps on which the opponent's brake
+        guard braked), ``gate_steps`` (the sum over steps of the J_ref gate g in [0, 1] applied, 0 for the
+        benchmark), ``gate_open_steps`` (steps with g > 0) and the 0/1 ends :data:`ENDS`."""
         if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
         if controller in ("policy",) and self.policy_act is None:
@@ -175,9 +181,14 @@ class Scorer:
 
 
 def summarize(per_episode: dict) -> dict:
-    """Means of :meth:`Scorer.score`'s arrays, with the ends as rates."""
+    """Means of :meth:`Scorer.score`'s arrays, with the ends as rates, and over all steps of all episodes
+    the mean gate (``gate_mean``) and the share of steps with the gate open (``gate_open_share``)."""
     out = {f"mean_{k}": float(np.mean(v)) for k, v in per_episode.items() if k not in ENDS}
     out.update({f"{k}_rate": float(np.mean(v)) for k, v in per_episode.items() if k in ENDS})
+    if "gate_steps" in per_episode:
+        steps = max(float(np.sum(per_episode["steps"])), 1.0)
+        out["gate_mean"] = float(np.sum(per_episode["gate_steps"])) / steps
+        out["gate_open_share"] = float(np.sum(per_episode["gate_open_steps"])) / steps
     out["episodes"] = int(len(per_episode["return"]))
     return out
 
@@ -228,15 +239,16 @@ def table(rows: dict, agreement: dict, gamma: float) -> str:
     """The markdown table of :func:`main`."""
     lines = [
         f"| controller | overtake time [s] | return | discounted return (gamma {gamma:g}) | overtaken | "
-        "contact | ego to blame | off track | steps |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "contact | ego to blame | off track | steps | gate (open share) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
             f"| {name} | {r['mean_overtake_time_s']:.2f} | {r['mean_return']:.2f} | "
             f"{r['mean_discounted_return']:.2f} | {r['overtaken_rate']:.2f} | {r['collision_rate']:.2f} | "
             f"{r['collision_ego_fault_rate']:.2f} | "
-            f"{r['off_track_rate']:.2f} | {r['mean_steps']:.0f} |"
+            f"{r['off_track_rate']:.2f} | {r['mean_steps']:.0f} | "
+            f"{r.get('gate_mean', math.nan):.2f} ({r.get('gate_open_share', math.nan):.2f}) |"
         )
     lines += [
         "",
