@@ -364,7 +364,9 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     with pytest.raises(cli.UsageError, match="holds a training run .* continue it with --resume"):
         run_lib.run(cfg, **kw)
     rows = [json.loads(x) for x in open(os.path.join(out, layout.METRICS))]
-    assert [r["step"] for r in rows] == [256, 512]
+    # A held-out scoring of the initial networks (a row of its own at step 0), then one row per chunk.
+    assert [r["step"] for r in rows] == [0, 256, 512]
+    assert rows[0]["episodes"] == 0 and "eval/ot_ratio" in rows[0] and "chunk_s" not in rows[0]
     assert os.path.exists(os.path.join(out, layout.CURVE))
     last = rows[-1]
     assert last["episodes"] >= cfg.num_envs  # 20-step episodes, 32-step chunks
@@ -401,14 +403,15 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     )
     assert summary["resumed_from"] == 512 and summary["steps"] >= cfg.num_timesteps
     rows = [json.loads(x) for x in open(os.path.join(out, layout.METRICS))]
-    assert [r["step"] for r in rows] == [256, 512, 768]
+    assert [r["step"] for r in rows] == [0, 256, 512, 768]
+    scored = [r for r in rows if "eval/ot_ratio" in r]
+    rows = rows[1:]  # the chunks
     # The stored buffer held 512; 8 transitions per vector step reach 600 at the 11th of the chunk's 32.
     steps_per_chunk = cfg.log_every // cfg.num_envs
     assert rows[2]["training/gradient_steps"] - rows[1]["training/gradient_steps"] == steps_per_chunk - 10
     assert rows[1]["training/gradient_steps"] - rows[0]["training/gradient_steps"] == steps_per_chunk
-    # Held-out scorings at the 512 mark and at the end: the policy beside the benchmark, paired.
-    scored = [r for r in rows if "eval/ot_ratio" in r]
-    assert [r["step"] for r in scored] == [512, 768]
+    # Held-out scorings before training, at the 512 mark and at the end: the policy beside the benchmark, paired.
+    assert [r["step"] for r in scored] == [0, 512, 768]
     for r in scored:
         assert (
             r["eval/episodes"] == 2 and r["eval/ot_ratio_lo"] <= r["eval/ot_ratio"] <= r["eval/ot_ratio_hi"]
@@ -446,7 +449,7 @@ def test_smoke_training_checkpoint_interrupt_resume_export(tmp_path, monkeypatch
     assert again["steps"] == 768 and again["call_compile_s"] is None
     assert again["compile_s"] == summary["compile_s"]
     assert again["steady_env_steps_per_s"] == summary["steady_env_steps_per_s"]
-    assert [r["step"] for r in plot_lib.read_jsonl(os.path.join(out, layout.METRICS))] == [256, 512, 768]
+    assert [r["step"] for r in plot_lib.read_jsonl(os.path.join(out, layout.METRICS))] == [0, 256, 512, 768]
 
     # A new run started from this run's networks (--init_from): its step count and episodes start afresh,
     # its SGD continues from the checkpoint's state; a checkpoint whose networks mean something else is

@@ -65,7 +65,8 @@ class TrainConfig:
         warning for every cache entry it loads.
       eval_every: env steps between scorings of the deterministic policy on the held-out episodes of
         train.score, paired with the benchmark on the same episodes (0: every 5 % of num_timesteps; -1:
-        never). Each is a metrics.jsonl row ("eval/..." keys) and a panel of the learning curve.
+        never), and once at step 0 of a run that does not resume (the initial networks, before any SGD). Each
+        is a metrics.jsonl row ("eval/..." keys) and a point of the learning curve.
       eval_episodes: held-out episodes of each scoring (train.score.HELD_OUT_SEED).
       init_from: a training checkpoint (``.npz`` under another run's ``checkpoints/``) whose networks, target
         critics, optimiser states, entropy temperature and observation normaliser start this run ("" = fresh

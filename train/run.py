@@ -11,7 +11,8 @@ at most one checkpoint interval. ``--resume`` loads it and continues; with the r
 resumed run is the uninterrupted one up to the PRNG stream and the metric lines of the lost interval, which
 are dropped from ``metrics.jsonl``.
 
-**Held-out scorings** (``eval_every``) write ``eval/*`` entries into the metrics rows; whenever the paired ratio
+**Held-out scorings** (``eval_every``) write ``eval/*`` entries into the metrics rows, the first at step 0
+(before any SGD, a row of its own: the initial networks, e.g. those of ``--init_from``, in this run's world); whenever the paired ratio
 of overtake times beats every earlier scoring of the run, that policy is also written to ``policy_best.npz``
 (its ``training.best_held_out`` names the step and the ratio), so the best policy of a run that later falls back
 is not lost with its checkpoint.
@@ -143,7 +144,26 @@ def run(
     next_eval = (step // eval_every + 1) * eval_every if eval_every else None
     held_out = HeldOut(env, trainer, cfg) if eval_every else None
 
+    def scored(row, carry, step):
+        """``row`` with the held-out scoring of ``carry``'s policy; keeps it as the best one if it is."""
+        nonlocal best_ratio
+        bar.set_description("scoring the policy (held-out episodes)")
+        row.update(held_out.score(trainer.params(carry)))
+        if row["eval/ot_ratio"] > best_ratio:  # the best held-out policy so far, kept beside the last
+            best_ratio = row["eval/ot_ratio"]
+            best = {"step": step, "held_out_ot_ratio": best_ratio, "command": command}
+            policy_lib.save(
+                os.path.join(out_dir, layout.BEST_POLICY), trainer.params(carry), cfg.env,
+                cfg.hidden_layer_sizes, training={"best_held_out": best, "config": cfg_dict},
+            )  # fmt: skip
+        return row
+
     bar = tqdm(total=cfg.num_timesteps, initial=step, unit="step", disable=not progress, dynamic_ncols=True)
+    if held_out is not None and record is None:  # the initial networks, before any SGD
+        row = scored({"step": 0, "wall_s": 0.0, "episodes": 0}, carry, 0)
+        row["wall_s"] = round(time.time() - t0, 2)
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
     bar.set_description("compiling (MPC in the loop)")
     compile_s, last = None, {}
     while step < cfg.num_timesteps:
@@ -165,16 +185,8 @@ def run(
             **row,
         }
         if next_eval is not None and (step >= next_eval or step >= cfg.num_timesteps):
-            bar.set_description("scoring the policy (held-out episodes)")
-            row.update(held_out.score(trainer.params(carry)))
+            row = scored(row, carry, step)
             next_eval = (step // eval_every + 1) * eval_every
-            if row["eval/ot_ratio"] > best_ratio:  # the best held-out policy so far, kept beside the last
-                best_ratio = row["eval/ot_ratio"]
-                best = {"step": step, "held_out_ot_ratio": best_ratio, "command": command}
-                policy_lib.save(
-                    os.path.join(out_dir, layout.BEST_POLICY), trainer.params(carry), cfg.env,
-                    cfg.hidden_layer_sizes, training={"best_held_out": best, "config": cfg_dict},
-                )  # fmt: skip
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         last = row
@@ -313,7 +325,9 @@ def run_throughput(rows: list[dict], chunk_steps: int) -> dict:
     ``compile_s`` is the run's first chunk (it includes compiling); ``steady_env_steps_per_s`` the env steps
     per second of the chunks that compiled nothing (each call's first chunk is flagged ``compiling``; rows
     written before that flag existed count only the run's first chunk as compiling). None without rows.
+    Rows of no chunk (the step-0 scoring) are skipped.
     """
+    rows = [r for r in rows if "chunk_s" in r]
     if not rows:
         return {"compile_s": None, "steady_env_steps_per_s": None}
     steady = [r for i, r in enumerate(rows) if not r.get("compiling", i == 0)]
