@@ -18,9 +18,9 @@ Everything is written into a folder the caller then moves into place atomically 
   (:func:`average_runs`: the runs in which the benchmark is overtaken).
 * ``per_segment``: ``{controller: {segment: {metric: {mean, std, n}}}}`` over the starts
   (:func:`eval.stats.per_segment`).
-* ``ratio_vs_benchmark``: ``{controller: {"overtaken_segments" | "paper_segments_5_9": {mean, ci95: [lo, hi],
-  segments, num_runs, ot_mean_s: {controller, benchmark}, censored: {controller, benchmark}}}}`` for every
-  controller other than ``benchmark`` (:func:`eval.stats.ratios_vs_benchmark`).
+* ``ratio_vs_benchmark``: ``{controller: {"overtaken_segments" | "paper_segments_5_9" | "all_runs": {mean,
+  ci95: [lo, hi], segments, num_runs, ot_mean_s: {controller, benchmark}, censored: {controller, benchmark}}}}``
+  for every controller other than ``benchmark`` (:func:`eval.stats.ratios_vs_benchmark`).
 * ``metric_config``, ``start_config`` (the nominal start), ``start_perturbation`` (its ranges),
   ``calibration`` (solo laps, the nominal starts' overtaken segments, warnings).
 """
@@ -199,6 +199,7 @@ def table_md(summary: dict) -> str:
             for key, label in (
                 ("overtaken_segments", "Bench. overtaken"),
                 ("paper_segments_5_9", "segments 5–9"),
+                ("all_runs", "all runs"),
             ):
                 q = sets[key]
                 if not q["num_runs"]:

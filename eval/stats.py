@@ -11,6 +11,10 @@ replacement (:func:`paired_ratio`). Two sets are reported:
 * ``overtaken_segments``: the pairs in which the benchmark is overtaken (the paper's rule: its average is over
   the segments where the plain MPC is passed; with one start per segment this is exactly today's rule).
 * ``paper_segments_5_9``: every pair of segments 5..9 (the segments the paper's Table II evaluates).
+* ``all_runs``: every pair. Unlike the first set it does not select on an outcome: where duels diverge from
+  small differences, the runs one controller lost are the runs chance went against it, and a ratio over the
+  benchmark's losses favours the other controller (measured in the training world: 1.26x for a policy that
+  scores 0.97x over all episodes). With the benchmark overtaken in every run the two sets are the same.
 
 **Censoring.** A run in which the opponent never passes within the window reports the window (20 s) as its
 overtake time: a lower bound of the time it would have taken. Such runs enter the means at that value (as in
@@ -121,7 +125,7 @@ def paired_ratio(selected: list[tuple[dict, dict]], seed: int = 0) -> dict:
 
 
 def ratios_vs_benchmark(runs: list[dict], controllers: list[str], seed: int = 0) -> dict:
-    """``{controller: {"overtaken_segments": paired_ratio, "paper_segments_5_9": paired_ratio}}`` for every
+    """``{controller: {"overtaken_segments" | "paper_segments_5_9" | "all_runs": paired_ratio}}`` for every
     controller other than ``benchmark`` (empty when the benchmark did not run)."""
     if "benchmark" not in controllers:
         return {}
@@ -133,6 +137,7 @@ def ratios_vs_benchmark(runs: list[dict], controllers: list[str], seed: int = 0)
         out[c] = {
             "overtaken_segments": paired_ratio([p for p in ps if p[1]["overtaken"]], seed),
             "paper_segments_5_9": paired_ratio([p for p in ps if p[0]["segment"] in PAPER_SEGMENTS], seed),
+            "all_runs": paired_ratio(ps, seed),
         }
     return out
 

@@ -117,6 +117,11 @@ def test_paired_ratios_over_the_benchmarks_overtaken_runs_and_segments_5_to_9():
     paper = r["paper_segments_5_9"]
     assert paper["segments"] == [5, 6] and paper["num_runs"] == 6
     assert paper["mean"] == pytest.approx((3 * 12 + 3 * 20) / (6 * 8.0))
+    # every pair, the benchmark's censored run included: no selection on an outcome
+    every = r["all_runs"]
+    assert every["num_runs"] == 9 and every["segments"] == [1, 5, 6]
+    assert every["mean"] == pytest.approx((6 * 12 + 3 * 20) / (8 * 8.0 + 20.0))
+    assert every["censored"] == {"controller": 3, "benchmark": 1}
     # without the benchmark there is no ratio; an empty selection is NaN, not an error
     assert stats.ratios_vs_benchmark(runs, ["proposed"]) == {}
     empty = stats.paired_ratio([])
@@ -230,7 +235,7 @@ def test_schema_documented_keys_are_written(tmp_path):
         (7, 0, "benchmark"), (7, 0, "hold_inside"), (7, 1, "benchmark"), (7, 1, "hold_inside")
     ]  # fmt: skip
     assert s["runs"][2]["start_perturbation"] == starts.describe(starts.draw(0, 7, 1))
-    for key in ("overtaken_segments", "paper_segments_5_9"):
+    for key in ("overtaken_segments", "paper_segments_5_9", "all_runs"):
         q = s["ratio_vs_benchmark"]["hold_inside"][key]
         assert set(q) >= {"mean", "ci95", "segments", "num_runs", "censored"}
     assert s["per_segment"]["benchmark"]["7"]["overtake_time_s"]["n"] == 2
