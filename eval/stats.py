@@ -6,7 +6,7 @@ Every controller runs from the same starts, so a run of controller ``c`` and the
     ratio(c) = mean_P OT_c / mean_P OT_benchmark,
 
 over a set ``P`` of pairs, with a 95 % percentile-bootstrap interval from resampling the pairs with
-replacement (:func:`paired_ratio`). Two sets are reported:
+replacement (:func:`paired_ratio`). Three sets are reported:
 
 * ``overtaken_segments``: the pairs in which the benchmark is overtaken (the paper's rule: its average is over
   the segments where the plain MPC is passed; with one start per segment this is exactly today's rule).
