@@ -4,7 +4,8 @@ a checkpoint is committed. Standard library only: the command checks its folder 
 Layout of ``out_dir``::
 
     .jaxrace-output       the marker of a jaxrace output folder (jaxrace.cli), tool "train"
-    metrics.jsonl         one JSON object per chunk of log_every env steps (train.run)
+    metrics.jsonl         one JSON object per chunk of log_every env steps, and one for the held-out
+                          scoring at step 0 (train.run)
     learning_curve.png    return, overtake rate, collision rate, mean Δs vs env steps (train.plot)
     checkpoints/step_000000050048.npz   the full training state (train.sac.save_state), last two kept
     checkpoint.json       the record of the latest complete checkpoint: {"path", "step", "config", "wall_s"}

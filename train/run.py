@@ -12,10 +12,10 @@ resumed run is the uninterrupted one up to the PRNG stream and the metric lines 
 are dropped from ``metrics.jsonl``.
 
 **Held-out scorings** (``eval_every``) write ``eval/*`` entries into the metrics rows, the first at step 0
-(before any SGD, a row of its own: the initial networks, e.g. those of ``--init_from``, in this run's world); whenever the paired ratio
-of overtake times beats every earlier scoring of the run, that policy is also written to ``policy_best.npz``
-(its ``training.best_held_out`` names the step and the ratio), so the best policy of a run that later falls back
-is not lost with its checkpoint.
+(before any SGD, a row of its own: the initial networks, e.g. those of ``--init_from``, in this run's world);
+whenever the paired ratio of overtake times beats every earlier scoring of the run, that policy is also written
+to ``policy_best.npz`` (its ``training.best_held_out`` names the step and the ratio), so the best policy of a run
+that later falls back is not lost with its checkpoint.
 """
 
 from __future__ import annotations
