@@ -296,6 +296,7 @@ METRIC_NAMES = (
     "r_def",
     "r_coll",
     "r_bound",
+    "r_shape",
     "overtaken",
     "overtake_time_s",
     "collision",
@@ -316,7 +317,8 @@ METRIC_NAMES = (
     "mpc_qp_residual_opp_per_step",
 )
 """Keys of ``state.metrics`` (per step). Summed over an episode (brax's ``EpisodeWrapper`` / ``EvalWrapper``)
-they give: the reward terms; ``overtaken``, ``collision``, ``collision_ego_fault`` (a contact the ego is to
+they give: the reward terms (``r_shape`` the lead shaping, :func:`jaxrace.rewards.lead_shaping`, 0 when
+off); ``overtaken``, ``collision``, ``collision_ego_fault`` (a contact the ego is to
 blame for, :func:`jaxrace.metrics.at_fault`), ``off_track``, ``opp_off_track``, ``track_end``,
 ``nan`` as 0/1 per episode; ``overtake_time_s`` the time at which the opponent took the lead for good
 (``metrics.overtake_time``), or the episode's duration when it never did (censored at the episode's end:
@@ -774,6 +776,14 @@ class RaceEnv(brax_base.Env):
             reward = rewards.total(r_prog, r_def, r_coll, r_bound, cfg.reward) - rewards.terminal_penalty(
                 overtaken, off_track, cfg.reward
             )
+        terminal = collision | off_track | overtaken | track_end
+        if cfg.terminate_on_opp_off_track:
+            terminal = terminal | opp_off
+        r_shape = jnp.zeros((), jnp.float32)
+        if cfg.reward.lead_potential > 0:
+            lead_prev = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
+            r_shape = rewards.lead_shaping(lead_prev, lead, terminal, cfg.reward)
+            reward = reward + r_shape
 
         new_opp = next_car(xo_next, uo, fo["s"], (p_o, sol_o, U_o, X_o))
         new_race = RaceState(
@@ -794,9 +804,7 @@ class RaceEnv(brax_base.Env):
             & jnp.isfinite(reward)
             & jnp.isfinite(lead)
         )
-        done = collision | off_track | overtaken | track_end | ~finite
-        if cfg.terminate_on_opp_off_track:
-            done = done | opp_off
+        done = terminal | ~finite
 
         f32 = lambda b: jnp.where(finite, b.astype(jnp.float32), 0.0)  # noqa: E731
         step_metrics = {
@@ -804,6 +812,7 @@ class RaceEnv(brax_base.Env):
             "r_def": f32(r_def),
             "r_coll": f32(r_coll),
             "r_bound": f32(r_bound),
+            "r_shape": f32(r_shape),
             "overtaken": f32(overtaken),
             "overtake_time_s": jnp.where(finite, ot, dt).astype(jnp.float32),
             "collision": f32(collision),

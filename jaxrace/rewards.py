@@ -33,6 +33,18 @@ the body's side crosses the edge. Terminal penalties (not in eq. (12), but state
 of this lead triggers an episode termination and an additional penalty") are added on the step an episode
 ends: ``overtake_penalty`` on a sustained loss of the lead, ``off_track_penalty`` when the ego's centre
 leaves the track. All functions are single-sample JAX and ``jax.vmap``-able.
+
+**Lead shaping** (either kind, off by default): ``lead_potential`` λ > 0 adds the potential-based term
+(Ng, Harada and Russell, 1999)::
+
+    F_t = gamma_s Φ(x_{t+1}) − Φ(x_t),   Φ(x) = λ Δs_rel(x),   Φ = 0 on a terminal state
+
+with ``gamma_s`` = :attr:`RewardConfig.potential_gamma`, which must be the learner's discount. Over an episode
+the discounted sum of ``F`` telescopes to ``gamma_s^T Φ(x_T) − Φ(x_0)`` (``−Φ(x_0)`` when it terminates), so
+it does not change which policy is optimal; it pays each step what the step did to the gap (a block that
+costs the opponent a metre earns λ at once, not seconds later when a pass fails to come), where the
+``lead_time`` reward pays the same only through the pass it delays. With λ about the inverse of the closing
+speed (0.5 s/m at 2 m/s) a metre of gap is worth about the second of lead it buys.
 """
 
 from __future__ import annotations
@@ -76,6 +88,10 @@ class RewardConfig:
       bound_inset: d_max = half-width − bound_inset [m]; 0.96 = half the LC500's body width.
       overtake_penalty: added penalty on the step a sustained loss of the lead ends the episode [-].
       off_track_penalty: added penalty on the step the ego's centre leaves the track [-].
+      lead_potential: λ of the potential-based lead shaping (jaxrace.rewards), reward per metre of the
+        ego's lead [1/m] (0: off; 0.5 values a metre of gap as half a second of lead).
+      potential_gamma: gamma_s of the lead shaping; training requires it to equal its discount, so that the
+        shaping leaves the optimal policy unchanged.
     """
 
     kind: str = "lead_time"
@@ -94,6 +110,8 @@ class RewardConfig:
     bound_inset: float = 0.96
     overtake_penalty: float = 20.0
     off_track_penalty: float = 50.0
+    lead_potential: float = 0.0
+    potential_gamma: float = 0.995
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -108,7 +126,17 @@ class RewardConfig:
                 )
         if not self.d_margin > 0:
             raise ValueError(f"RewardConfig.d_margin must be > 0 m, got {self.d_margin}")
-        for name in ("k1", "c1", "c2", "bound_inset", "overtake_penalty", "off_track_penalty"):
+        if not 0 < self.potential_gamma <= 1:
+            raise ValueError(f"RewardConfig.potential_gamma must be in (0, 1], got {self.potential_gamma}")
+        for name in (
+            "k1",
+            "c1",
+            "c2",
+            "bound_inset",
+            "overtake_penalty",
+            "off_track_penalty",
+            "lead_potential",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"RewardConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -159,3 +187,11 @@ def lead_time(ot_step, collision, off_track, cfg: RewardConfig, ego_at_fault=Tru
         - penalty * collision.astype(jnp.float32)
         - cfg.lead_off_track_penalty * off_track.astype(jnp.float32)
     )
+
+
+def lead_shaping(lead_prev, lead_next, terminal, cfg: RewardConfig):
+    """The lead shaping term ``F_t = gamma_s Φ(x_{t+1}) − Φ(x_t)`` with ``Φ = λ lead`` (module docstring) from
+    the ego's lead [m] before and after the step; ``Φ(x_{t+1}) = 0`` where the step ``terminal``. Zero when
+    ``lead_potential`` is 0."""
+    phi_next = jnp.where(terminal, 0.0, cfg.lead_potential * lead_next)
+    return cfg.potential_gamma * phi_next - cfg.lead_potential * lead_prev

@@ -917,3 +917,39 @@ def test_jref_scale_switches_only_the_egos_reference_points_off(probe):
     assert float(on["mpc_qp_residual_ego_per_step"]) == env.cfg.ego_mpc.num_refs  # every point active
     assert float(off["mpc_qp_residual_ego_per_step"]) == 0.0
     assert float(on["mpc_qp_residual_opp_per_step"]) == float(off["mpc_qp_residual_opp_per_step"])
+
+
+def test_lead_shaping_is_potential_based(env, jitted):
+    """``lead_potential`` adds gamma Φ(x') − Φ(x) with Φ = λ lead, Φ = 0 on a terminal step; its discounted
+    sum over an episode telescopes to −Φ(x_0), so the ranking of policies by return does not change."""
+    lam, gamma = 0.5, 0.995
+    rc = dataclasses.replace(env.cfg.reward, lead_potential=lam, potential_gamma=gamma)
+    shaped = env_lib.RaceEnv(
+        dataclasses.replace(env.cfg, reward=rc), solve_fn=standin_solve, track_fn=standin_track
+    )
+    step = jax.jit(shaped.step)
+    a = jnp.zeros(shaped.action_size)
+    dt = env.cfg.dt
+    s = step(handmade_state(shaped, 100.0, 0.0, 90.0, 0.0, v_e=20.0, v_o=25.0), a)  # ego 10 m ahead
+    lead = float(s.metrics["delta_s_per_step"])
+    assert float(s.done) == 0.0 and 9.0 < lead < 10.0  # the faster opponent closes in
+    np.testing.assert_allclose(float(s.metrics["r_shape"]), gamma * lam * lead - lam * 10.0, atol=2e-4)
+    np.testing.assert_allclose(float(s.reward), dt + float(s.metrics["r_shape"]), rtol=1e-6)
+    # A contact ends the episode: Φ of the terminal state is 0, so the term refunds −Φ(x).
+    s = step(handmade_state(shaped, 100.0, 0.0, 97.0, 0.5, v_e=20.0, v_o=25.0), a)
+    assert float(s.done) == 1.0
+    np.testing.assert_allclose(float(s.metrics["r_shape"]), -lam * 3.0, atol=2e-4)
+    np.testing.assert_allclose(
+        float(s.reward), dt - env.cfg.reward.opp_contact_penalty - lam * 3.0, rtol=1e-5
+    )
+
+    # The telescoping sum on a lead sequence that ends in a termination.
+    leads = jnp.array([12.0, 10.5, 7.0, 3.0, -1.0, -4.0])
+    terminal = jnp.arange(5) == 4
+    f = rewards.lead_shaping(leads[:-1], leads[1:], terminal, rc)
+    disc = float(jnp.sum(gamma ** jnp.arange(5) * f))
+    np.testing.assert_allclose(disc, -lam * 12.0, rtol=1e-5)
+    # Off by default: the term is 0.
+    assert env.cfg.reward.lead_potential == 0.0
+    s0 = jitted[1](handmade_state(env, 100.0, 0.0, 90.0, 0.0), a)
+    assert float(s0.metrics["r_shape"]) == 0.0

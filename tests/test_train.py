@@ -143,6 +143,8 @@ def test_cli_overrides_and_nested_fields():
         (["--env.obs.layout", "full"], "layout"),
         (["--env.init.start_s_range", "60", "1400"], "exceeds the generated track length"),
         (["--env.ego_solver.iterations", "0"], "iterations must be >= 1"),
+        (["--env.reward.lead_potential", "0.5", "--discounting", "0.99"], "potential_gamma 0.995 must equal"),
+        (["--env.reward.lead_potential", "-1"], "lead_potential must be >= 0"),
     ],
 )
 def test_invalid_values_fail_before_compiling(argv, match):

@@ -162,6 +162,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     """Reject impossible values with a message naming the flag (:func:`train.flags.check_values`; the nested
     configs validate themselves on construction). Returns ``cfg``."""
     flags.check_values({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
+    rc = cfg.env.reward
+    if rc.lead_potential > 0 and rc.potential_gamma != cfg.discounting:
+        raise ValueError(
+            f"--env.reward.potential_gamma {rc.potential_gamma:g} must equal --discounting {cfg.discounting:g} "
+            "when --env.reward.lead_potential > 0 (the lead shaping leaves the optimal policy unchanged only "
+            "under the learner's own discount)"
+        )
     return cfg
 
 
