@@ -43,8 +43,8 @@ with ``gamma_s`` = :attr:`RewardConfig.potential_gamma`, which must be the learn
 the discounted sum of ``F`` telescopes to ``gamma_s^T Φ(x_T) − Φ(x_0)`` (``−Φ(x_0)`` when it terminates), so
 it does not change which policy is optimal; it pays each step what the step did to the gap (a block that
 costs the opponent a metre earns λ at once, not seconds later when a pass fails to come), where the
-``lead_time`` reward pays the same only through the pass it delays. With λ about the inverse of the closing
-speed (0.5 s/m at 2 m/s) a metre of gap is worth about the second of lead it buys.
+``lead_time`` reward pays the same only through the pass it delays. With λ the inverse of a typical closing
+speed (0.5 s/m at 2 m/s) a metre of gap is worth the half second of lead it buys at that speed.
 """
 
 from __future__ import annotations
