@@ -731,9 +731,9 @@ class RaceEnv(brax_base.Env):
 
         u_o = U_o[0]
         guard_on = jnp.asarray(False)
+        lead_now = track_lib.delta_s(track, fr_e["s"], fr_o["s"])  # the ego's lead before the step [m]
         if cfg.opp_guard.enabled:
             with jax.named_scope("opponent_guard"):
-                lead_now = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
                 u_o, guard_on = duel.brake_guard(
                     u_o, opp.x, ego.x, ego.u_prev[1], fr_o, fr_e, lead_now, cfg.opp_vehicle, cfg.ego_vehicle, cfg.dt,
                     cfg.opp_guard,
@@ -781,8 +781,7 @@ class RaceEnv(brax_base.Env):
             terminal = terminal | opp_off
         r_shape = jnp.zeros((), jnp.float32)
         if cfg.reward.lead_potential > 0:
-            lead_prev = track_lib.delta_s(track, fr_e["s"], fr_o["s"])
-            r_shape = rewards.lead_shaping(lead_prev, lead, terminal, cfg.reward)
+            r_shape = rewards.lead_shaping(lead_now, lead, terminal, cfg.reward)
             reward = reward + r_shape
 
         new_opp = next_car(xo_next, uo, fo["s"], (p_o, sol_o, U_o, X_o))
