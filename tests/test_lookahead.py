@@ -1,0 +1,84 @@
+"""The rollout lookahead (``train.lookahead``) on the stand-in env: with the benchmark alone it is the
+benchmark's episode to the bit, and with candidates it plays the branch it valued best."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import standin
+from jaxrace import env as env_lib
+from train import lookahead, score
+
+
+@pytest.fixture(scope="module")
+def env():
+    return env_lib.RaceEnv(standin.env_config(), solve_fn=standin.solve, track_fn=standin.track)
+
+
+def test_benchmark_alone_is_the_benchmark_episode(env):
+    base = score.Scorer(env, episodes=3, discounting=0.9).score("benchmark")
+    la = lookahead.Lookahead(
+        env, ("benchmark",), lookahead.LookaheadConfig(every=5, horizon=7), episodes=3, discounting=0.9
+    )
+    per, diag = la.run(progress=False)
+    for k in base:  # the same episodes; sums added per decision, so equal to float32 rounding
+        np.testing.assert_allclose(per[k], base[k], rtol=1e-6, atol=1e-6, err_msg=k)
+    for k in ("steps", *score.ENDS):
+        np.testing.assert_array_equal(per[k], base[k], err_msg=k)
+    assert diag["values"].shape[1:] == (3, 1) and np.all(diag["best"] == 0)
+
+
+def test_candidates_play_the_best_branch(env):
+    names = lookahead.candidate_names("block,left,jitter")
+    assert names == ("benchmark", "block", "left", "jitter")
+    la = lookahead.Lookahead(env, names, lookahead.LookaheadConfig(every=5, horizon=10), episodes=3)
+    per, diag = la.run(progress=False)
+    D = diag["values"].shape[0]
+    assert 1 <= D <= 4 and diag["values"].shape[1:] == (3, 4) and diag["move_d"].shape == (D, 3, 4)
+    chosen = np.take_along_axis(diag["values"], diag["best"][..., None], axis=2)[..., 0]
+    assert np.all(chosen >= diag["values"][..., 0])  # never a branch valued below the benchmark's
+    np.testing.assert_array_equal(diag["move_s"][..., 0], 0.0)  # the benchmark against itself
+    np.testing.assert_array_equal(diag["move_d"][..., 0], 0.0)
+    assert np.all((per["steps"] >= 1) & (per["steps"] <= env.cfg.episode_steps))
+    rows = lookahead.candidate_table(names, diag)
+    assert [r["candidate"] for r in rows] == list(names)
+    assert sum(r["chosen_share"] for r in rows) == pytest.approx(1.0)
+    assert rows[0]["gain_mean_s"] == 0.0
+
+
+def test_policy_candidate_is_the_policys_action(env):
+    names = ("benchmark", "left", "policy")
+    lcfg = lookahead.LookaheadConfig(every=5, horizon=10)
+    left = lookahead.fixed_actions(env.cfg, names, lcfg)[1]
+    act = lambda obs: np.broadcast_to(left, (obs.shape[0], left.size))  # noqa: E731
+    la = lookahead.Lookahead(env, names, lcfg, episodes=2, policy_act=act)
+    _, diag = la.run(progress=False)
+    np.testing.assert_array_equal(diag["values"][..., 2], diag["values"][..., 1])
+    with pytest.raises(ValueError, match="needs a policy"):
+        lookahead.Lookahead(env, names, lcfg)
+
+
+def test_candidate_names_and_config_refusals(env):
+    assert lookahead.candidate_names("default") == lookahead.DEFAULT_SET
+    assert lookahead.candidate_names("jitter3") == ("benchmark", "jitter", "jitter", "jitter")
+    assert lookahead.candidate_names("left,benchmark") == ("benchmark", "left")
+    for spec, words in [("nope", "unknown"), ("jitter0", "N >= 1"), ("", "unknown")]:
+        with pytest.raises(ValueError, match=words):
+            lookahead.candidate_names(spec)
+    with pytest.raises(ValueError, match="horizon"):
+        lookahead.LookaheadConfig(every=10, horizon=5)
+    with pytest.raises(ValueError, match="divide"):
+        lookahead.Lookahead(env, ("benchmark",), lookahead.LookaheadConfig(every=3, horizon=3))
+    with pytest.raises(ValueError, match="start with 'benchmark'"):
+        lookahead.Lookahead(env, ("left",))
+    acts = lookahead.fixed_actions(env.cfg, ("benchmark", "left", "jitter"), lookahead.LookaheadConfig())
+    tau = env.cfg.refs.gate_threshold
+    assert np.all(acts[0] == 0) and acts[1, -1] == 1.0 and tau < acts[2, -1] < tau + 0.01
+
+
+def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
+    rc = lookahead.main(["--candidates", "nope", "--out", str(tmp_path / "x.json")])
+    assert rc != 0 and "unknown" in capsys.readouterr().err
+    rc = lookahead.main(["--every", "7", "--horizon", "7", "--out", str(tmp_path / "x.json")])
+    assert rc != 0 and "divide" in capsys.readouterr().err
