@@ -45,6 +45,7 @@ def test_candidates_play_the_best_branch(env):
     assert [r["candidate"] for r in rows] == list(names)
     assert sum(r["chosen_share"] for r in rows) == pytest.approx(1.0)
     assert rows[0]["gain_mean_s"] == 0.0
+    assert diag["lead"].shape == (D, 3)
 
 
 def test_policy_candidate_is_the_policys_action(env):
@@ -75,6 +76,38 @@ def test_candidate_names_and_config_refusals(env):
     acts = lookahead.fixed_actions(env.cfg, ("benchmark", "left", "jitter"), lookahead.LookaheadConfig())
     tau = env.cfg.refs.gate_threshold
     assert np.all(acts[0] == 0) and acts[1, -1] == 1.0 and tau < acts[2, -1] < tau + 0.01
+
+
+def test_report_renders_every_candidate():
+    names = ("benchmark", "left")
+    diag = {
+        "values": np.array([[[1.0, 1.5], [2.0, 1.0]]]),
+        "best": np.array([[1, 0]]),
+        "alive": np.array([[True, True]]),
+        "lead": np.array([[10.0, 50.0]]),
+        "move_s": np.array([[[0.0, 0.2], [0.0, 0.1]]]),
+        "move_d": np.array([[[0.0, -0.4], [0.0, 0.3]]]),
+    }
+    rows = lookahead.candidate_table(names, diag)
+    assert rows[1]["chosen_share"] == 0.5 and rows[1]["chosen_share_close"] == 1.0
+    assert rows[1]["gain_mean_s"] == pytest.approx(-0.25) and rows[1]["gain_pos_mean_s"] == pytest.approx(
+        0.25
+    )
+    assert rows[1]["move_d_close_p50_m"] == pytest.approx(0.4)  # only the close decision
+    summ = {"mean_overtake_time_s": 1.0, "mean_return": 1.0, "overtaken_rate": 0.0, "collision_rate": 0.0}
+    summ.update(collision_ego_fault_rate=0.0, off_track_rate=0.0, mean_steps=10)
+    md = lookahead.report(
+        {
+            "candidates": list(names),
+            "config": {"every": 5, "horizon": 10},
+            "episodes": 2,
+            "benchmark": summ,
+            "lookahead": summ,
+            "advantage": {"ot_ratio": 1.0, "ot_ratio_ci95": [0.9, 1.1], "ot_diff_s": 0.0},
+            "candidate_table": rows,
+        }
+    )
+    assert "| left | 0.50 (1.00) |" in md and "1.00x [0.90, 1.10]" in md
 
 
 def test_cli_refuses_bad_input_before_work(tmp_path, capsys):

@@ -272,6 +272,7 @@ class Lookahead:
             "values": vals,
             "best": best,
             "alive": alive,
+            "lead": state.metrics["delta_s_per_step"],
             "move_s": ds,
             "move_d": d_e - d_e[:, :1],
         }
@@ -279,8 +280,8 @@ class Lookahead:
 
     def run(self, progress: bool = True) -> tuple[dict, dict]:
         """Per-episode arrays (the keys of :meth:`train.score.Scorer.score`) of the lookahead controller, and
-        the per-decision diagnostics ``values`` (D, B, K), ``best`` (D, B), ``alive`` (D, B), ``move_s`` and
-        ``move_d`` (D, B, K) [m]."""
+        the per-decision diagnostics ``values`` (D, B, K), ``best`` (D, B), ``alive`` (D, B), ``lead`` (D, B,
+        the ego's lead at the decision [m]), ``move_s`` and ``move_d`` (D, B, K) [m]."""
         from tqdm import tqdm
 
         B = self.episodes
@@ -311,28 +312,36 @@ class Lookahead:
         return per, diag
 
 
+CLOSE_M = 30.0  # a decision counts as "close" when the opponent is behind by less than this [m]
+
+
 def candidate_table(names, diag: dict) -> list[dict]:
-    """Per candidate, over the decisions of live episodes: how often the lookahead chose it, its value's mean
-    gain over the benchmark branch [s] (and the mean of the positive part), and the median |move| of the ego
-    against the benchmark branch after ``every`` steps in s and d [m]."""
+    """Per candidate, over the decisions of live episodes: how often the lookahead chose it (over all of them and
+    over the close ones, the opponent behind by less than :data:`CLOSE_M`), its value's mean gain over the
+    benchmark branch [s] (and the mean of the positive part), and, over the close decisions, the median and 90th
+    percentile of how far it moved the ego from the benchmark branch after ``every`` steps in s and d [m]."""
     alive = diag["alive"].astype(bool)
-    vals = diag["values"][alive]  # (n, K)
-    best = diag["best"][alive]
+    vals, best = diag["values"][alive], diag["best"][alive]  # (n, K), (n,)
+    close = (diag["lead"][alive] > 0) & (diag["lead"][alive] < CLOSE_M)
     gain = vals - vals[:, :1]
+    mv_s, mv_d = np.abs(diag["move_s"][alive][close]), np.abs(diag["move_d"][alive][close])
+
+    def stat(fn, x):
+        return float(fn(x)) if x.size else math.nan
+
     rows = []
     for k, name in enumerate(names):
         rows.append(
             {
                 "candidate": name,
-                "chosen_share": float(np.mean(best == k)) if best.size else math.nan,
-                "gain_mean_s": float(np.mean(gain[:, k])) if best.size else math.nan,
-                "gain_pos_mean_s": float(np.mean(np.maximum(gain[:, k], 0.0))) if best.size else math.nan,
-                "move_s_median_m": float(np.median(np.abs(diag["move_s"][alive][:, k])))
-                if best.size
-                else math.nan,
-                "move_d_median_m": float(np.median(np.abs(diag["move_d"][alive][:, k])))
-                if best.size
-                else math.nan,
+                "chosen_share": stat(np.mean, best == k),
+                "chosen_share_close": stat(np.mean, best[close] == k),
+                "gain_mean_s": stat(np.mean, gain[:, k]),
+                "gain_pos_mean_s": stat(np.mean, np.maximum(gain[:, k], 0.0)),
+                "move_s_close_p50_m": stat(np.median, mv_s[:, k]),
+                "move_s_close_p90_m": stat(lambda x: np.percentile(x, 90), mv_s[:, k]),
+                "move_d_close_p50_m": stat(np.median, mv_d[:, k]),
+                "move_d_close_p90_m": stat(lambda x: np.percentile(x, 90), mv_d[:, k]),
             }
         )
     return rows
@@ -365,22 +374,25 @@ def report(result: dict) -> str:
         f"Lookahead / benchmark overtake time: **{adv['ot_ratio']:.2f}x [{lo:.2f}, {hi:.2f}]** "
         f"(mean difference {adv['ot_diff_s']:+.2f} s).",
         "",
-        "| candidate | chosen | mean gain over the benchmark branch [s] | mean positive gain [s] | "
-        "median abs move in s / d after a decision [m] |",
-        "|---|---:|---:|---:|---|",
+        f"| candidate | chosen (close: opponent < {CLOSE_M:g} m behind) | mean gain over the benchmark branch "
+        "[s] | mean positive gain [s] | close: abs move in s after a decision, median / p90 [m] | in d [m] |",
+        "|---|---|---:|---:|---|---|",
     ]
     for r in result["candidate_table"]:
         lines.append(
-            f"| {r['candidate']} | {r['chosen_share']:.2f} | {r['gain_mean_s']:+.3f} | {r['gain_pos_mean_s']:.3f} | "
-            f"{r['move_s_median_m']:.3f} / {r['move_d_median_m']:.3f} |"
+            f"| {r['candidate']} | {r['chosen_share']:.2f} ({r['chosen_share_close']:.2f}) | {r['gain_mean_s']:+.3f} | "
+            f"{r['gain_pos_mean_s']:.3f} | {r['move_s_close_p50_m']:.3f} / {r['move_s_close_p90_m']:.3f} | "
+            f"{r['move_d_close_p50_m']:.3f} / {r['move_d_close_p90_m']:.3f} |"
         )
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     """``python -m train.lookahead``: the lookahead and the benchmark on the same held-out episodes; writes
-    ``--out`` (JSON) and the markdown beside it (``.md``)."""
+    ``--out`` (JSON), the markdown beside it (``.md``) and the per-decision diagnostics of :meth:`Lookahead.run`
+    (``_decisions.npz``)."""
     import argparse
+    import io
     import json
     import os
     import sys
@@ -485,6 +497,9 @@ def main(argv=None) -> int:
             "wall_s": round(time.time() - t0, 1),
         }
         md = report(result)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, names=np.asarray(names), **diag)
+        cli.atomic_write(os.path.splitext(args.out)[0] + "_decisions.npz", buf.getvalue())
         cli.atomic_write(args.out, json.dumps(result, indent=1) + "\n")
         cli.atomic_write(os.path.splitext(args.out)[0] + ".md", md)
         print(md)
