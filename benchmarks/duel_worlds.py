@@ -14,6 +14,16 @@ world runs the full window whatever happens (no termination), as eval does.
 The JAX world is the current training default (``EnvConfig()``: residual mapping, both cars on its JAX MPC),
 so this is the figure by which to choose the training MPC: the closer its answers to eval's, the more a policy
 learns about eval's world.
+
+**How far each world follows a reference** (:func:`response`, ``jref_on.response``). ``zero`` asks for
+nothing new, so the duels above cannot show whether a world *follows* the points. From the same starts each
+world plays a constant residual action for ``steps`` control steps (the :data:`train.lookahead.FIXED`
+candidates: ``left``/``right`` ask for the points 3 m to a side of the benchmark's solution, ``brake``/``push``
+for 0.3 of ``accel_max`` behind or ahead of it, 1.5 m at the first reference node and 13.5 m at the last), and
+the benchmark beside it. Per reference node: how far the last solve's plan lies from the benchmark's plan of
+the same step [m], as a fraction of the offset asked (``follow``: 1 reaches the point, 0 ignores it), and the
+two worlds' ratio. A training world that follows the points by a fraction of what eval's MPC does teaches a
+policy that its actions barely matter.
 """
 
 from __future__ import annotations
@@ -82,6 +92,128 @@ def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
             out[gid][name] = {"xy": np.asarray(xy, np.float64), "rel": np.asarray(rel, np.float64),
                               "contact": np.asarray(contact, bool)}  # fmt: skip
     return out
+
+
+RESPONSE = ("left", "right", "brake", "push")
+
+
+def asked_offsets(cfg, name: str) -> np.ndarray:
+    """The offset [m] the constant action ``name`` (:data:`train.lookahead.FIXED`) asks of each reference point
+    from its nominal: ``dd_max |dd|`` to the side, or ``0.5 accel_max t_i^2 |ds|`` along the track."""
+    from train import lookahead
+
+    ds, dd, _ = lookahead.FIXED[name]
+    t = np.asarray(cfg.ego_mpc.ref_nodes, np.float64) * cfg.ego_mpc.dt
+    lateral = np.full(t.shape, cfg.refs.dd_max * abs(dd))
+    along = 0.5 * cfg.refs.accel_max * t**2 * abs(ds)
+    return np.maximum(lateral, along)
+
+
+def _jax_plans(track64, starts: dict, steps: int, names, solve_fn=None, env_cfg=None) -> dict:
+    """``{segment: {name: plan XY (N+1, 2) of the last of ``steps`` solves}}`` in the JAX env (``env_cfg``, default
+    ``EnvConfig()``), each constant action of :func:`train.lookahead.fixed_actions` (``benchmark``: the gate
+    shut)."""
+    from jaxrace import env as env_lib
+    from train import lookahead
+
+    cfg = env_cfg or env_lib.EnvConfig()
+    acts = lookahead.fixed_actions(cfg, names, lookahead.LookaheadConfig())
+    track = _f32(track64)
+    env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
+
+    @jax.jit
+    def rollout(xe, xo, action):
+        st = env.reset(jax.random.PRNGKey(0))
+        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
+        opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
+        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
+        st = st.replace(info={**st.info, "race": race})
+        st, _ = jax.lax.scan(lambda st, _: (env.step(st, action), None), st, None, length=steps)
+        warm = st.info["race"].ego.X_warm[:, :2]  # the last solve's plan shifted by one node
+        return jnp.concatenate([warm[:1], warm[:-1]])  # node k of that solve at index k (node 0 unused)
+
+    out = {}
+    for gid, (xe, xo) in starts.items():
+        xe, xo = jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32)
+        out[gid] = {n: np.asarray(rollout(xe, xo, jnp.asarray(a)), np.float64) for n, a in zip(names, acts)}
+    return out
+
+
+def response(th, track_name: str, segments=None, steps: int = 10, solve_fn=None, env_cfg=None) -> dict:
+    """How far each world's ego MPC follows constant reference offsets (module docstring): per segment and
+    action of :data:`RESPONSE`, the plan's distance from the benchmark's at each reference node [m] in each
+    world, the fraction of the asked offset it covers (``follow``), and, over the segments, the medians of
+    ``follow`` per world and of the JAX / IPOPT ratio of the distances at the first reference node. ``env_cfg``:
+    the JAX world (default ``EnvConfig()``, the training default); its mapping must be the gated residual one."""
+    from benchmarks import common
+    from eval import closed_loop
+    from eval import controllers as controllers_lib
+    from jaxrace import env as env_lib
+    from jaxrace import trackio
+    from train import lookahead
+
+    if steps < 1:
+        raise ValueError(f"response steps must be >= 1, got {steps}")
+    cfg = env_cfg or env_lib.EnvConfig()
+    cars, track = th.cars, th.track
+    names = ("benchmark", *RESPONSE)
+    acts = lookahead.fixed_actions(cfg, names, lookahead.LookaheadConfig())
+    nodes = list(cfg.ego_mpc.ref_nodes)
+    segs = [g for g in trackio.load_segments(track_name) if segments is None or g.id in segments]
+    with common.x64():
+        starts = {
+            int(g.id): closed_loop.start_states(track, g.start_s, cars.vp_ego, cars.vp_opp) for g in segs
+        }
+    t0 = time.time()
+    jax_plans = _jax_plans(track, starts, steps, names, solve_fn, cfg)
+    jax_s = time.time() - t0
+    sim = closed_loop.SimConfig(duration_s=steps * closed_loop.SimConfig().dt)
+    per, t1 = {}, time.time()
+    for g in segs:
+        gid = int(g.id)
+        ipopt_plans = {}
+        for name, a in zip(names, acts):
+            with common.x64():
+                ctrl = (
+                    closed_loop.make_controller("benchmark", cars)
+                    if name == "benchmark"
+                    else controllers_lib.FixedAction(name, cars.track, cars.vp_ego, cars.cfg_ego, action=a)
+                )
+                rec = closed_loop.run_duel(cars, ctrl, g.start_s, sim)
+            ipopt_plans[name] = np.asarray(rec["plan_ego"][-1], np.float64)
+        per[gid] = {}
+        for name in RESPONSE:
+            asked = asked_offsets(cfg, name)
+            row = {"asked_m": asked.tolist()}
+            for world, plans in (("ipopt", ipopt_plans), ("jax", jax_plans[gid])):
+                dist = np.linalg.norm(plans[name][nodes] - plans["benchmark"][nodes], axis=1)
+                row[world] = {"moved_m": dist.tolist(), "follow": (dist / asked).tolist()}
+            per[gid][name] = row
+    summary = {}
+    for name in RESPONSE:
+        rows = [per[g][name] for g in per]
+        first = {w: np.array([r[w]["moved_m"][0] for r in rows]) for w in ("ipopt", "jax")}
+        summary[name] = {
+            "follow_median": {
+                w: [float(np.median([r[w]["follow"][i] for r in rows])) for i in range(len(nodes))]
+                for w in ("ipopt", "jax")
+            },
+            "follow_first_node_median": {
+                w: float(np.median([r[w]["follow"][0] for r in rows])) for w in ("ipopt", "jax")
+            },
+            "first_node_ratio_jax_over_ipopt_median": float(
+                np.median(first["jax"] / np.maximum(first["ipopt"], 1e-9))
+            ),
+        }
+    return {
+        "actions": summary,
+        "per_segment": per,
+        "steps": steps,
+        "ref_nodes": nodes,
+        "segments": sorted(per),
+        "jax_world_s": round(jax_s, 1),
+        "ipopt_world_s": round(time.time() - t1, 1),
+    }
 
 
 def run(th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=None, progress=None) -> dict:

@@ -284,6 +284,22 @@ ROWS = [
         None,
     ),
     (
+        "Reference followed (plan at the first reference node / offset asked), left, IPOPT",
+        "fidelity.details.jref_on.response.actions.left.follow_first_node_median.ipopt",
+        "",
+        "",
+        None,
+    ),
+    ("... JAX", "fidelity.details.jref_on.response.actions.left.follow_first_node_median.jax", "", "", None),
+    (
+        "... brake, IPOPT",
+        "fidelity.details.jref_on.response.actions.brake.follow_first_node_median.ipopt",
+        "",
+        "",
+        None,
+    ),
+    ("... JAX", "fidelity.details.jref_on.response.actions.brake.follow_first_node_median.jax", "", "", None),
+    (
         "... J_ref off (benchmark): mean abs overtake time difference",
         "fidelity.details.jref_on.controllers.benchmark.mean_abs_overtake_time_diff_s",
         "s",

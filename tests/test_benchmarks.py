@@ -542,6 +542,17 @@ def _check_run(out_dir, mode):
             assert 0.0 <= r["overtake_time_s"]["jax"] <= jref["duration_s"] + 1e-9
             assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
     assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
+    resp = jref["response"]
+    assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 10
+    for name in ("left", "right", "brake", "push"):
+        a = resp["actions"][name]
+        assert set(a["follow_first_node_median"]) == {"ipopt", "jax"}
+        assert all(v >= 0.0 for v in a["follow_first_node_median"].values())
+        for seg in resp["per_segment"].values():
+            row = seg[name]
+            assert len(row["asked_m"]) == len(resp["ref_nodes"]) and all(v > 0 for v in row["asked_m"])
+            assert all(len(row[w]["moved_m"]) == len(resp["ref_nodes"]) for w in ("ipopt", "jax"))
+    assert "| Reference followed" in (out_dir / "table.md").read_text()
     runs = summary["fidelity"]["details"]["solo_runs"]
     n = len(runs["starts_m"])
     assert n >= 1 and runs["starts_m"][0] == 0.0
@@ -599,3 +610,16 @@ def test_quick_run_writes_every_key_with_a_finite_value(tmp_path):
     assert bench_main.main(["--quick", "--out", str(out)]) == 0
     summary = _check_run(out, "quick")
     assert summary["solve_time"]["naive"]["same_optimum_fraction"] == 1.0
+
+
+def test_asked_offsets_of_the_response_actions():
+    from benchmarks import duel_worlds
+    from jaxrace import env as env_lib
+
+    cfg = env_lib.EnvConfig()
+    t = np.asarray(cfg.ego_mpc.ref_nodes) * cfg.ego_mpc.dt
+    # left/right: half of dd_max to the side at every node; brake/push: 0.3 accel_max t^2 / 2 along the track
+    np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "left"), 0.5 * cfg.refs.dd_max)
+    np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "right"), 0.5 * cfg.refs.dd_max)
+    np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "brake"), 0.15 * cfg.refs.accel_max * t**2)
+    np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "push"), 0.15 * cfg.refs.accel_max * t**2)

@@ -115,3 +115,11 @@ def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
     assert rc != 0 and "unknown" in capsys.readouterr().err
     rc = lookahead.main(["--every", "7", "--horizon", "7", "--out", str(tmp_path / "x.json")])
     assert rc != 0 and "divide" in capsys.readouterr().err
+
+
+def test_cli_help_names_the_candidates(capsys):
+    with pytest.raises(SystemExit) as e:
+        lookahead.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "jitterN" in text and "--horizon" in text and "--lead_value" in text
