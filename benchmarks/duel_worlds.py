@@ -17,7 +17,8 @@ learns about eval's world.
 
 **How far each world follows a reference** (:func:`response`, ``jref_on.response``). ``zero`` asks for
 nothing new, so the duels above cannot show whether a world *follows* the points. From the same starts each
-world plays a constant residual action for ``steps`` control steps (the :data:`train.lookahead.FIXED`
+world plays a constant residual action for ``steps`` control steps (default 2: the second solve, warm-started
+from the first, before the two cars' states part; the :data:`train.lookahead.FIXED`
 candidates: ``left``/``right`` ask for the points 3 m to a side of the benchmark's solution, ``brake``/``push``
 for 0.3 of ``accel_max`` behind or ahead of it, 1.5 m at the first reference node and 13.5 m at the last), and
 the benchmark beside it. Per reference node: how far the last solve's plan lies from the benchmark's plan of
@@ -139,7 +140,7 @@ def _jax_plans(track64, starts: dict, steps: int, names, solve_fn=None, env_cfg=
     return out
 
 
-def response(th, track_name: str, segments=None, steps: int = 10, solve_fn=None, env_cfg=None) -> dict:
+def response(th, track_name: str, segments=None, steps: int = 2, solve_fn=None, env_cfg=None) -> dict:
     """How far each world's ego MPC follows constant reference offsets (module docstring): per segment and
     action of :data:`RESPONSE`, the plan's distance from the benchmark's at each reference node [m] in each
     world, the fraction of the asked offset it covers (``follow``), and, over the segments, the medians of

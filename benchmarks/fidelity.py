@@ -33,7 +33,7 @@ distance of the densified polylines).
 start in both worlds, the ego on ``zero`` (points on its own shifted plan, the gate open) and on ``benchmark``:
 overtake time in each world, contact steps in each, and the distance between the two worlds' ego paths; and
 (``details.jref_on.response``, :func:`benchmarks.duel_worlds.response`) how far each world's plan follows
-constant reference offsets over the first second (up to 10 control steps), as a fraction of the offset asked.
+constant reference offsets in the second solve from each start, as a fraction of the offset asked.
 
 **Solo runs** (``details.solo_runs``, :func:`solo_runs`). One lap is a single long closed loop: one early
 slide decides it, and the JAX MPC's lap time moves by tens of seconds with small changes of its settings. So
@@ -405,7 +405,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             th,
             cfg.track,
             segments=set(cfg.jref_on_segments) or None,
-            steps=max(1, min(10, round(cfg.jref_on_duration_s / closed_loop.SimConfig().dt))),
+            steps=max(1, min(2, round(cfg.jref_on_duration_s / closed_loop.SimConfig().dt))),
             solve_fn=solve_fn,
         )
 

@@ -543,7 +543,7 @@ def _check_run(out_dir, mode):
             assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
     assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
     resp = jref["response"]
-    assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 10
+    assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 2
     for name in ("left", "right", "brake", "push"):
         a = resp["actions"][name]
         assert set(a["follow_first_node_median"]) == {"ipopt", "jax"}
