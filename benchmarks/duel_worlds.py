@@ -44,6 +44,17 @@ def _f32(tree):
     )
 
 
+def _start(env, track, xe, xo):
+    """The env's state with the ego at ``xe`` and the opponent at ``xo`` (8,) on ``track``, both MPCs' warm
+    starts from :meth:`jaxrace.env.RaceEnv._car` (jit-traceable)."""
+    cfg = env.cfg
+    st = env.reset(jax.random.PRNGKey(0))
+    ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
+    opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
+    race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
+    return st.replace(info={**st.info, "race": race})
+
+
 def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
     """``{segment: {controller: {"xy" (T+1, 2), "rel" (T+1,), "contact" (T,)}}}`` from the JAX env."""
     from jaxrace import env as env_lib
@@ -60,11 +71,8 @@ def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
 
     @jax.jit
     def rollout(xe, xo, jref):
-        st = env.reset(jax.random.PRNGKey(0))
-        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
-        opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
-        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
-        st = st.replace(info={**st.info, "race": race})
+        st = _start(env, track, xe, xo)
+        race = st.info["race"]
 
         def body(carry, _):
             st, s_e, s_o = carry
@@ -124,11 +132,7 @@ def _jax_plans(track64, starts: dict, steps: int, names, solve_fn=None, env_cfg=
 
     @jax.jit
     def rollout(xe, xo, action):
-        st = env.reset(jax.random.PRNGKey(0))
-        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
-        opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
-        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
-        st = st.replace(info={**st.info, "race": race})
+        st = _start(env, track, xe, xo)
         st, _ = jax.lax.scan(lambda st, _: (env.step(st, action), None), st, None, length=steps)
         warm = st.info["race"].ego.X_warm[:, :2]  # the last solve's plan shifted by one node
         return jnp.concatenate([warm[:1], warm[:-1]])  # node k of that solve at index k (node 0 unused)
