@@ -22,7 +22,7 @@ foresaw: it is an upper bound on what a policy that picks among the same candida
 observations could achieve, and part of its gain can be the duel's chaos (a small change of line that happens
 to make the opponent's real-time solve fail), which no policy can learn. The ``jitter`` candidates measure
 that part: random residual actions at a gate of ``jitter_gate`` (J_ref at a few thousandths of its weight),
-which move the ego's line by millimetres to centimetres. A candidate set whose lookahead beats the jitter
+which move the ego's line by about a millimetre in a second. A candidate set whose lookahead beats the jitter
 set's by more than the intervals is headroom a policy could learn; one that does not says that the mapping's
 references do not defend in this world, whatever the learner.
 
@@ -214,7 +214,7 @@ class Lookahead:
         st = jax.tree_util.tree_map(rep, state)
         cand = jnp.tile(jnp.arange(K, dtype=jnp.int32), B)
         live0 = rep(alive)
-        head0 = {k: jnp.zeros(B * K) for k in acc}
+        head0 = score_lib.empty_totals(B * K)
         zeros_act = jnp.zeros_like(self.table[0])
 
         def body(carry, i):
@@ -226,18 +226,7 @@ class Lookahead:
             a = live.astype(jnp.float32)
             r = ns.reward - ns.metrics["r_shape"]
             val = val + a * r
-            h = a * deviate.astype(jnp.float32)
-            t = t0 + i
-            head = dict(head)
-            head["return"] = head["return"] + h * ns.reward
-            head["discounted_return"] = head["discounted_return"] + h * (self.gamma**t) * ns.reward
-            head["overtake_time_s"] = head["overtake_time_s"] + h * ns.metrics["overtake_time_s"]
-            head["steps"] = head["steps"] + h
-            head["guard_steps"] = head["guard_steps"] + h * ns.metrics["opp_guard_per_step"]
-            head["gate_steps"] = head["gate_steps"] + h * g
-            head["gate_open_steps"] = head["gate_open_steps"] + h * (g > 0)
-            for k in score_lib.ENDS:
-                head[k] = jnp.maximum(head[k], h * ns.metrics[k])
+            head = score_lib.add_step(head, ns, a * deviate.astype(jnp.float32), g, self.gamma ** (t0 + i))
             still = live & (ns.done == 0)
             s = score_lib._tree_where(still, ns, s)
             at_snap = i == cfg.every - 1
@@ -287,19 +276,7 @@ class Lookahead:
         B = self.episodes
         state = self._reset(self.keys)
         alive = jnp.ones(B, bool)
-        acc = {
-            k: jnp.zeros(B)
-            for k in (
-                "return",
-                "discounted_return",
-                "overtake_time_s",
-                "steps",
-                "guard_steps",
-                "gate_steps",
-                "gate_open_steps",
-                *score_lib.ENDS,
-            )
-        }
+        acc = score_lib.empty_totals(B)
         n_dec = self.ecfg.episode_steps // self.cfg.every
         diags = []
         for j in tqdm(range(n_dec), desc="lookahead", unit="decision", disable=not progress):

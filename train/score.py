@@ -63,6 +63,39 @@ def scripted_actions(env_cfg, race, fr_e, fr_o, scfg: ScriptConfig | None = None
     return out
 
 
+TOTALS = (
+    "return",
+    "discounted_return",
+    "overtake_time_s",
+    "steps",
+    "guard_steps",
+    "gate_steps",
+    "gate_open_steps",
+)
+
+
+def empty_totals(n: int) -> dict:
+    """Zeroed per-episode totals (n,) of :meth:`Scorer.score`: :data:`TOTALS` and the ends :data:`ENDS`."""
+    return {k: jnp.zeros(n) for k in (*TOTALS, *ENDS)}
+
+
+def add_step(totals: dict, nst, weight, gate, discount) -> dict:
+    """``totals`` with one env step ``nst`` (a batched ``brax`` state) counted where ``weight`` (n,) is 1 (the
+    episode still running): rewards (discounted by ``discount``), overtake time, steps, guard steps, the gate
+    ``gate`` (n,) applied, and the ends as maxima."""
+    out = dict(totals)
+    out["return"] = totals["return"] + weight * nst.reward
+    out["discounted_return"] = totals["discounted_return"] + weight * discount * nst.reward
+    out["overtake_time_s"] = totals["overtake_time_s"] + weight * nst.metrics["overtake_time_s"]
+    out["steps"] = totals["steps"] + weight
+    out["guard_steps"] = totals["guard_steps"] + weight * nst.metrics["opp_guard_per_step"]
+    out["gate_steps"] = totals["gate_steps"] + weight * gate
+    out["gate_open_steps"] = totals["gate_open_steps"] + weight * (gate > 0)
+    for k in ENDS:
+        out[k] = jnp.maximum(totals[k], weight * nst.metrics[k])
+    return out
+
+
 def _tree_where(cond, a, b):
     def pick(u, v):
         c = jnp.reshape(cond, cond.shape + (1,) * (u.ndim - cond.ndim))
@@ -130,38 +163,18 @@ class Scorer:
         env = self.env
         state = jax.vmap(env.reset)(self.keys)
         jref = jnp.where(ctrl == CONTROLLERS.index("benchmark"), 0.0, 1.0).astype(jnp.float32)
-        B = self.episodes
-        acc0 = {
-            "return": jnp.zeros(B),
-            "discounted_return": jnp.zeros(B),
-            "overtake_time_s": jnp.zeros(B),
-            "steps": jnp.zeros(B),
-            "guard_steps": jnp.zeros(B),
-            "gate_steps": jnp.zeros(B),
-            "gate_open_steps": jnp.zeros(B),
-            **{k: jnp.zeros(B) for k in ENDS},
-        }
+        acc0 = empty_totals(self.episodes)
 
         def body(carry, t):
             st, alive, acc = carry
             action = self._actions(ctrl, params, st)
             g = jref * jax.vmap(lambda u: references.gate(u, self.cfg.ego_mpc, self.cfg.refs))(action)
             nst = jax.vmap(env.step, in_axes=(0, 0, None))(st, action, jref)
-            a = alive.astype(jnp.float32)
-            acc = dict(acc)
-            acc["return"] = acc["return"] + a * nst.reward
-            acc["discounted_return"] = acc["discounted_return"] + a * (self.gamma**t) * nst.reward
-            acc["overtake_time_s"] = acc["overtake_time_s"] + a * nst.metrics["overtake_time_s"]
-            acc["steps"] = acc["steps"] + a
-            acc["guard_steps"] = acc["guard_steps"] + a * nst.metrics["opp_guard_per_step"]
-            acc["gate_steps"] = acc["gate_steps"] + a * g
-            acc["gate_open_steps"] = acc["gate_open_steps"] + a * (g > 0)
-            for k in ENDS:
-                acc[k] = jnp.maximum(acc[k], a * nst.metrics[k])
+            acc = add_step(acc, nst, alive.astype(jnp.float32), g, self.gamma**t)
             still = alive & (nst.done == 0)
             return (_tree_where(still, nst, st), still, acc), None
 
-        alive = jnp.ones(B, bool)
+        alive = jnp.ones(self.episodes, bool)
         (_, _, acc), _ = jax.lax.scan(
             body, (state, alive, acc0), jnp.arange(self.cfg.episode_steps, dtype=jnp.float32)
         )
