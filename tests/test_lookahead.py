@@ -115,6 +115,8 @@ def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
     assert rc != 0 and "unknown" in capsys.readouterr().err
     rc = lookahead.main(["--every", "7", "--horizon", "7", "--out", str(tmp_path / "x.json")])
     assert rc != 0 and "divide" in capsys.readouterr().err
+    rc = lookahead.main(["--every", "0", "--out", str(tmp_path / "x.json")])
+    assert rc != 0 and "--every must be >= 1" in capsys.readouterr().err
 
 
 def test_cli_help_names_the_candidates(capsys):

@@ -421,7 +421,7 @@ def main(argv=None) -> int:
                 jitter_gate=args.jitter_gate,
             )
         except ValueError as e:
-            raise cli.UsageError(str(e)) from None
+            raise cli.UsageError(str(e).replace("LookaheadConfig.", "--")) from None
         if args.episodes < 1:
             raise cli.UsageError(f"--episodes {args.episodes}: expected >= 1")
         if args.policy and not os.path.isfile(args.policy):
