@@ -130,6 +130,13 @@ class EnvConfig:
       ego_solver, opp_solver: the JAX MPC's method, iteration budget and numerics per control step
         (warm-started; :func:`jaxrace.solvers.core.training_config`: the SQP real-time iteration of
         :mod:`jaxrace.solvers.sqp`, its QP duals carried in :attr:`CarState.lam_warm`).
+      ego_guided_solves: solves of the ego's guided problem per control step, each warm-started from the
+        last (:meth:`RaceEnv._plan`); with a two-stage reference (the default) they follow the benchmark
+        solve, and the points stay offsets from the benchmark solve's plan throughout. One real-time
+        iteration follows a lateral reference by a twentieth of what the converged (IPOPT) plan does
+        (``make bench``'s ``fidelity.details.jref_on.response``); more solves follow it further. With J_ref
+        off (``jref_scale`` 0, or the gate at 0) they are further solves of the benchmark problem, so the
+        benchmark and the gate-0 policy stay one controller.
       ego_vehicle, opp_vehicle: the two cars (the paper's Table I).
     """
 
@@ -150,12 +157,17 @@ class EnvConfig:
     opp_mpc: mpc.MPCConfig = mpc.opponent_config()
     ego_solver: solvers.core.SolverConfig = solvers.core.training_config()
     opp_solver: solvers.core.SolverConfig = solvers.core.training_config()
+    ego_guided_solves: int = 1
     ego_vehicle: vehicle.VehicleParams = vehicle.ego_params()
     opp_vehicle: vehicle.VehicleParams = vehicle.opponent_params()
 
     def __post_init__(self):
         if self.episode_steps < 1:
             raise ValueError(f"EnvConfig.episode_steps must be >= 1, got {self.episode_steps}")
+        if not isinstance(self.ego_guided_solves, int) or self.ego_guided_solves < 1:
+            raise ValueError(
+                f"EnvConfig.ego_guided_solves must be an integer >= 1, got {self.ego_guided_solves!r}"
+            )
         dt = self.ego_mpc.dt
         if not math.isclose(self.opp_mpc.dt, dt):
             raise ValueError(f"EnvConfig: ego_mpc.dt={dt} and opp_mpc.dt={self.opp_mpc.dt} must be equal")
@@ -614,11 +626,17 @@ class RaceEnv(brax_base.Env):
                 X0 = jnp.where(sol_b.finite, sol_b.X, X0)
                 lam0 = jnp.where(sol_b.finite, sol_b.multipliers, lam0)
                 p_e = p_e.replace(ref=guided(X0))
-            sol_e = self._solve(p_e, U0, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, lam0)
-            U_e = jnp.where(sol_e.finite, sol_e.U, U0)
-            X_e = jnp.where(sol_e.finite, sol_e.X, X0)
-            if two:  # a failed benchmark solve counts as the step's failure (mpc_fail_ego) though stage 2 ran
-                sol_e = sol_e.replace(finite=sol_e.finite & sol_b.finite)
+            all_finite = sol_b.finite if two else jnp.asarray(True)
+            for _ in range(cfg.ego_guided_solves):
+                sol_e = self._solve(p_e, U0, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, lam0)
+                U0 = jnp.where(sol_e.finite, sol_e.U, U0)
+                X0 = jnp.where(sol_e.finite, sol_e.X, X0)
+                lam0 = jnp.where(sol_e.finite, sol_e.multipliers, lam0)
+                all_finite = all_finite & sol_e.finite
+            U_e, X_e = U0, X0
+            # A failed benchmark (or earlier guided) solve counts as the step's failure (mpc_fail_ego),
+            # though the later solves ran.
+            sol_e = sol_e.replace(finite=all_finite)
             cands = []
             for on, side, car in zip(attack_flags, sides, cars):
                 with jax.named_scope("problem_setup"):
@@ -634,7 +652,9 @@ class RaceEnv(brax_base.Env):
             return (p_e, sol_e, U_e, X_e), opp_out, cands
 
         mcfg = cfg.ego_mpc
-        n_ego = 2 if two else 1  # a two-stage ego: its benchmark solve, then the guided one from it
+        # A two-stage ego: its benchmark solve, then the guided ones, each from the last solution.
+        n_bench = 1 if two else 0
+        n_ego = n_bench + cfg.ego_guided_solves
         n_cars = n_ego + len(attack_flags)
         stack = lambda *trees: jax.tree_util.tree_map(
             lambda *v: jnp.stack([jnp.asarray(a) for a in v]), *trees
@@ -649,14 +669,15 @@ class RaceEnv(brax_base.Env):
         p_first = p_bench if two else p_e
 
         def one(carry, inp):
-            ego_plan, ego_U, ego_lam = carry
+            ego_plan, ego_U, ego_lam, bench_plan = carry
             i, car, vp, on, side = inp
             is_ego = i < n_ego
+            later = (i >= 1) & is_ego  # an ego solve after the first: warm-started from the last one
             with jax.named_scope("problem_setup"):
                 preview = mpc.preview_prediction(track, ego_plan, mcfg.horizon, mcfg.dt, cfg.preview_steps)
                 other = jnp.where(is_ego, p_e.other, mpc.with_activity(preview))
                 ref_o = duel.opponent_references(track, preview, on, side, oc.passing, mcfg, vp)
-                ref_e = jnp.where(i == 0, p_first.ref, guided(ego_plan)) if two else p_e.ref
+                ref_e = jnp.where(i == 0, p_first.ref, guided(bench_plan)) if two else p_e.ref
                 ref = jnp.where(is_ego, ref_e, ref_o.astype(p_e.ref.dtype))
                 lam = jnp.where(is_ego, p_e.lambda_ref, jnp.asarray(oc.passing.bias_lambda, p_e.ref.dtype))
                 lin_o, v_term_o = mpc.problem_frames(track, car.X_warm, car.s_warm, vp, mcfg)
@@ -665,22 +686,23 @@ class RaceEnv(brax_base.Env):
                 params = duel.car_problem(
                     track, car.x, car.u_prev, None, None, other, ref, lam, vp, mcfg, frames=(lin, v_term)
                 )
-            U0 = jnp.where(i == 1, ego_U, car.U_warm) if two else car.U_warm
-            lam0 = jnp.where(i == 1, ego_lam, car.lam_warm) if two else car.lam_warm
-            X0 = jnp.where(i == 1, ego_plan, car.X_warm) if two else car.X_warm
+            U0 = jnp.where(later, ego_U, car.U_warm) if n_ego > 1 else car.U_warm
+            lam0 = jnp.where(later, ego_lam, car.lam_warm) if n_ego > 1 else car.lam_warm
+            X0 = jnp.where(later, ego_plan, car.X_warm) if n_ego > 1 else car.X_warm
             sol = self._solve(params, U0, vp, mcfg, cfg.ego_solver, lam0)
             U = jnp.where(sol.finite, sol.U, U0)
             X = jnp.where(sol.finite, sol.X, X0)
             lam_out = jnp.where(sol.finite, sol.multipliers, lam0)
-            new = tuple(jnp.where(is_ego, a, b) for a, b in zip((X, U, lam_out), carry))
-            return new, (params, sol, U, X)
+            new = tuple(jnp.where(is_ego, a, b) for a, b in zip((X, U, lam_out), carry[:3]))
+            return (*new, jnp.where(i == 0, X, bench_plan)), (params, sol, U, X)
 
-        _, out = jax.lax.scan(one, (ego.X_warm, ego.U_warm, ego.lam_warm), xs)
+        init = (ego.X_warm, ego.U_warm, ego.lam_warm, ego.X_warm)
+        _, out = jax.lax.scan(one, init, xs)
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
         cands = [pick(out, i) for i in range(n_ego, n_cars)]
         p_e, sol_e, U_e, X_e = pick(out, n_ego - 1)
-        if two:  # a failed benchmark solve counts as the step's failure (mpc_fail_ego) though stage 2 ran
-            sol_e = sol_e.replace(finite=sol_e.finite & pick(out, 0)[1].finite)
+        if n_ego > 1:  # a failed earlier ego solve (the benchmark's) counts as the step's failure (mpc_fail_ego)
+            sol_e = sol_e.replace(finite=jnp.all(out[1].finite[:n_ego]))
         opp_out = self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams)
         return (p_e, sol_e, U_e, X_e), opp_out, cands
 
