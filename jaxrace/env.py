@@ -701,7 +701,8 @@ class RaceEnv(brax_base.Env):
         pick = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)  # noqa: E731
         cands = [pick(out, i) for i in range(n_ego, n_cars)]
         p_e, sol_e, U_e, X_e = pick(out, n_ego - 1)
-        if n_ego > 1:  # a failed earlier ego solve (the benchmark's) counts as the step's failure (mpc_fail_ego)
+        # A failed earlier ego solve (the benchmark's) counts as the step's failure (mpc_fail_ego).
+        if n_ego > 1:
             sol_e = sol_e.replace(finite=jnp.all(out[1].finite[:n_ego]))
         opp_out = self._choose(cands, cfg.opp_vehicle, mcfg, cfg.ego_solver, lams)
         return (p_e, sol_e, U_e, X_e), opp_out, cands

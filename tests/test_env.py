@@ -686,7 +686,9 @@ def test_more_guided_solves_chain_from_the_last_with_the_points_on_the_benchmark
         )["ref"]
         U, X = sol_b.U, sol_b.X
         for _ in range(3):
-            sol = solve(p1.replace(ref=want_ref), U, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
+            sol = solve(
+                p1.replace(ref=want_ref), U, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm
+            )
             U, X = jnp.where(sol.finite, sol.U, U), jnp.where(sol.finite, sol.X, X)
         assert abs(float(U[0, 0] - ego.U_warm[0, 0]) - bump * (3 if fail_last else 4)) < 1e-6
         (p_e, sol_e, U_e, X_e), _, _ = jax.jit(e._plan)(tr, ego, race.opp, fr_e, fr_o, a)
