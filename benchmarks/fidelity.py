@@ -75,13 +75,43 @@ PATH_STEP_M = 0.25  # [m] densification of the paths before the Hausdorff distan
 LOST_SLIP_RATIO = 1.5
 
 
+def chained(solve_fn, n: int):
+    """``solve_fn`` run ``n`` times on one problem, each solve warm-started from the last one's inputs and
+    multipliers (a failed solve's warm start passed on), as the training env's ego solves the benchmark problem
+    ``EnvConfig.ego_solves_per_step`` times a step; the last solution, finite only if every solve was."""
+    if n < 1:
+        raise ValueError(f"chained: n must be >= 1, got {n}")
+
+    def solve(params, U, vp, cfg, solver, lam):
+        sol = solve_fn(params, U, vp, cfg, solver, lam)
+        ok = sol.finite
+        for _ in range(n - 1):
+            U = jnp.where(sol.finite, sol.U, U)
+            lam = jnp.where(sol.finite, sol.multipliers, lam)
+            sol = solve_fn(params, U, vp, cfg, solver, lam)
+            ok = ok & sol.finite
+        return sol.replace(finite=ok)
+
+    return solve
+
+
 class JaxController:
     """The JAX MPC (float32) as a controller ``(x (8,), u_prev (2,)) -> U (N, 2)``, keeping its warm start as
-    the training env does (:class:`jaxrace.env.CarState`); also :meth:`solve` for one given problem."""
+    the training env does (:class:`jaxrace.env.CarState`); also :meth:`solve` for one given problem.
+    ``solves``: warm-started solves per problem (:func:`chained`), the training ego's
+    ``EnvConfig.ego_solves_per_step`` for the benchmark problem."""
 
-    def __init__(self, track64, vp, cfg: mpc.MPCConfig, solver: solvers.core.SolverConfig, solve_fn=None):
+    def __init__(
+        self,
+        track64,
+        vp,
+        cfg: mpc.MPCConfig,
+        solver: solvers.core.SolverConfig,
+        solve_fn=None,
+        solves: int = 1,
+    ):
         self.vp, self.cfg, self.solver = vp, cfg, solver
-        fn = solve_fn or solvers.solve
+        fn = chained(solve_fn or solvers.solve, solves)
         with common.x32():
             self.track = common.track_as(track64, np.float32)
         self._solve = jax.jit(lambda p, U, lam: fn(p, U, vp, cfg, solver, lam))
@@ -359,7 +389,9 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     mcfg = dataclasses.replace(cars.cfg_ego, lambda_ref=0.0)  # the benchmark problem (no J_ref), as both laps
     solve_fn = standin.solve if cfg.standin else None
     jax_solver = jax_solver_config(cfg)
-    ctrl = JaxController(track, cars.vp_ego, mcfg, jax_solver, solve_fn)
+    # As the training env's ego answers with J_ref off: its benchmark and guided solves, chained.
+    solves = env_lib.EnvConfig().ego_solves_per_step
+    ctrl = JaxController(track, cars.vp_ego, mcfg, jax_solver, solve_fn, solves)
     pool = duel_records + lap_records
     rng = np.random.default_rng(cfg.seed)
     n = min(cfg.fidelity_states, len(pool))
@@ -433,12 +465,14 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
         "lap_time_diff_pct": 100.0 * (t_j - t_i) / t_i,
         "max_path_dev_m": hausdorff(lap_i["xy"], lap_j["xy"]),
         "details": {
-            "jax_mpc": f"{cfg.jax_solver}: {jax_solver}, float32, warm-started "
+            "jax_mpc": f"{cfg.jax_solver}: {jax_solver}, {solves} chained solve(s) per problem "
+            "(the training ego's with J_ref off), float32, warm-started "
             "from the shifted previous plan (IPOPT's, the one IPOPT started from), zero multipliers"
             + (" [STAND-IN solver]" if cfg.standin else ""),
             "states": n,
             "states_from": {"duel": from_duel, "solo_lap": n - from_duel},
             "jax_compile_s": round(ctrl.compile_s, 2) if ctrl.compile_s is not None else None,
+            "jax_solves_per_problem": solves,
             "spread": per_state["spread"],
             "lap_distance_m": distance,
             "lap_time_s": {"ipopt": t_i, "jax": t_j},

@@ -220,6 +220,12 @@ class EnvConfig:
         return max(int(round(self.metric.t_hold / self.dt)), 1)
 
     @property
+    def ego_solves_per_step(self) -> int:
+        """The ego's MPC solves per control step: the benchmark solve of a two-stage reference, then the
+        ``ego_guided_solves`` guided ones (with J_ref off, all of them solves of the benchmark problem)."""
+        return (1 if self.refs.two_stage else 0) + self.ego_guided_solves
+
+    @property
     def preview_steps(self) -> int:
         """Nodes of the ego's plan the opponent sees."""
         return self.opponent.preview_steps(self.dt)

@@ -623,3 +623,33 @@ def test_asked_offsets_of_the_response_actions():
     np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "right"), 0.5 * cfg.refs.dd_max)
     np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "brake"), 0.15 * cfg.refs.accel_max * t**2)
     np.testing.assert_allclose(duel_worlds.asked_offsets(cfg, "push"), 0.15 * cfg.refs.accel_max * t**2)
+
+
+def test_chained_solves_start_each_from_the_last_and_count_a_failure():
+    """:func:`benchmarks.fidelity.chained`: the training ego's solves of one problem; the stand-in solver here
+    adds 1 to its warm start, so three chained solves add 3, and a failure in the chain makes the result
+    non-finite though later solves ran (their warm start the failed solve's)."""
+    import jax.numpy as jnp
+
+    from jaxrace import solvers
+
+    z = jnp.zeros(())
+    calls = []
+
+    def bump(params, U, vp, cfg, solver, lam):
+        calls.append(params)
+        fail = params == "fail second" and calls.count(params) == 2
+        return solvers.core.JSolution(
+            U=U + 1.0, X=jnp.zeros((3, 8)), cost=z, penalty=z, max_violation=z, iters=z,
+            converged=jnp.asarray(True), finite=jnp.asarray(not fail), merit_history=jnp.zeros(2),
+            multipliers=lam + 1.0, qp_residual=z,
+        )  # fmt: skip
+
+    U0, lam0 = jnp.zeros((2, 2)), jnp.zeros((2, 3))
+    sol = fidelity.chained(bump, 3)("ok", U0, None, None, None, lam0)
+    assert bool(sol.finite) and float(sol.U[0, 0]) == 3.0 and float(sol.multipliers[0, 0]) == 3.0
+    sol = fidelity.chained(bump, 3)("fail second", U0, None, None, None, lam0)
+    assert not bool(sol.finite) and float(sol.U[0, 0]) == 2.0  # solve 3 started from solve 1's plan
+    assert float(fidelity.chained(bump, 1)("ok", U0, None, None, None, lam0).U[0, 0]) == 1.0
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        fidelity.chained(bump, 0)
