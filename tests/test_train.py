@@ -560,3 +560,12 @@ def test_smoke_training_with_real_mpc(tmp_path):
     summary = run_lib.run(cfg, progress=False)
     pol = policy_lib.load(summary["policy"], env_cfg=cfg.env)
     assert pol.act(np.zeros(pol.observation_size)).shape == (cfg.env.action_size,)
+
+
+def test_env_bench_refuses_a_negative_guided_solves_count(capsys):
+    from train import bench
+
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--guided_solves", "-1", "--num_envs", "1"])
+    assert e.value.code == 2
+    assert "--guided_solves must be >= 0 (0: the preset's), got -1" in capsys.readouterr().err

@@ -154,13 +154,23 @@ def main(argv=None) -> int:
         help="override both SQPs' QP solver ('': preset's)",
     )
     p.add_argument(
+        "--guided_solves",
+        type=int,
+        default=0,
+        help="override the ego's guided solves per step, EnvConfig.ego_guided_solves (0: preset's)",
+    )
+    p.add_argument(
         "--cost",
         action="store_true",
         help="also count each step's FLOPs and profile where its time goes, by part (jaxrace.env.STEP_PARTS)",
     )
     p.add_argument("--out", default="", help="append results as JSON lines to this file")
     a = p.parse_args(argv)
+    if a.guided_solves < 0:
+        p.error(f"--guided_solves must be >= 0 (0: the preset's), got {a.guided_solves}")
     cfg = config_lib.preset(a.preset)
+    if a.guided_solves:
+        cfg = config_lib.replace_dotted(cfg, {"env.ego_guided_solves": a.guided_solves})
     overrides = {"iterations": a.iterations} if a.iterations else {}
     if a.qp_solver:
         overrides["qp_solver"] = a.qp_solver
@@ -168,7 +178,11 @@ def main(argv=None) -> int:
         s = dataclasses.replace(cfg.env.ego_solver, **overrides)
         cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
     for n in a.num_envs:
-        row = {"preset": a.preset, **measure(cfg, n, a.steps, a.repeats, cost=a.cost)}
+        row = {
+            "preset": a.preset,
+            "ego_guided_solves": cfg.env.ego_guided_solves,
+            **measure(cfg, n, a.steps, a.repeats, cost=a.cost),
+        }
         print(json.dumps(row), flush=True)
         if a.out:
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
