@@ -143,11 +143,15 @@ def upgrade_env(env: dict) -> dict:
         the opponent's settings became one :class:`jaxrace.duel.OpponentConfig` (``EnvConfig.opponent``) had
         ``opp_preview_s``, ``opp_attack``, ``opp_choose`` and ``passing`` at the top level; a field of
         :data:`LEGACY_VALUES` that a record lacks gets the value it had when the record was written, and a record without
-    ``opp_guard`` had no guard (``enabled: False``). Returns a new
+    ``opp_guard`` had no guard (``enabled: False``), one without ``ego_guided_solves`` one guided solve a
+    step. Returns a new
         dict; one already in today's layout comes back equal."""
     if not isinstance(env, dict):
         return env
     env = _legacy_fields(env)
+    if "ego_mpc" in env:
+        # Written before EnvConfig.ego_guided_solves existed: one guided solve a step.
+        env.setdefault("ego_guided_solves", 1)
     if "opponent" in env or "opp_preview_s" in env:
         # Written before the training opponent's brake guard (EnvConfig.opp_guard) existed: it had none.
         env.setdefault("opp_guard", {"enabled": False})

@@ -324,6 +324,9 @@ def test_upgrade_env_maps_the_flat_opponent_fields():
     before_guard = {k: v for k, v in today.items() if k != "opp_guard"}
     up = config_io.from_dict(env_lib.EnvConfig, config_io.upgrade_env(before_guard))
     assert up.opp_guard.enabled is False and env_lib.EnvConfig().opp_guard.enabled is True
+    # A record from before EnvConfig.ego_guided_solves: one guided solve a step, whatever today's default.
+    before = {k: v for k, v in today.items() if k != "ego_guided_solves"}
+    assert config_io.from_dict(env_lib.EnvConfig, config_io.upgrade_env(before)).ego_guided_solves == 1
 
 
 def test_a_file_without_the_new_fields_keeps_what_it_was_trained_with(tmp_path):
