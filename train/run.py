@@ -347,5 +347,5 @@ def describe(cfg: config_lib.TrainConfig) -> str:
         f"replay {c.replay_size:,}, {c.grad_updates_per_step} grad updates / vector step, gamma "
         f"{c.discounting}, networks {c.hidden_layer_sizes}, MPC ego {c.env.ego_solver.method} x "
         f"{c.env.ego_solver.iterations} / opp {c.env.opp_solver.method} x {c.env.opp_solver.iterations} "
-        f"iterations, checkpoint every {c.checkpoint_every:,} steps -> {c.out_dir}"
+        f"iterations ({c.env.ego_solves_per_step} ego solves / step), checkpoint every {c.checkpoint_every:,} steps -> {c.out_dir}"
     )
