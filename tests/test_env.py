@@ -643,7 +643,11 @@ def test_two_stage_ego_offsets_its_points_from_its_benchmark_solution(env):
     np.testing.assert_array_equal(np.asarray(p_b.ref[:, 4]), 0.0)
 
 
-def test_more_guided_solves_chain_from_the_last_with_the_points_on_the_benchmark_plan():
+@pytest.mark.parametrize(
+    "path",
+    ["fused", pytest.param("separate", marks=pytest.mark.slow)],  # ~15 s more compiling on 2 cores
+)
+def test_more_guided_solves_chain_from_the_last_with_the_points_on_the_benchmark_plan(path):
     """``EnvConfig.ego_guided_solves = 3``: after the benchmark solve, three guided solves, each warm-started
     from the last one's solution; the points stay those of the benchmark solve's plan; the last guided plan is
     applied, by the fused scan and by the separate solves alike. A failed (last) guided solve falls back to its
@@ -666,10 +670,10 @@ def test_more_guided_solves_chain_from_the_last_with_the_points_on_the_benchmark
     sep_cfg = dataclasses.replace(
         cfg, opp_mpc=dataclasses.replace(cfg.opp_mpc, w_smooth=cfg.opp_mpc.w_smooth + 1e-9)
     )
-    fused = env_lib.RaceEnv(cfg, solve_fn=chained(False), track_fn=standin_track)
-    separate = env_lib.RaceEnv(sep_cfg, solve_fn=chained(True), track_fn=standin_track)
-    assert cfg.refs.two_stage and fused._fusable() and not separate._fusable()
-    race = handmade_state(fused, 100.0, 1.0, 60.0, -1.0).info["race"]
+    fail_last = path == "separate"  # the separate solves' run also fails its last guided solve
+    e = env_lib.RaceEnv(sep_cfg if fail_last else cfg, solve_fn=chained(fail_last), track_fn=standin_track)
+    assert cfg.refs.two_stage and e._fusable() is (path == "fused")
+    race = handmade_state(e, 100.0, 1.0, 60.0, -1.0).info["race"]
     tr, ego = race.track, race.ego
     fr_e, fr_o = track_lib.frenet_state(tr, ego.x), track_lib.frenet_state(tr, race.opp.x)
     a = jnp.array([0.5, -0.5, 0.2, -0.8, 0.9])
@@ -677,25 +681,22 @@ def test_more_guided_solves_chain_from_the_last_with_the_points_on_the_benchmark
         tr, ego.x, ego.u_prev, ego.X_warm, ego.s_warm, fr_e, fr_o, a, cfg.ego_mpc, cfg.refs, cfg.ego_vehicle
     )  # fmt: skip
     p1 = p1.replace(ref=p1.ref.at[:, 4].set(0.0))
-    for e, fail_last in ((fused, False), (separate, True)):
-        # By hand: the benchmark solve, then three guided solves of one problem, each from the last.
-        solve = chained(fail_last)
-        sol_b = solve(p1, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
-        want_ref = references.references_for(
-            a, fr_e, tr, sol_b.X, p1.lin[:, 4], cfg.ego_mpc, cfg.refs, cfg.ego_vehicle
-        )["ref"]
-        U, X = sol_b.U, sol_b.X
-        for _ in range(3):
-            sol = solve(
-                p1.replace(ref=want_ref), U, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm
-            )
-            U, X = jnp.where(sol.finite, sol.U, U), jnp.where(sol.finite, sol.X, X)
-        assert abs(float(U[0, 0] - ego.U_warm[0, 0]) - bump * (3 if fail_last else 4)) < 1e-6
-        (p_e, sol_e, U_e, X_e), _, _ = jax.jit(e._plan)(tr, ego, race.opp, fr_e, fr_o, a)
-        np.testing.assert_allclose(np.asarray(p_e.ref), np.asarray(want_ref), rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(np.asarray(U_e), np.asarray(U), rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(np.asarray(X_e), np.asarray(X), rtol=1e-6, atol=1e-4)
-        assert bool(sol_e.finite) is not fail_last
+    # By hand: the benchmark solve, then three guided solves of one problem, each from the last.
+    solve = chained(fail_last)
+    sol_b = solve(p1, ego.U_warm, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
+    want_ref = references.references_for(
+        a, fr_e, tr, sol_b.X, p1.lin[:, 4], cfg.ego_mpc, cfg.refs, cfg.ego_vehicle
+    )["ref"]
+    U, X = sol_b.U, sol_b.X
+    for _ in range(3):
+        sol = solve(p1.replace(ref=want_ref), U, cfg.ego_vehicle, cfg.ego_mpc, cfg.ego_solver, ego.lam_warm)
+        U, X = jnp.where(sol.finite, sol.U, U), jnp.where(sol.finite, sol.X, X)
+    assert abs(float(U[0, 0] - ego.U_warm[0, 0]) - bump * (3 if fail_last else 4)) < 1e-6
+    (p_e, sol_e, U_e, X_e), _, _ = jax.jit(e._plan)(tr, ego, race.opp, fr_e, fr_o, a)
+    np.testing.assert_allclose(np.asarray(p_e.ref), np.asarray(want_ref), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(U_e), np.asarray(U), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(X_e), np.asarray(X), rtol=1e-6, atol=1e-4)
+    assert bool(sol_e.finite) is not fail_last
 
 
 def test_ego_guided_solves_is_checked():
