@@ -36,11 +36,12 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# --durations: the slowest tests of each run, to keep the default tier inside its ~10 min on 2 cores.
 test: $(STAMP)
-	$(PY) -m pytest -q $(XDIST) $(ARGS)
+	$(PY) -m pytest -q --durations=20 $(XDIST) $(ARGS)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow $(XDIST) $(ARGS)
+	$(PY) -m pytest -q -m slow --durations=20 $(XDIST) $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
