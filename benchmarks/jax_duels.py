@@ -130,9 +130,12 @@ def run(
         for gid, (xe, xo) in starts.items():
             st = start(st0, jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32))
             end, n = "survived", steps
+            held = None
             for t in range(steps):
                 before = st.info["race"]
-                st = step(st, act(st.obs), jref_scale)
+                if held is None or t % cfg.refs.decision_steps == 0:  # the policy's decisions
+                    held = act(st.obs)
+                st = step(st, held, jref_scale)
                 if float(st.done):
                     hit = [k for k in ENDS if float(st.metrics[k]) > 0]
                     end, n = (hit[0] if hit else "other"), t + 1

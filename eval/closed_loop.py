@@ -328,6 +328,8 @@ def run_duel(
         fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
         other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
         shown = {"ref_xy": np.full((npts, 2), np.nan), "ref_sd": np.full((npts, 2), np.nan)}
+        if hasattr(controller, "begin_step"):  # a policy that holds its action between decisions
+            controller.begin_step(t, fr_e, fr_o)
 
         def points(plan, x_e=x_e, fr_e=fr_e, fr_o=fr_o, s_e=s_e, shown=shown):
             refs = controller.references(x_e, fr_e, fr_o, plan)

@@ -208,10 +208,24 @@ class Proposed:
         if force_gate is not None:
             self.name = "gate0" if force_gate == 0 else f"gate{force_gate:g}"
         self._refs = _refs_fn()
+        self._held = None  # the action in force (ReferenceConfig.decision_steps)
+
+    def begin_step(self, t: int, fr_ego, fr_opp):
+        """Control step ``t`` of the run begins: on a decision step (``t % decision_steps == 0``) the policy acts
+        on this step's observation; between decisions its last action stays in force, whether or not the
+        step's solves asked for points (as the training env holds it)."""
+        if self.ref_cfg.decision_steps > 1 and (self._held is None or t % self.ref_cfg.decision_steps == 0):
+            self._held = self._act(fr_ego, fr_opp)
+
+    def _act(self, fr_ego, fr_opp):
+        obs = self.obs_mod.build(self.track, fr_ego, fr_opp, self.obs_cfg, self.s_origin)
+        return np.asarray(self.policy.act(obs), np.float64)
 
     def references(self, x_ego, fr_ego, fr_opp, plan):
-        obs = self.obs_mod.build(self.track, fr_ego, fr_opp, self.obs_cfg, self.s_origin)
-        action = np.asarray(self.policy.act(obs), np.float64)
+        if self.ref_cfg.decision_steps == 1 or self._held is None:
+            action = self._act(fr_ego, fr_opp)  # every step (or outside a closed loop)
+        else:
+            action = self._held.copy()
         if self.force_gate is not None:
             if self.force_gate == 0:
                 return None  # a closed gate: no J_ref, the benchmark's problem

@@ -135,6 +135,7 @@ LEGACY_VALUES = {
     ("reward", "opp_contact_penalty"): 20.0,
     ("refs", "gate_threshold"): 0.0,
     ("refs", "nominal"): "plan",
+    ("refs", "decision_steps"): 1,
 }
 
 

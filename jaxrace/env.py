@@ -164,6 +164,11 @@ class EnvConfig:
     def __post_init__(self):
         if self.episode_steps < 1:
             raise ValueError(f"EnvConfig.episode_steps must be >= 1, got {self.episode_steps}")
+        if self.episode_steps % self.refs.decision_steps:
+            raise ValueError(
+                f"EnvConfig: refs.decision_steps={self.refs.decision_steps} must divide episode_steps="
+                f"{self.episode_steps} (an episode is a whole number of decisions)"
+            )
         if not isinstance(self.ego_guided_solves, int) or self.ego_guided_solves < 1:
             raise ValueError(
                 f"EnvConfig.ego_guided_solves must be an integer >= 1, got {self.ego_guided_solves!r}"

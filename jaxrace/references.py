@@ -82,6 +82,12 @@ class ReferenceConfig:
       nominal: (residual) what the offsets are taken from (:data:`NOMINALS`, module docstring):
         ``"solution"``, this step's benchmark solution (two ego solves per step), or ``"plan"``, the shifted
         previous plan (one solve).
+      decision_steps: control steps each action is held for: the policy decides once every
+        ``decision_steps`` steps and its action (the offsets, not the points, which follow the plan they are
+        offsets from) stays in force until the next decision (1: every step, the paper's). Training then
+        stores one transition per decision (:class:`jaxrace.wrappers.HeldActionEpisodeWrapper`), and every
+        runner of a policy (``eval``'s ``proposed``, :class:`train.score.Scorer`, the lookahead, the JAX
+        duels) holds it the same way (:func:`hold`).
     """
 
     mapping: str = "residual"
@@ -93,6 +99,7 @@ class ReferenceConfig:
     pace_floor: float = 10.0
     gate_threshold: float = 0.5
     nominal: str = "solution"
+    decision_steps: int = 1
 
     def __post_init__(self):
         if self.mapping not in MAPPINGS:
@@ -114,6 +121,14 @@ class ReferenceConfig:
             raise ValueError(f"ReferenceConfig.gate_threshold must be in [0, 1), got {self.gate_threshold}")
         if self.pace_floor < 0:
             raise ValueError(f"ReferenceConfig.pace_floor must be >= 0 m/s, got {self.pace_floor}")
+        if (
+            isinstance(self.decision_steps, bool)
+            or int(self.decision_steps) != self.decision_steps
+            or self.decision_steps < 1
+        ):
+            raise ValueError(
+                f"ReferenceConfig.decision_steps must be an integer >= 1 control steps, got {self.decision_steps!r}"
+            )
 
     @property
     def gated(self) -> bool:
@@ -124,6 +139,19 @@ class ReferenceConfig:
     def two_stage(self) -> bool:
         """Whether the ego solves the benchmark first and offsets the points from its solution."""
         return self.mapping == "residual" and self.nominal == "solution"
+
+
+def hold(t, new, held, ref_cfg: ReferenceConfig):
+    """The action in force at control step ``t`` (counted from the episode's start): ``new`` (the policy's
+    action at this step) on a decision step (``t % decision_steps == 0``), else ``held`` (the one in force
+    at the previous step). Works on NumPy and JAX values alike (``t`` a scalar or an array broadcasting
+    against the actions' leading axes)."""
+    k = int(ref_cfg.decision_steps)
+    if k == 1:
+        return new
+    decide = jnp.equal(jnp.mod(jnp.asarray(t), k), 0)
+    decide = jnp.reshape(decide, jnp.shape(decide) + (1,) * (jnp.ndim(new) - jnp.ndim(decide)))
+    return jnp.where(decide, new, held)
 
 
 def action_dim(mpc_cfg: mpc.MPCConfig, ref_cfg: ReferenceConfig | None = None) -> int:

@@ -117,6 +117,60 @@ class FreshResetWrapper(brax_base.Wrapper):
         return state.replace(obs=obs, info=info, metrics=metrics_out)
 
 
+class HeldActionEpisodeWrapper(brax_training.EpisodeWrapper):
+    """brax's ``EpisodeWrapper`` for a policy that decides every ``hold`` control steps
+    (:attr:`jaxrace.references.ReferenceConfig.decision_steps`): one ``step`` applies the action for ``hold``
+    control steps of the (vmapped) env and is one transition of the replay.
+
+    Unlike brax's ``action_repeat``, a lane whose episode ends inside the hold stops there: its terminal state
+    is kept (the remaining control steps are computed and discarded), so the reward is the sum over the
+    episode's own steps and an auto-reset starts the next episode on a decision boundary. The state's metrics
+    are the sums over those steps and the episode's ``length`` counts control steps, so every episode metric
+    (``episode/...`` of :mod:`train.run`) means what it means with ``hold = 1``.
+    """
+
+    def __init__(self, env: brax_base.Env, episode_length: int, hold: int):
+        super().__init__(env, episode_length, 1)
+        if hold < 1:
+            raise ValueError(f"HeldActionEpisodeWrapper: hold={hold} must be >= 1 control steps")
+        self.hold = int(hold)
+
+    def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        def inner(carry, _):
+            st, live, reward, metrics, n = carry
+            nst = self.env.step(st, action)
+            w = live.astype(jnp.float32)
+            reward = reward + w * nst.reward
+            metrics = {k: metrics[k] + w * nst.metrics[k] for k in metrics}
+            st = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(live.reshape((-1,) + (1,) * (old.ndim - 1)), new, old), nst, st
+            )
+            return (st, live & (nst.done == 0), reward, metrics, n + w), None
+
+        zeros = jnp.zeros_like(state.done)
+        metrics0 = {k: jnp.zeros_like(v) for k, v in state.metrics.items()}
+        live0 = jnp.ones(state.done.shape, bool)
+        (st, _, reward, metrics, n), _ = jax.lax.scan(
+            inner, (state, live0, zeros, metrics0, zeros), None, length=self.hold
+        )
+        steps = state.info["steps"] + self.hold
+        at_limit = steps >= self.episode_length
+        done = jnp.where(at_limit, jnp.ones_like(st.done), st.done)
+        info = dict(st.info)
+        info["truncation"] = jnp.where(at_limit, 1 - st.done, zeros)
+        info["steps"] = steps
+        prev_done = state.info["episode_done"]
+        ep = dict(info["episode_metrics"])
+        ep["sum_reward"] = ep["sum_reward"] * (1 - prev_done) + reward
+        ep["length"] = ep["length"] * (1 - prev_done) + n
+        for k, v in metrics.items():
+            if k != "reward":
+                ep[k] = ep[k] * (1 - prev_done) + v
+        info["episode_metrics"] = ep
+        info["episode_done"] = done
+        return st.replace(reward=reward, metrics=metrics, info=info, done=done)
+
+
 def wrap_for_training(
     env: env_lib.RaceEnv,
     episode_length: int = 200,
@@ -127,7 +181,8 @@ def wrap_for_training(
     num_envs: int | None = None,
 ) -> brax_base.Wrapper:
     """brax-style training wrapper (``wrap_env_fn`` of ``brax.training.agents.sac.train``): vmap, brax's
-    ``EpisodeWrapper`` (step count, 200-step truncation, episode metrics) and :class:`FreshResetWrapper`.
+    ``EpisodeWrapper`` (step count, 200-step truncation, episode metrics; :class:`HeldActionEpisodeWrapper`
+    when the env's ``refs.decision_steps`` > 1) and :class:`FreshResetWrapper`.
 
     ``bank_size`` defaults to ``num_envs`` (or 16), ``resets_per_step`` to ``max(1, bank_size // 16)``.
     """
@@ -137,6 +192,14 @@ def wrap_for_training(
         raise ValueError(f"RaceEnv steps at the MPC rate; action_repeat must be 1, got {action_repeat}")
     bank = bank_size or num_envs or 16
     per_step = resets_per_step or max(1, bank // 16)
+    hold = env.cfg.refs.decision_steps
+    if episode_length % hold:
+        raise ValueError(
+            f"episode_length={episode_length} must be a multiple of refs.decision_steps={hold} control steps"
+        )
     wrapped = brax_training.VmapWrapper(env)
-    wrapped = brax_training.EpisodeWrapper(wrapped, episode_length, action_repeat)
+    if hold == 1:
+        wrapped = brax_training.EpisodeWrapper(wrapped, episode_length, action_repeat)
+    else:
+        wrapped = HeldActionEpisodeWrapper(wrapped, episode_length, hold)
     return FreshResetWrapper(wrapped, env, bank, per_step)

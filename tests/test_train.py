@@ -485,8 +485,10 @@ def test_init_from_reads_the_training_state_into_another_world(tmp_path):
     _, env = sac_lib.make_env(cfg, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
     template = jax.eval_shape(sac_lib.Trainer(env, run_lib.settings(cfg)).init, jax.random.PRNGKey(cfg.seed))
     ft = dataclasses.replace(cfg, out_dir=str(tmp_path / "ft"), init_from=ckpt)
-    # The training state reads into a world whose env state has other arrays; the whole carry does not.
-    other = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, opp_own_chains=True))
+    # The training state reads into a world whose env state has other arrays; the whole carry does not. That
+    # world's policy also decides every 4 steps (refs.decision_steps: the same networks, held actions).
+    held = dataclasses.replace(cfg.env.refs, decision_steps=4)
+    other = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, opp_own_chains=True, refs=held))
     _, other_env = sac_lib.make_env(other, solve_fn=kw["solve_fn"], track_fn=kw["track_fn"])
     other_template = jax.eval_shape(
         sac_lib.Trainer(other_env, run_lib.settings(other)).init, jax.random.PRNGKey(cfg.seed)
@@ -500,6 +502,13 @@ def test_init_from_reads_the_training_state_into_another_world(tmp_path):
     ft_rows = plot_lib.read_jsonl(os.path.join(ft.out_dir, layout.METRICS))
     assert tuned["steps"] == 256 and [r["step"] for r in ft_rows] == [256]
     assert ft_rows[0]["training/gradient_steps"] > rows[-1]["training/gradient_steps"]
+    # 256 control steps of 8 lanes in decisions of 4: 8 vectorised steps of 8 transitions, with an SGD block
+    # from the one that fills the fresh replay to a batch (32) on; episode lengths in control steps (the
+    # 20-step episodes end on decision boundaries)
+    vector_steps, first_sgd = 256 // (8 * 4), -(-cfg.batch_size // 8)
+    grew = ft_rows[0]["training/gradient_steps"] - rows[-1]["training/gradient_steps"]
+    assert grew == (vector_steps - first_sgd + 1) * cfg.grad_updates_per_step
+    assert 4 < ft_rows[0]["episode/length"] <= 20
 
 
 # python -m train on the point-mass env of benchmarks.standin (compiles in seconds).

@@ -170,6 +170,12 @@ class Lookahead:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
         if env.cfg.episode_steps % cfg.every:
             raise ValueError(f"every ({cfg.every}) must divide the episode's {env.cfg.episode_steps} steps")
+        k = env.cfg.refs.decision_steps
+        if "policy" in names and cfg.every % k:
+            raise ValueError(
+                f"every ({cfg.every}) must be a multiple of the policy's refs.decision_steps ({k}): a branch "
+                "plays whole decisions"
+            )
         self.env, self.ecfg, self.cfg, self.names = env, env.cfg, cfg, names
         self.K, self.episodes, self.gamma = len(names), episodes, float(discounting)
         self.table = jnp.asarray(fixed_actions(env.cfg, names, cfg))
@@ -217,10 +223,14 @@ class Lookahead:
         head0 = score_lib.empty_totals(B * K)
         zeros_act = jnp.zeros_like(self.table[0])
 
+        is_policy = (self.kind[cand] == 1 + len(SCRIPTED))[:, None]
+
         def body(carry, i):
-            s, live, val, head, snap, snap_live = carry
+            s, live, val, head, snap, snap_live, held = carry
             deviate = i < cfg.every
             act = jnp.where(deviate, self._lane_actions(s, cand), zeros_act[None, :])
+            # The policy holds its action for refs.decision_steps steps (a divisor of `every`), as in training.
+            act = jnp.where(is_policy & deviate, references.hold(i, act, held, self.ecfg.refs), act)
             g = jax.vmap(lambda u: references.gate(u, self.ecfg.ego_mpc, self.ecfg.refs))(act)
             ns = jax.vmap(env.step)(s, act)
             a = live.astype(jnp.float32)
@@ -232,10 +242,11 @@ class Lookahead:
             at_snap = i == cfg.every - 1
             snap = jax.tree_util.tree_map(lambda u, v: jnp.where(at_snap, u, v), s, snap)
             snap_live = jnp.where(at_snap, still, snap_live)
-            return (s, still, val, head, snap, snap_live), None
+            return (s, still, val, head, snap, snap_live, act), None
 
-        carry0 = (st, live0, jnp.zeros(B * K), head0, st, live0)
-        (s, live, val, head, snap, snap_live), _ = jax.lax.scan(
+        held0 = jnp.zeros((B * K, self.table.shape[1]), jnp.float32)
+        carry0 = (st, live0, jnp.zeros(B * K), head0, st, live0, held0)
+        (s, live, val, head, snap, snap_live, _), _ = jax.lax.scan(
             body, carry0, jnp.arange(cfg.horizon, dtype=jnp.float32)
         )
         lead = s.metrics["delta_s_per_step"]

@@ -43,15 +43,27 @@ def _write_json(path: str, obj):
 
 
 def settings(cfg: config_lib.TrainConfig) -> sac_lib.SACSettings:
-    """The SAC settings of a training config."""
+    """The SAC settings of a training config.
+
+    With ``env.refs.decision_steps`` k > 1 a vectorised step is one decision of every lane, k control steps
+    (:class:`jaxrace.wrappers.HeldActionEpisodeWrapper`): a chunk holds ``log_every // (num_envs k)`` of them,
+    the discount per transition is ``discounting ** k`` (``discounting`` stays per control step), and
+    ``grad_updates_per_step`` counts SGD steps per decision.
+    """
+    k = cfg.env.refs.decision_steps
+    if cfg.log_every < cfg.num_envs * k:
+        raise ValueError(
+            f"--log_every {cfg.log_every} must be at least one decision of every lane: --num_envs "
+            f"{cfg.num_envs} x --env.refs.decision_steps {k} = {cfg.num_envs * k} control steps"
+        )
     return sac_lib.SACSettings(
         num_envs=cfg.num_envs,
-        steps_per_chunk=max(1, cfg.log_every // cfg.num_envs),
+        steps_per_chunk=max(1, cfg.log_every // (cfg.num_envs * k)),
         learning_rate=cfg.learning_rate,
         batch_size=cfg.batch_size,
         replay_size=cfg.replay_size,
         grad_updates_per_step=cfg.grad_updates_per_step,
-        discounting=cfg.discounting,
+        discounting=cfg.discounting**k,
         tau=cfg.tau,
         reward_scaling=cfg.reward_scaling,
         hidden_layer_sizes=tuple(cfg.hidden_layer_sizes),
@@ -117,7 +129,7 @@ def run(
             carry = carry.replace(training=sac_lib.load_training(cfg.init_from, carry))
     start = step
     cfg_dict = config_io.to_dict(cfg)
-    chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs
+    chunk_steps = trainer.s.steps_per_chunk * cfg.num_envs * cfg.env.refs.decision_steps
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
 
     def checkpoint(carry, step, wall):
@@ -236,6 +248,9 @@ def run(
 # What must agree between a run and the checkpoint it starts from (``--init_from``): the networks' input,
 # output and sizes, i.e. what an observation and an action mean.
 INIT_FROM_FIELDS = ("hidden_layer_sizes", "normalize_observations", "env.obs", "env.refs", "env.ego_mpc")
+# ... but for how long an action is held: the same offsets from the same observations, decided less often, so a
+# run may start a policy that decides every k steps from one that decided every step.
+INIT_FROM_FREE = ("env.refs.decision_steps",)
 
 
 def check_init_from(cfg: config_lib.TrainConfig) -> None:
@@ -258,7 +273,7 @@ def check_init_from(cfg: config_lib.TrainConfig) -> None:
     flat_theirs, flat_mine = config_io.flatten(theirs), config_io.flatten(mine)
     bad = []
     for name in sorted(flat_mine):
-        if not any(name == f or name.startswith(f + ".") for f in INIT_FROM_FIELDS):
+        if not any(name == f or name.startswith(f + ".") for f in INIT_FROM_FIELDS) or name in INIT_FROM_FREE:
             continue
         have, want = flat_theirs.get(name), flat_mine[name]
         if not config_io.same(have, want):
@@ -341,11 +356,13 @@ def run_throughput(rows: list[dict], chunk_steps: int) -> dict:
 def describe(cfg: config_lib.TrainConfig) -> str:
     """One line of what a run will do (printed before compiling)."""
     c = cfg
+    k = c.env.refs.decision_steps
+    held = f", a decision every {k} steps (gamma {c.discounting**k:.4f} per decision)" if k > 1 else ""
     return (
         f"SAC: {c.num_timesteps:,} env steps ({c.num_timesteps // c.env.episode_steps:,} episodes x "
         f"{c.env.episode_steps} steps), {c.num_envs} envs, batch {c.batch_size}, lr {c.learning_rate:g}, "
         f"replay {c.replay_size:,}, {c.grad_updates_per_step} grad updates / vector step, gamma "
-        f"{c.discounting}, networks {c.hidden_layer_sizes}, MPC ego {c.env.ego_solver.method} x "
+        f"{c.discounting}{held}, networks {c.hidden_layer_sizes}, MPC ego {c.env.ego_solver.method} x "
         f"{c.env.ego_solver.iterations} / opp {c.env.opp_solver.method} x {c.env.opp_solver.iterations} "
         f"iterations ({c.env.ego_solves_per_step} ego solves / step), checkpoint every {c.checkpoint_every:,} steps -> {c.out_dir}"
     )

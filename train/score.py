@@ -165,18 +165,26 @@ class Scorer:
         jref = jnp.where(ctrl == CONTROLLERS.index("benchmark"), 0.0, 1.0).astype(jnp.float32)
         acc0 = empty_totals(self.episodes)
 
+        held_by = jnp.asarray([CONTROLLERS.index("policy"), CONTROLLERS.index("gate0")], jnp.int32)
+        held_ctrl = jnp.any(ctrl == held_by)
+
         def body(carry, t):
-            st, alive, acc = carry
-            action = self._actions(ctrl, params, st)
+            st, alive, acc, held = carry
+            new = self._actions(ctrl, params, st)
+            # A policy decides every refs.decision_steps steps and holds its action in between.
+            action = jnp.where(held_ctrl, references.hold(t, new, held, self.cfg.refs), new)
             g = jref * jax.vmap(lambda u: references.gate(u, self.cfg.ego_mpc, self.cfg.refs))(action)
             nst = jax.vmap(env.step, in_axes=(0, 0, None))(st, action, jref)
             acc = add_step(acc, nst, alive.astype(jnp.float32), g, self.gamma**t)
             still = alive & (nst.done == 0)
-            return (_tree_where(still, nst, st), still, acc), None
+            return (_tree_where(still, nst, st), still, acc, action), None
 
         alive = jnp.ones(self.episodes, bool)
-        (_, _, acc), _ = jax.lax.scan(
-            body, (state, alive, acc0), jnp.arange(self.cfg.episode_steps, dtype=jnp.float32)
+        held0 = jnp.zeros(
+            (self.episodes, references.action_dim(self.cfg.ego_mpc, self.cfg.refs)), jnp.float32
+        )
+        (_, _, acc, _), _ = jax.lax.scan(
+            body, (state, alive, acc0, held0), jnp.arange(self.cfg.episode_steps, dtype=jnp.float32)
         )
         return acc
 
