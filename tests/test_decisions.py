@@ -229,3 +229,28 @@ def test_eval_s_proposed_controller_acts_on_decision_steps_only(tmp_path, monkey
         ctrl.begin_step(t, fr, fr)
         acted.append(len(calls))
     assert acted == [1, 1, 1, 1, 2, 2, 2, 2, 3]
+
+
+@pytest.mark.slow
+def test_eval_s_closed_loop_holds_the_action_between_decisions(tmp_path, monkeypatch):
+    from eval import closed_loop
+    from jaxrace import trackio
+
+    cfg = env_lib.EnvConfig(refs=references.ReferenceConfig(decision_steps=2))
+    path = _saved_policy(str(tmp_path / "p.npz"), cfg)
+    with jax.enable_x64(True):
+        track = trackio.load("thunderhill_west")
+        seg = {g.id: g for g in trackio.load_segments("thunderhill_west")}[7]
+        cars = closed_loop.build_cars(track)
+        ctrl = closed_loop.make_controller("proposed", cars, path, s_origin=seg.start_s)
+        seen = []
+
+        class Counting:
+            def act(self, obs, _real=ctrl.policy):
+                seen.append(np.asarray(obs).copy())
+                return _real.act(obs)
+
+        monkeypatch.setattr(ctrl, "policy", Counting())
+        run = closed_loop.run_duel(cars, ctrl, seg.start_s, closed_loop.SimConfig(duration_s=0.5))
+    steps = len(run["u_ego"])
+    assert steps == 5 and len(seen) == 3  # decisions at steps 0, 2 and 4
