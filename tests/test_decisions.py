@@ -151,6 +151,7 @@ def _gate_flipping_act(params, obs):
     return a.at[:, -1].set(jnp.sin(37.0 * jnp.sum(obs, axis=-1)))
 
 
+@pytest.mark.slow
 def test_the_scorer_holds_the_policy_s_action_between_decisions():
     k = 5
     cfg = dataclasses.replace(standin.env_config(), refs=references.ReferenceConfig(decision_steps=k))

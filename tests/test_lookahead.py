@@ -46,6 +46,24 @@ def test_candidates_play_the_best_branch(env):
     assert sum(r["chosen_share"] for r in rows) == pytest.approx(1.0)
     assert rows[0]["gain_mean_s"] == 0.0
     assert diag["lead"].shape == (D, 3)
+    # The played steps as demonstrations: the chosen candidate's actions, on the steps it played.
+    A = env.action_size
+    assert diag["demo_obs"].shape == (D, 5, 3, env.observation_size)
+    assert diag["demo_action"].shape == (D, 5, 3, A) and diag["demo_live"].shape == (D, 5, 3)
+    table = lookahead.fixed_actions(env.cfg, names, lookahead.LookaheadConfig(every=5, horizon=10))
+    for d in range(D):
+        for b in range(3):
+            k = diag["best"][d, b]
+            live = diag["demo_live"][d, :, b]
+            assert live[0] == diag["alive"][d, b]
+            if names[k] in (
+                "benchmark",
+                "left",
+                "jitter",
+            ):  # the constant ones (block is recomputed per step)
+                np.testing.assert_allclose(
+                    diag["demo_action"][d, live, b], np.broadcast_to(table[k], (live.sum(), A))
+                )
 
 
 def test_policy_candidate_is_the_policys_action(env):

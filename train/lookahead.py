@@ -227,6 +227,7 @@ class Lookahead:
 
         def body(carry, i):
             s, live, val, head, snap, snap_live, held = carry
+            obs_in = s.obs
             deviate = i < cfg.every
             act = jnp.where(deviate, self._lane_actions(s, cand), zeros_act[None, :])
             # The policy holds its action for refs.decision_steps steps (a divisor of `every`), as in training.
@@ -242,11 +243,11 @@ class Lookahead:
             at_snap = i == cfg.every - 1
             snap = jax.tree_util.tree_map(lambda u, v: jnp.where(at_snap, u, v), s, snap)
             snap_live = jnp.where(at_snap, still, snap_live)
-            return (s, still, val, head, snap, snap_live, act), None
+            return (s, still, val, head, snap, snap_live, act), (obs_in, act, live)
 
         held0 = jnp.zeros((B * K, self.table.shape[1]), jnp.float32)
         carry0 = (st, live0, jnp.zeros(B * K), head0, st, live0, held0)
-        (s, live, val, head, snap, snap_live, _), _ = jax.lax.scan(
+        (s, live, val, head, snap, snap_live, _), (obs_t, act_t, live_t) = jax.lax.scan(
             body, carry0, jnp.arange(cfg.horizon, dtype=jnp.float32)
         )
         lead = s.metrics["delta_s_per_step"]
@@ -268,7 +269,12 @@ class Lookahead:
         ds = jax.vmap(lambda tr, a, b: track_lib.delta_s(tr, a, b))(
             track, s_e, jnp.broadcast_to(s_e[:, :1], s_e.shape)
         )
+        # The played steps of the chosen branch, as demonstrations: (every, B, ...) observation, action, live.
+        played = slice(0, cfg.every)
         diag = {
+            "demo_obs": obs_t[played][:, pick],
+            "demo_action": act_t[played][:, pick],
+            "demo_live": live_t[played][:, pick],
             "values": vals,
             "best": best,
             "alive": alive,
@@ -281,7 +287,9 @@ class Lookahead:
     def run(self, progress: bool = True) -> tuple[dict, dict]:
         """Per-episode arrays (the keys of :meth:`train.score.Scorer.score`) of the lookahead controller, and
         the per-decision diagnostics ``values`` (D, B, K), ``best`` (D, B), ``alive`` (D, B), ``lead`` (D, B,
-        the ego's lead at the decision [m]), ``move_s`` and ``move_d`` (D, B, K) [m]."""
+        the ego's lead at the decision [m]), ``move_s`` and ``move_d`` (D, B, K) [m], and the steps it played
+        as demonstrations: ``demo_obs`` (D, every, B, obs), ``demo_action`` (D, every, B, A) and ``demo_live``
+        (D, every, B; whether the episode was still running at that step)."""
         from tqdm import tqdm
 
         B = self.episodes
