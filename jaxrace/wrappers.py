@@ -126,7 +126,10 @@ class HeldActionEpisodeWrapper(brax_training.EpisodeWrapper):
     is kept (the remaining control steps are computed and discarded), so the reward is the sum over the
     episode's own steps and an auto-reset starts the next episode on a decision boundary. The state's metrics
     are the sums over those steps and the episode's ``length`` counts control steps, so every episode metric
-    (``episode/...`` of :mod:`train.run`) means what it means with ``hold = 1``.
+    (``episode/...`` of :mod:`train.run`) means what it means with ``hold = 1``. The steps' rewards are summed
+    without discounting inside the decision, so a potential-based shaping term
+    (:attr:`jaxrace.rewards.RewardConfig.lead_potential`, discounted per control step) telescopes over a
+    decision only approximately (to within ``1 - gamma`` per step of its potential).
     """
 
     def __init__(self, env: brax_base.Env, episode_length: int, hold: int):
