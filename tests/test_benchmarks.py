@@ -480,124 +480,152 @@ def test_contact_geometry_and_kind_on_a_straight():
 # --------------------------------------------------------------------------------------------------------
 
 
-def _check_run(out_dir, mode):
+def _check_run(out_dir, mode, sections=config.SECTIONS):
+    """The summary and table of a run of ``sections``: every required key of those sections finite, and each
+    section's own invariants; the other sections' blocks are null."""
     summary = json.loads((out_dir / "summary.json").read_text())
+    md = (out_dir / "table.md").read_text()
     assert summary["run"]["mode"] == mode
     assert summary["run"]["errors"] == []
-    assert report.missing_or_bad(summary) == []
-    assert set(summary["throughput"]["jax_env_steps_per_s"]) == {"1", "64", "256", "1024"}
-    for v in summary["throughput"]["jax_env_steps_per_s"].values():
-        assert math.isfinite(v) and v > 0
-    for row in summary["throughput"]["env"].values():  # where a step goes: the parts add up to the step
-        parts = row["parts"]
-        assert set(parts) >= {"QP iterations", "linearisation: dynamics", "simulator", "reset bank", "other"}
-        assert sum(p["flops_per_step"] for p in parts.values()) == pytest.approx(row["flops_per_step"])
-        assert sum(p["ms_per_step"] for p in parts.values()) == pytest.approx(
-            row["profile"]["op_ms_per_step"]
+    spec = {k: v for k, v in report.REQUIRED.items() if k not in config.SECTIONS or k in sections}
+    assert report.missing_or_bad(summary, spec) == []
+    for name in config.SECTIONS:
+        if name not in sections:
+            assert not summary.get(name), name
+    assert set(summary["run"]["section_wall_s"]) == set(sections)
+    assert "Sections (wall): " in md
+    if "throughput" in sections:
+        assert set(summary["throughput"]["jax_env_steps_per_s"]) == {"1", "64", "256", "1024"}
+        for v in summary["throughput"]["jax_env_steps_per_s"].values():
+            assert math.isfinite(v) and v > 0
+        for row in summary["throughput"]["env"].values():  # where a step goes: the parts add up to the step
+            parts = row["parts"]
+            assert set(parts) >= {
+                "QP iterations",
+                "linearisation: dynamics",
+                "simulator",
+                "reset bank",
+                "other",
+            }
+            assert sum(p["flops_per_step"] for p in parts.values()) == pytest.approx(row["flops_per_step"])
+            assert sum(p["ms_per_step"] for p in parts.values()) == pytest.approx(
+                row["profile"]["op_ms_per_step"]
+            )
+            assert row["flops_per_step"] > 0 and row["profile"]["events"] > 0
+        assert summary["throughput"]["roofline_gflops"] > 0
+        assert "Where a JAX env step goes" in (out_dir / "table.md").read_text()
+    if "solve_time" in sections:
+        fatrop = summary["solve_time"]["fatrop"]
+        assert isinstance(fatrop.get("status"), str)
+        tuned = summary["solve_time"]["tuned"]
+        assert sum(tuned["fallback_status"].values()) == tuned["fallbacks"]  # every fallback has its reason
+        assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
+        hess = summary["solve_time"]["hessian"]
+        assert hess["problems"] >= 1 and 0 <= hess["reference_converged"] <= hess["problems"]
+        for name in ("gauss-newton", "exact", "reference"):
+            b = hess[name]
+            assert b["cpu_ms"] > 0 and b["iters"] >= 0 and 0 <= b["regularised_iters"] <= b["iters"]
+            assert b["functions_ms"] > 0 and b["functions_ms"] + b["ipopt_ms"] == pytest.approx(b["cpu_ms"])
+        assert "| replay, Gauss-Newton at the converged optimum |" in (out_dir / "table.md").read_text()
+    if "memory" in sections:
+        assert summary["memory"]["train_peak_rss_mb"] > 0
+        assert "| training peak RSS |" in (out_dir / "table.md").read_text()
+    if "fidelity" in sections:
+        duels = summary["fidelity"]["details"]["jax_duels"]
+        assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
+        assert "`--jax_duel_world policy`" in (out_dir / "table.md").read_text()
+        for ctrl in ("benchmark", "proposed"):
+            d = duels[ctrl]
+            ends = d["survived"] + sum(
+                d[k] for k in ("overtaken", "collision", "off_track", "opp_off_track", "nan")
+            )
+            assert d["duels"] >= 1 and ends <= d["duels"] and len(d["per_segment"]) == d["duels"]
+            # every collision has its geometry and one kind; the braking ones are a subset of one kind
+            assert len(d["contacts"]) == d["collision"] == sum(d["contact_kinds"].values())
+            assert 0 <= d["contacts_ego_braking"] <= d["contact_kinds"]["opponent_into_ego_tail"]
+        jref = summary["fidelity"]["details"]["jref_on"]
+        assert (
+            jref["segments"] == list(cfg_segments := [int(k) for k in jref["per_segment"]]) and cfg_segments
         )
-        assert row["flops_per_step"] > 0 and row["profile"]["events"] > 0
-    assert summary["throughput"]["roofline_gflops"] > 0
-    assert "Where a JAX env step goes" in (out_dir / "table.md").read_text()
-    fatrop = summary["solve_time"]["fatrop"]
-    assert isinstance(fatrop.get("status"), str)
-    tuned = summary["solve_time"]["tuned"]
-    assert sum(tuned["fallback_status"].values()) == tuned["fallbacks"]  # every fallback has its reason
-    assert 0 <= tuned["partial"] <= tuned["n"] and tuned["partial"] + tuned["fallbacks"] <= tuned["n"]
-    hess = summary["solve_time"]["hessian"]
-    assert hess["problems"] >= 1 and 0 <= hess["reference_converged"] <= hess["problems"]
-    for name in ("gauss-newton", "exact", "reference"):
-        b = hess[name]
-        assert b["cpu_ms"] > 0 and b["iters"] >= 0 and 0 <= b["regularised_iters"] <= b["iters"]
-        assert b["functions_ms"] > 0 and b["functions_ms"] + b["ipopt_ms"] == pytest.approx(b["cpu_ms"])
-    assert "| replay, Gauss-Newton at the converged optimum |" in (out_dir / "table.md").read_text()
-    assert summary["memory"]["train_peak_rss_mb"] > 0
-    assert "| training peak RSS |" in (out_dir / "table.md").read_text()
-    assert set(summary["run"]["section_wall_s"]) == {
-        "throughput",
-        "solve_time",
-        "fidelity",
-        "memory",
-        "reliability",
-    }
-    assert "Sections (wall): throughput " in (out_dir / "table.md").read_text()
-    duels = summary["fidelity"]["details"]["jax_duels"]
-    assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
-    assert "`--jax_duel_world policy`" in (out_dir / "table.md").read_text()
-    for ctrl in ("benchmark", "proposed"):
-        d = duels[ctrl]
-        ends = d["survived"] + sum(
-            d[k] for k in ("overtaken", "collision", "off_track", "opp_off_track", "nan")
-        )
-        assert d["duels"] >= 1 and ends <= d["duels"] and len(d["per_segment"]) == d["duels"]
-        # every collision has its geometry and one kind; the braking ones are a subset of one kind
-        assert len(d["contacts"]) == d["collision"] == sum(d["contact_kinds"].values())
-        assert 0 <= d["contacts_ego_braking"] <= d["contact_kinds"]["opponent_into_ego_tail"]
-    jref = summary["fidelity"]["details"]["jref_on"]
-    assert jref["segments"] == list(cfg_segments := [int(k) for k in jref["per_segment"]]) and cfg_segments
-    for ctrl in ("benchmark", "zero"):
-        c = jref["controllers"][ctrl]
-        assert set(c["mean_overtake_time_s"]) == {"ipopt", "jax"} and c["mean_ego_path_diff_m"] >= 0.0
-        for seg in jref["per_segment"].values():
-            r = seg[ctrl]
-            assert 0.0 <= r["overtake_time_s"]["jax"] <= jref["duration_s"] + 1e-9
-            assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
-    assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
-    resp = jref["response"]
-    assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 2
-    for name in ("left", "right", "brake", "push"):
-        a = resp["actions"][name]
-        assert set(a["follow_first_node_median"]) == {"ipopt", "jax"}
-        assert all(v >= 0.0 for v in a["follow_first_node_median"].values())
-        for seg in resp["per_segment"].values():
-            row = seg[name]
-            assert len(row["asked_m"]) == len(resp["ref_nodes"]) and all(v > 0 for v in row["asked_m"])
-            assert all(len(row[w]["moved_m"]) == len(resp["ref_nodes"]) for w in ("ipopt", "jax"))
-    assert "| Reference followed" in (out_dir / "table.md").read_text()
-    runs = summary["fidelity"]["details"]["solo_runs"]
-    n = len(runs["starts_m"])
-    assert n >= 1 and runs["starts_m"][0] == 0.0
-    for ctrl in ("ipopt", "jax"):
-        r = runs[ctrl]
-        assert len(r["distance_m"]) == len(r["peak_rear_slip_ratio"]) == len(r["off_track_steps"]) == n
-        assert all(v > 0 for v in r["distance_m"]) and 0 <= r["lost"] <= n
-        assert r["total_distance_m"] == pytest.approx(sum(r["distance_m"]), abs=0.1 * n)
-    assert 0.0 <= runs["jax"]["stalled_steps_pct"] <= 100.0 and "stalled_steps_pct" not in runs["ipopt"]
-    res = runs["jax"]["qp_residual"]
-    assert set(res) == {"median", "p95", "max"} and 0.0 <= res["median"] <= res["p95"] <= res["max"]
-    assert "qp_residual" not in runs["ipopt"]
-    assert set(summary["fidelity"]["details"]["jax_lap_qp_residual"]) == {"median", "p95", "max"}
-    assert runs["distance_ratio_jax_over_ipopt"] > 0
-    assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
-    faults = summary["reliability"]["fault_injection"]
-    cfg = summary["run"]["config"]
-    assert list(faults["rates"]) == [f"{100 * r:g}" for r in cfg["fault_rates"]]
-    for r in faults["rates"].values():
-        assert r["steps"] == round(cfg["fault_duration_s"] / 0.1) and math.isfinite(r["min_gap_m"])
-        assert r["solves_ego"] >= r["steps"] and r["solves_opp"] >= r["steps"]
-        for car in ("ego", "opp"):
-            assert r[f"uncounted_{car}"] == 0 and r[f"fallbacks_{car}"] >= r[f"injected_{car}"]
-            assert r[f"injected_{car}"] <= r[f"injected_solves_{car}"]
-            if r["rate"] == 0:
-                assert r[f"injected_solves_{car}"] == r[f"injected_{car}"] == 0
-        if r["rate"] > 0:
-            assert r["injected_ego"] > 0 and r["injected_solves_opp"] > 0
-        assert r["every_failure_counted"] is True
-    assert faults["uncounted_failures"] == 0
-    soak = summary["reliability"]["soak"]
-    assert soak["steps"] == soak["envs"] * soak["details"]["vector_steps"] >= cfg["soak_steps"]
-    assert soak["nonfinite_values"] == 0 and soak["episodes"] >= soak["fault_episodes"] >= 0
-    md = (out_dir / "table.md").read_text()
-    assert "## Reliability" in md and "| failed solves |" in md and "| episodes ended by a fault" in md
+        for ctrl in ("benchmark", "zero"):
+            c = jref["controllers"][ctrl]
+            assert set(c["mean_overtake_time_s"]) == {"ipopt", "jax"} and c["mean_ego_path_diff_m"] >= 0.0
+            for seg in jref["per_segment"].values():
+                r = seg[ctrl]
+                assert 0.0 <= r["overtake_time_s"]["jax"] <= jref["duration_s"] + 1e-9
+                assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
+        assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
+        resp = jref["response"]
+        assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 2
+        for name in ("left", "right", "brake", "push"):
+            a = resp["actions"][name]
+            assert set(a["follow_first_node_median"]) == {"ipopt", "jax"}
+            assert all(v >= 0.0 for v in a["follow_first_node_median"].values())
+            for seg in resp["per_segment"].values():
+                row = seg[name]
+                assert len(row["asked_m"]) == len(resp["ref_nodes"]) and all(v > 0 for v in row["asked_m"])
+                assert all(len(row[w]["moved_m"]) == len(resp["ref_nodes"]) for w in ("ipopt", "jax"))
+        assert "| Reference followed" in (out_dir / "table.md").read_text()
+        runs = summary["fidelity"]["details"]["solo_runs"]
+        n = len(runs["starts_m"])
+        assert n >= 1 and runs["starts_m"][0] == 0.0
+        for ctrl in ("ipopt", "jax"):
+            r = runs[ctrl]
+            assert len(r["distance_m"]) == len(r["peak_rear_slip_ratio"]) == len(r["off_track_steps"]) == n
+            assert all(v > 0 for v in r["distance_m"]) and 0 <= r["lost"] <= n
+            assert r["total_distance_m"] == pytest.approx(sum(r["distance_m"]), abs=0.1 * n)
+        assert 0.0 <= runs["jax"]["stalled_steps_pct"] <= 100.0 and "stalled_steps_pct" not in runs["ipopt"]
+        res = runs["jax"]["qp_residual"]
+        assert set(res) == {"median", "p95", "max"} and 0.0 <= res["median"] <= res["p95"] <= res["max"]
+        assert "qp_residual" not in runs["ipopt"]
+        assert set(summary["fidelity"]["details"]["jax_lap_qp_residual"]) == {"median", "p95", "max"}
+        assert runs["distance_ratio_jax_over_ipopt"] > 0
+        assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
+    if "reliability" in sections:
+        faults = summary["reliability"]["fault_injection"]
+        cfg = summary["run"]["config"]
+        assert list(faults["rates"]) == [f"{100 * r:g}" for r in cfg["fault_rates"]]
+        for r in faults["rates"].values():
+            assert r["steps"] == round(cfg["fault_duration_s"] / 0.1) and math.isfinite(r["min_gap_m"])
+            assert r["solves_ego"] >= r["steps"] and r["solves_opp"] >= r["steps"]
+            for car in ("ego", "opp"):
+                assert r[f"uncounted_{car}"] == 0 and r[f"fallbacks_{car}"] >= r[f"injected_{car}"]
+                assert r[f"injected_{car}"] <= r[f"injected_solves_{car}"]
+                if r["rate"] == 0:
+                    assert r[f"injected_solves_{car}"] == r[f"injected_{car}"] == 0
+            if r["rate"] > 0:
+                assert r["injected_ego"] > 0 and r["injected_solves_opp"] > 0
+            assert r["every_failure_counted"] is True
+        assert faults["uncounted_failures"] == 0
+        soak = summary["reliability"]["soak"]
+        assert soak["steps"] == soak["envs"] * soak["details"]["vector_steps"] >= cfg["soak_steps"]
+        assert soak["nonfinite_values"] == 0 and soak["episodes"] >= soak["fault_episodes"] >= 0
+        md = (out_dir / "table.md").read_text()
+        assert "## Reliability" in md and "| failed solves |" in md and "| episodes ended by a fault" in md
     return summary
+
+
+# The smoke run in two parts: the fidelity section (the IPOPT duels and the stand-in JAX worlds, most of the
+# run's time) in the slow tier, beside the quick run that covers every section with the real MPCs.
+NOT_FIDELITY = ("throughput", "solve_time", "memory", "reliability")
 
 
 def test_smoke_run_writes_every_key_with_a_finite_value(tmp_path):
     out = tmp_path / "bench"
     with jax.enable_x64(False):
-        rc = bench_main.main(["--smoke", "--out", str(out)])
+        rc = bench_main.main(["--smoke", "--out", str(out), "--sections", *NOT_FIDELITY])
     assert rc == 0
-    summary = _check_run(out, "smoke")
+    summary = _check_run(out, "smoke", NOT_FIDELITY)
     assert summary["throughput"]["details"]["standin"] is True
+
+
+@pytest.mark.slow
+def test_smoke_fidelity_section_writes_every_key_with_a_finite_value(tmp_path):
+    out = tmp_path / "bench"
+    with jax.enable_x64(False):
+        rc = bench_main.main(["--smoke", "--out", str(out), "--sections", "fidelity"])
+    assert rc == 0
+    summary = _check_run(out, "smoke", ("fidelity",))
     # The stand-in controller iterates nothing (iters = 0): every one of its steps counts as stalled.
     assert summary["fidelity"]["details"]["solo_runs"]["jax"]["stalled_steps_pct"] == 100.0
     # It solves no QP: its residual is 0 on every solve.

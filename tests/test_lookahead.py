@@ -30,12 +30,19 @@ def test_benchmark_alone_is_the_benchmark_episode(env):
 
 
 def test_candidates_play_the_best_branch(env):
-    names = lookahead.candidate_names("block,left,jitter")
-    assert names == ("benchmark", "block", "left", "jitter")
-    la = lookahead.Lookahead(env, names, lookahead.LookaheadConfig(every=5, horizon=10), episodes=3)
+    """The chosen branch is never valued below the benchmark's, the played steps are the chosen candidate's,
+    and the ``policy`` candidate is the policy's action (here a policy that always asks for ``left``: the two
+    branches are the same rollout)."""
+    names = lookahead.candidate_names("block,left,jitter,policy")
+    assert names == ("benchmark", "block", "left", "jitter", "policy")
+    lcfg = lookahead.LookaheadConfig(every=5, horizon=10)
+    left = lookahead.fixed_actions(env.cfg, names, lcfg)[2]
+    act = lambda obs: np.broadcast_to(left, (obs.shape[0], left.size))  # noqa: E731
+    la = lookahead.Lookahead(env, names, lcfg, episodes=3, policy_act=act)
     per, diag = la.run(progress=False)
     D = diag["values"].shape[0]
-    assert 1 <= D <= 4 and diag["values"].shape[1:] == (3, 4) and diag["move_d"].shape == (D, 3, 4)
+    assert 1 <= D <= 4 and diag["values"].shape[1:] == (3, 5) and diag["move_d"].shape == (D, 3, 5)
+    np.testing.assert_array_equal(diag["values"][..., 4], diag["values"][..., 2])
     chosen = np.take_along_axis(diag["values"], diag["best"][..., None], axis=2)[..., 0]
     assert np.all(chosen >= diag["values"][..., 0])  # never a branch valued below the benchmark's
     np.testing.assert_array_equal(diag["move_s"][..., 0], 0.0)  # the benchmark against itself
@@ -66,18 +73,6 @@ def test_candidates_play_the_best_branch(env):
                 )
 
 
-def test_policy_candidate_is_the_policys_action(env):
-    names = ("benchmark", "left", "policy")
-    lcfg = lookahead.LookaheadConfig(every=5, horizon=10)
-    left = lookahead.fixed_actions(env.cfg, names, lcfg)[1]
-    act = lambda obs: np.broadcast_to(left, (obs.shape[0], left.size))  # noqa: E731
-    la = lookahead.Lookahead(env, names, lcfg, episodes=2, policy_act=act)
-    _, diag = la.run(progress=False)
-    np.testing.assert_array_equal(diag["values"][..., 2], diag["values"][..., 1])
-    with pytest.raises(ValueError, match="needs a policy"):
-        lookahead.Lookahead(env, names, lcfg)
-
-
 def test_candidate_names_and_config_refusals(env):
     assert lookahead.candidate_names("default") == lookahead.DEFAULT_SET
     assert lookahead.candidate_names("jitter3") == ("benchmark", "jitter", "jitter", "jitter")
@@ -91,6 +86,10 @@ def test_candidate_names_and_config_refusals(env):
         lookahead.Lookahead(env, ("benchmark",), lookahead.LookaheadConfig(every=3, horizon=3))
     with pytest.raises(ValueError, match="start with 'benchmark'"):
         lookahead.Lookahead(env, ("left",))
+    with pytest.raises(ValueError, match="needs a policy"):
+        lookahead.Lookahead(
+            env, ("benchmark", "left", "policy"), lookahead.LookaheadConfig(every=5, horizon=10)
+        )
     acts = lookahead.fixed_actions(env.cfg, ("benchmark", "left", "jitter"), lookahead.LookaheadConfig())
     tau = env.cfg.refs.gate_threshold
     assert np.all(acts[0] == 0) and acts[1, -1] == 1.0 and tau < acts[2, -1] < tau + 0.01
