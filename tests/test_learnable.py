@@ -77,13 +77,15 @@ def test_auc():
     assert np.isnan(learnable.auc(np.array([1, 1]), np.array([0.1, 0.2])))
 
 
-def _write(path, demos=True, d=20, b=4, k=4, obs=6):
+def _write(path, demos=True, plans=False, d=20, b=4, k=4, obs=6):
     rng = np.random.default_rng(0)
     arrays = {
         "names": np.asarray(NAMES),
         "alive": np.ones((d, b), bool),
         "values": rng.normal(size=(d, b, k)).astype(np.float32),
     }
+    if plans:
+        arrays["plans"] = rng.normal(size=(d, b, 2, 3, 2)).astype(np.float32)
     if demos:
         arrays["demo_obs"] = rng.normal(size=(d, 10, b, obs)).astype(np.float32)
         arrays["demo_live"] = np.ones((d, 10, b), bool)
@@ -96,6 +98,13 @@ def test_read_and_cli(tmp_path, capsys):
     dec = learnable.read(str(good))
     assert dec.obs.shape == (80, 6) and dec.gains.shape == (80, 4)
     np.testing.assert_array_equal(dec.gains[:, 0], 0.0)
+    with pytest.raises(ValueError, match="no plans"):
+        learnable.read(str(good), plans=True)
+    both = tmp_path / "b_decisions.npz"
+    _write(both, plans=True)
+    with_plans = learnable.read(str(both), plans=True)
+    assert with_plans.obs.shape == (80, 6 + 12)
+    np.testing.assert_array_equal(with_plans.obs[:, :6], learnable.read(str(both)).obs)
     out = tmp_path / "probe.json"
     assert learnable.main([str(good), str(good), "--out", str(out)]) == 0
     res = json.loads(out.read_text())

@@ -53,6 +53,11 @@ def test_candidates_play_the_best_branch(env):
     assert sum(r["chosen_share"] for r in rows) == pytest.approx(1.0)
     assert rows[0]["gain_mean_s"] == 0.0
     assert diag["lead"].shape == (D, 3)
+    # The two cars' warm-start plans at the reference nodes, relative to the ego: the ego's runs ahead of it.
+    R = len(env.cfg.ego_mpc.ref_nodes)
+    assert diag["plans"].shape == (D, 3, 2, R, 2) and np.all(np.isfinite(diag["plans"]))
+    ego_ahead = diag["plans"][:, :, 0, :, 0][diag["alive"]]
+    assert np.all(ego_ahead > 0) and np.all(np.diff(ego_ahead, axis=-1) > 0)
     # The played steps as demonstrations: the chosen candidate's actions, on the steps it played.
     A = env.action_size
     assert diag["demo_obs"].shape == (D, 5, 3, env.observation_size)

@@ -51,14 +51,16 @@ class Decisions:
     names: tuple[str, ...]
 
 
-def read(path: str) -> Decisions:
+def read(path: str, plans: bool = False) -> Decisions:
     """The :class:`Decisions` of ``path`` (a :mod:`train.lookahead` ``_decisions.npz`` written with the
-    demonstrations). Raises ``ValueError`` naming the file and what it lacks."""
+    demonstrations). ``plans``: append to each observation the two cars' warm-start plans at the decision
+    (the file's ``plans``, (arc length ahead of the ego, d) at each reference node: what the MPCs intend, which
+    the policy does not see). Raises ``ValueError`` naming the file and what it lacks."""
     try:
         data = np.load(path)
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable .npz ({e})") from None
-    need = ("names", "alive", "values", "demo_obs", "demo_live")
+    need = ("names", "alive", "values", "demo_obs", "demo_live") + (("plans",) if plans else ())
     missing = [k for k in need if k not in data.files]
     if missing:
         raise ValueError(
@@ -76,9 +78,11 @@ def read(path: str) -> Decisions:
         raise ValueError(f"{path}: no live decision")
     episode = np.broadcast_to(np.arange(alive.shape[1])[None, :], alive.shape)
     v = values[use].astype(np.float64)
-    return Decisions(
-        obs=obs[use].astype(np.float64), gains=v - v[:, :1], episode=episode[use].copy(), names=names
-    )
+    x = obs[use].astype(np.float64)
+    if plans:
+        p = data["plans"][use].astype(np.float64)
+        x = np.concatenate([x, p.reshape(len(p), -1)], axis=1)
+    return Decisions(obs=x, gains=v - v[:, :1], episode=episode[use].copy(), names=names)
 
 
 def _features(x: np.ndarray, kind: str, mean, std, proj) -> np.ndarray:
@@ -189,7 +193,7 @@ def table(result: dict) -> str:
     """A markdown rendering of :func:`analyse`'s result."""
     lines = [
         f"{result['decisions']} decisions of {result['episodes']} episodes, {result['folds']} folds by episode, "
-        f"ridge {result['ridge']:g}.",
+        f"ridge {result['ridge']:g}, features: {result.get('features', 'observation')}.",
         "",
         "| candidate | oracle's choice | wins (gain > "
         f"{result['win_s']:g} s) | mean gain [s] | out-of-fold R², linear / random | AUC of a win, linear / random |",
@@ -225,6 +229,12 @@ def main(argv=None) -> int:
     )
     p.add_argument("--folds", type=int, default=4, help="episode folds")
     p.add_argument("--ridge", type=float, default=30.0, help="ridge penalty on standardised features")
+    p.add_argument(
+        "--plans",
+        action="store_true",
+        help="add the two cars' warm-start plans (the file's 'plans') to the observation: would a policy that "
+        "saw the MPCs' intentions do better?",
+    )
     p.add_argument("--win_s", type=float, default=0.05, help="a gain above this [s] counts as a win")
     p.add_argument("--out", default="", help="write the JSON result here (and .md beside it)")
 
@@ -238,7 +248,7 @@ def main(argv=None) -> int:
         parts = []
         for path in args.decisions:
             try:
-                parts.append(read(path))
+                parts.append(read(path, plans=args.plans))
             except ValueError as e:
                 raise cli.UsageError(str(e)) from None
         if len({q.names for q in parts}) > 1:
@@ -255,6 +265,7 @@ def main(argv=None) -> int:
         )
         result = analyse(d, args.folds, args.ridge, args.win_s)
         result["inputs"] = list(args.decisions)
+        result["features"] = "observation + plans" if args.plans else "observation"
         md = table(result)
         print(md, end="")
         if args.out:

@@ -272,6 +272,7 @@ class Lookahead:
         # The played steps of the chosen branch, as demonstrations: (every, B, ...) observation, action, live.
         played = slice(0, cfg.every)
         diag = {
+            "plans": self._plans(state.info["race"]),
             "demo_obs": obs_t[played][:, pick],
             "demo_action": act_t[played][:, pick],
             "demo_live": live_t[played][:, pick],
@@ -284,10 +285,29 @@ class Lookahead:
         }
         return new_state, new_alive, new_acc, diag
 
+    def _plans(self, race):
+        """(B, 2, R, 2): each car's (ego 0, opponent 1) warm-start plan at the reference nodes, in the track
+        frame relative to the ego now: (arc length ahead of the ego [m], lateral offset d [m]). What the two MPCs
+        intend over the next seconds, which the observation does not hold."""
+        nodes = jnp.asarray(self.ecfg.ego_mpc.ref_nodes)
+
+        def one(r):
+            def car(c):
+                fr = jax.vmap(lambda x, s: track_lib.frenet_state(r.track, x, s))(
+                    c.X_warm[nodes], c.s_warm[nodes]
+                )
+                ahead = track_lib.delta_s(r.track, fr["s"], jnp.broadcast_to(r.ego.s, fr["s"].shape))
+                return jnp.stack([ahead, fr["d"]], axis=-1)
+
+            return jnp.stack([car(r.ego), car(r.opp)])
+
+        return jax.vmap(one)(race)
+
     def run(self, progress: bool = True) -> tuple[dict, dict]:
         """Per-episode arrays (the keys of :meth:`train.score.Scorer.score`) of the lookahead controller, and
         the per-decision diagnostics ``values`` (D, B, K), ``best`` (D, B), ``alive`` (D, B), ``lead`` (D, B,
-        the ego's lead at the decision [m]), ``move_s`` and ``move_d`` (D, B, K) [m], and the steps it played
+        the ego's lead at the decision [m]), ``move_s`` and ``move_d`` (D, B, K) [m], ``plans`` (D, B, 2, R, 2; the
+        two cars' warm-start plans at the decision, :meth:`_plans`), and the steps it played
         as demonstrations: ``demo_obs`` (D, every, B, obs), ``demo_action`` (D, every, B, A) and ``demo_live``
         (D, every, B; whether the episode was still running at that step)."""
         from tqdm import tqdm
