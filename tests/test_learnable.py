@@ -118,3 +118,11 @@ def test_read_and_cli(tmp_path, capsys):
     assert learnable.main([str(old)]) == 2
     assert "demo_obs" in capsys.readouterr().err
     assert learnable.main([str(good), "--folds", "1"]) == 2
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        learnable.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "--plans" in text and "--folds" in text and "out of fold" in text
