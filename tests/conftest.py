@@ -22,3 +22,19 @@ if _CACHE:
     from jaxrace import jitcache
 
     jitcache.install_guard()  # large executables are probed before they are stored (jaxrace.jitcache)
+
+
+import pytest  # noqa: E402  (after the cache is set up, before any test imports JAX)
+
+
+@pytest.fixture
+def help_text(capsys):
+    """``help_text(main)``: what ``main(["--help"])`` prints, checking that it exits with status 0."""
+
+    def run(main) -> str:
+        with pytest.raises(SystemExit) as e:
+            main(["--help"])
+        assert e.value.code == 0
+        return capsys.readouterr().out
+
+    return run

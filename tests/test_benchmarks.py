@@ -30,11 +30,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # --------------------------------------------------------------------------------------------------------
 
 
-def test_help_lists_modes_and_documented_flags(capsys):
-    with pytest.raises(SystemExit) as e:
-        bench_main.main(["--help"])
-    assert e.value.code == 0
-    out = capsys.readouterr().out
+def test_help_lists_modes_and_documented_flags(help_text):
+    out = help_text(bench_main.main)
     for flag in ("--quick", "--smoke", "--out", "--num_envs", "--naive_every", "--fidelity_states"):
         assert flag in out
     assert "peak RSS" in out or "training run" in out  # help texts come from the Attributes: docstring

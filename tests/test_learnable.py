@@ -120,9 +120,6 @@ def test_read_and_cli(tmp_path, capsys):
     assert learnable.main([str(good), "--folds", "1"]) == 2
 
 
-def test_cli_help(capsys):
-    with pytest.raises(SystemExit) as e:
-        learnable.main(["--help"])
-    assert e.value.code == 0
-    text = capsys.readouterr().out
+def test_cli_help(help_text):
+    text = help_text(learnable.main)
     assert "--plans" in text and "--folds" in text and "out of fold" in text

@@ -141,9 +141,6 @@ def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
     assert rc != 0 and "--every must be >= 1" in capsys.readouterr().err
 
 
-def test_cli_help_names_the_candidates(capsys):
-    with pytest.raises(SystemExit) as e:
-        lookahead.main(["--help"])
-    assert e.value.code == 0
-    text = capsys.readouterr().out
+def test_cli_help_names_the_candidates(help_text):
+    text = help_text(lookahead.main)
     assert "jitterN" in text and "--horizon" in text and "--lead_value" in text
