@@ -510,7 +510,7 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
             )
             assert row["flops_per_step"] > 0 and row["profile"]["events"] > 0
         assert summary["throughput"]["roofline_gflops"] > 0
-        assert "Where a JAX env step goes" in (out_dir / "table.md").read_text()
+        assert "Where a JAX env step goes" in md
     if "solve_time" in sections:
         fatrop = summary["solve_time"]["fatrop"]
         assert isinstance(fatrop.get("status"), str)
@@ -523,14 +523,14 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
             b = hess[name]
             assert b["cpu_ms"] > 0 and b["iters"] >= 0 and 0 <= b["regularised_iters"] <= b["iters"]
             assert b["functions_ms"] > 0 and b["functions_ms"] + b["ipopt_ms"] == pytest.approx(b["cpu_ms"])
-        assert "| replay, Gauss-Newton at the converged optimum |" in (out_dir / "table.md").read_text()
+        assert "| replay, Gauss-Newton at the converged optimum |" in md
     if "memory" in sections:
         assert summary["memory"]["train_peak_rss_mb"] > 0
-        assert "| training peak RSS |" in (out_dir / "table.md").read_text()
+        assert "| training peak RSS |" in md
     if "fidelity" in sections:
         duels = summary["fidelity"]["details"]["jax_duels"]
         assert summary["fidelity"]["details"]["jax_duel_world"] == "policy"
-        assert "`--jax_duel_world policy`" in (out_dir / "table.md").read_text()
+        assert "`--jax_duel_world policy`" in md
         for ctrl in ("benchmark", "proposed"):
             d = duels[ctrl]
             ends = d["survived"] + sum(
@@ -551,7 +551,7 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
                 r = seg[ctrl]
                 assert 0.0 <= r["overtake_time_s"]["jax"] <= jref["duration_s"] + 1e-9
                 assert r["ego_path_diff_m"]["max"] >= r["ego_path_diff_m"]["mean"] >= 0.0
-        assert "| J_ref on, two worlds" in (out_dir / "table.md").read_text()
+        assert "| J_ref on, two worlds" in md
         resp = jref["response"]
         assert resp["segments"] == jref["segments"] and resp["ref_nodes"] and 1 <= resp["steps"] <= 2
         for name in ("left", "right", "brake", "push"):
@@ -562,7 +562,7 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
                 row = seg[name]
                 assert len(row["asked_m"]) == len(resp["ref_nodes"]) and all(v > 0 for v in row["asked_m"])
                 assert all(len(row[w]["moved_m"]) == len(resp["ref_nodes"]) for w in ("ipopt", "jax"))
-        assert "| Reference followed" in (out_dir / "table.md").read_text()
+        assert "| Reference followed" in md
         runs = summary["fidelity"]["details"]["solo_runs"]
         n = len(runs["starts_m"])
         assert n >= 1 and runs["starts_m"][0] == 0.0
@@ -577,7 +577,7 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
         assert "qp_residual" not in runs["ipopt"]
         assert set(summary["fidelity"]["details"]["jax_lap_qp_residual"]) == {"median", "p95", "max"}
         assert runs["distance_ratio_jax_over_ipopt"] > 0
-        assert "| solo runs from evenly spaced starts" in (out_dir / "table.md").read_text()
+        assert "| solo runs from evenly spaced starts" in md
     if "reliability" in sections:
         faults = summary["reliability"]["fault_injection"]
         cfg = summary["run"]["config"]
@@ -597,7 +597,6 @@ def _check_run(out_dir, mode, sections=config.SECTIONS):
         soak = summary["reliability"]["soak"]
         assert soak["steps"] == soak["envs"] * soak["details"]["vector_steps"] >= cfg["soak_steps"]
         assert soak["nonfinite_values"] == 0 and soak["episodes"] >= soak["fault_episodes"] >= 0
-        md = (out_dir / "table.md").read_text()
         assert "## Reliability" in md and "| failed solves |" in md and "| episodes ended by a fault" in md
     return summary
 
