@@ -98,7 +98,7 @@ def predict_out_of_fold(
 
     Episodes go to fold ``episode % folds``; each fold's rows are predicted by the fit on the others, with the
     standardisation taken from those others. ``ridge`` multiplies the identity (the features are standardised,
-    so it is in units of rows). ``kind``: ``linear`` or ``random`` (256 fixed random tanh features beside the
+    so it is in units of rows; the intercept is not penalised). ``kind``: ``linear`` or ``random`` (256 fixed random tanh features beside the
     linear ones)."""
     if kind not in ("linear", "random"):
         raise ValueError(f"kind {kind!r}: expected 'linear' or 'random'")
@@ -111,7 +111,9 @@ def predict_out_of_fold(
         train, test = groups != f, groups == f
         mean, std = d.obs[train].mean(0), d.obs[train].std(0) + 1e-6
         a = _features(d.obs[train], kind, mean, std, proj)
-        w = np.linalg.solve(a.T @ a + ridge * np.eye(a.shape[1]), a.T @ d.gains[train])
+        penalty = ridge * np.eye(a.shape[1])
+        penalty[d.obs.shape[1], d.obs.shape[1]] = 0.0  # the intercept is not shrunk
+        w = np.linalg.solve(a.T @ a + penalty, a.T @ d.gains[train])
         out[test] = _features(d.obs[test], kind, mean, std, proj) @ w
     out[:, 0] = 0.0  # the benchmark's gain over itself
     return out
