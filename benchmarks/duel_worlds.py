@@ -55,29 +55,28 @@ def _start(env, track, xe, xo):
     return st.replace(info={**st.info, "race": race})
 
 
-def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
-    """``{segment: {controller: {"xy" (T+1, 2), "rel" (T+1,), "contact" (T,)}}}`` from the JAX env."""
+def jax_runs(track64, x_ego, x_opp, actions, jref, steps: int, solve_fn=None, env_cfg=None) -> dict:
+    """Duels in the JAX env (``env_cfg``, default ``EnvConfig()``) on ``track64``, one lane per row of the
+    start states ``x_ego``, ``x_opp`` (L, 8), each lane a constant action ``actions`` (L, A) at the step's
+    ``jref`` (L,) (0: J_ref off, the benchmark), for ``steps`` control steps without termination (as eval
+    runs), all lanes one vmapped rollout: ``{"xy" (L, T+1, 2) the ego's position [m], "rel" (L, T+1) the
+    opponent's progress over the ego's [m], "contact" (L, T) bool}``."""
     from jaxrace import env as env_lib
-    from jaxrace import metrics, references
+    from jaxrace import metrics
     from jaxrace import track as track_lib
 
-    cfg = env_lib.EnvConfig()
+    cfg = env_cfg or env_lib.EnvConfig()
     track = _f32(track64)
     env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
-    n = references.action_dim(cfg.ego_mpc, cfg.refs)
-    zero = jnp.zeros(n, jnp.float32)
-    if cfg.refs.gated:
-        zero = zero.at[-1].set(1.0)
 
-    @jax.jit
-    def rollout(xe, xo, jref):
+    def rollout(xe, xo, action, jref):
         st = _start(env, track, xe, xo)
         race = st.info["race"]
 
         def body(carry, _):
             st, s_e, s_o = carry
             r = st.info["race"]
-            nst = env.step(st, zero, jref)
+            nst = env.step(st, action, jref)
             nr = nst.info["race"]
             s_e = s_e + track_lib.delta_s(track, nr.ego.s, r.ego.s)
             s_o = s_o + track_lib.delta_s(track, nr.opp.s, r.opp.s)
@@ -91,15 +90,42 @@ def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
         rel = jnp.concatenate([s_o0[None], rel])
         return xy, rel, contact
 
-    out = {}
-    for gid, (xe, xo) in starts.items():
-        xe, xo = jnp.asarray(xe, jnp.float32), jnp.asarray(xo, jnp.float32)
-        out[gid] = {}
-        for name in CONTROLLERS:
-            jref = jnp.asarray(0.0 if name == "benchmark" else 1.0, jnp.float32)
-            xy, rel, contact = jax.device_get(rollout(xe, xo, jref))
-            out[gid][name] = {"xy": np.asarray(xy, np.float64), "rel": np.asarray(rel, np.float64),
-                              "contact": np.asarray(contact, bool)}  # fmt: skip
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    xy, rel, contact = jax.device_get(
+        jax.jit(jax.vmap(rollout))(f32(x_ego), f32(x_opp), f32(actions), f32(jref))
+    )
+    return {
+        "xy": np.asarray(xy, np.float64),
+        "rel": np.asarray(rel, np.float64),
+        "contact": np.asarray(contact, bool),
+    }
+
+
+def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
+    """``{segment: {controller: {"xy" (T+1, 2), "rel" (T+1,), "contact" (T,)}}}`` from the JAX env
+    (``EnvConfig()``): :data:`CONTROLLERS` from every start (:func:`jax_runs`)."""
+    from jaxrace import env as env_lib
+    from jaxrace import references
+
+    cfg = env_lib.EnvConfig()
+    n = references.action_dim(cfg.ego_mpc, cfg.refs)
+    zero = np.zeros(n, np.float32)
+    if cfg.refs.gated:
+        zero[-1] = 1.0
+    gids = list(starts)
+    lanes = [(g, name) for g in gids for name in CONTROLLERS]
+    runs = jax_runs(
+        track64,
+        np.stack([np.asarray(starts[g][0]) for g, _ in lanes]),
+        np.stack([np.asarray(starts[g][1]) for g, _ in lanes]),
+        np.stack([zero for _ in lanes]),
+        np.array([0.0 if name == "benchmark" else 1.0 for _, name in lanes], np.float32),
+        steps,
+        solve_fn=solve_fn,
+    )
+    out = {g: {} for g in gids}
+    for i, (g, name) in enumerate(lanes):
+        out[g][name] = {k: v[i] for k, v in runs.items()}
     return out
 
 
