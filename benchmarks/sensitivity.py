@@ -284,27 +284,6 @@ def plot(result: dict, path) -> None:
     cli.atomic_write(path, buf.getvalue())
 
 
-def _parse_segments(text: str):
-    from jaxrace import cli
-
-    if text.strip() == "all":
-        return None
-    out = []
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part:
-                a, b = part.split("-")
-                out.extend(range(int(a), int(b) + 1))
-            elif part:
-                out.append(int(part))
-    except ValueError:
-        raise cli.UsageError(f"--segments {text!r}: expected ids like 1-9, 1,3,5 or all") from None
-    if not out:
-        raise cli.UsageError(f"--segments {text!r}: no segment ids")
-    return out
-
-
 def main(argv=None) -> int:
     """``python -m benchmarks.sensitivity`` (module docstring)."""
     import argparse
@@ -359,7 +338,6 @@ def main(argv=None) -> int:
             raise cli.UsageError(f"--duration {args.duration}: expected 0 < seconds <= 60")
         if args.solve_limit_ms <= 0:
             raise cli.UsageError(f"--solve-limit-ms {args.solve_limit_ms}: expected > 0")
-        segments = _parse_segments(args.segments)
         cli.check_out_file(args.out, "--out")
         from benchmarks import common
         from eval import closed_loop
@@ -377,20 +355,21 @@ def main(argv=None) -> int:
                 track64 = trackio.load(args.track)
         except (OSError, ValueError) as e:
             raise cli.UsageError(f"--track {args.track!r}: {e}") from None
+        from eval import __main__ as eval_main
+
         sim = closed_loop.SimConfig(duration_s=args.duration)
-        try:
-            with common.x64():
-                keys, xe, xo, cfgs = eval_starts(
-                    track64,
-                    args.track,
-                    segments,
-                    args.starts,
-                    args.seed,
-                    env_cfg.ego_vehicle,
-                    env_cfg.opp_vehicle,
-                )
-        except ValueError as e:
-            raise cli.UsageError(f"--segments {args.segments!r}: {e}") from None
+        available = [int(g.id) for g in trackio.segments_for(args.track, track64)[0]]
+        segments = eval_main.parse_segments(args.segments, available)  # the ids python -m eval would run
+        with common.x64():
+            keys, xe, xo, cfgs = eval_starts(
+                track64,
+                args.track,
+                segments,
+                args.starts,
+                args.seed,
+                env_cfg.ego_vehicle,
+                env_cfg.opp_vehicle,
+            )
         action = probe_action(env_cfg, args.probe_seed)
         jitcache.enable("")
         result = {
