@@ -120,9 +120,10 @@ def compare(bench: dict, probe: dict, dt: float, window_s: float) -> dict:
     }
 
 
-def eval_starts(track64, track_name: str, segments, starts: int, seed: int, vp_ego, vp_opp):
+def eval_starts(track64, track_name: str, segments, starts: int, seed: int, vp_ego, vp_opp, nominal=None):
     """``(keys, x_ego, x_opp, configs)``: per (segment, start index) key the two cars' start states (8,) and the
-    :class:`eval.closed_loop.StartConfig` that made them, as ``python -m eval --starts`` draws them."""
+    :class:`eval.closed_loop.StartConfig` that made them, as ``python -m eval --starts`` draws them (around
+    ``nominal``, default eval's nominal start)."""
     from eval import closed_loop
     from eval import starts as starts_lib
     from jaxrace import trackio
@@ -135,7 +136,7 @@ def eval_starts(track64, track_name: str, segments, starts: int, seed: int, vp_e
     keys, xe, xo, cfgs = [], [], [], []
     for gid in ids:
         for k in range(starts):
-            cfg = starts_lib.draw(seed, gid, k)
+            cfg = starts_lib.draw(seed, gid, k, nominal)
             e, o = closed_loop.start_states(track64, segs[gid].start_s, vp_ego, vp_opp, cfg)
             keys.append((gid, k))
             xe.append(np.asarray(e))
@@ -304,6 +305,13 @@ def main(argv=None) -> int:
     p.add_argument("--segments", default="1-9", help="segment ids (1-9, 1,3,5 or all)")
     p.add_argument("--starts", type=int, default=3, help="starts per segment, as python -m eval --starts")
     p.add_argument("--seed", type=int, default=0, help="the perturbed starts' seed, as python -m eval --seed")
+    p.add_argument(
+        "--gap",
+        type=float,
+        default=None,
+        help="the ego's nominal lead over the opponent at the start [m] (default eval's, 15); 150 leaves each "
+        "car alone for the first ~10 s, which measures each world's ego loop by itself",
+    )
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per duel [s]")
     p.add_argument("--probe-seed", type=int, default=1, help="seed of the probe's random residual")
     p.add_argument("--worlds", default="jax,ipopt", help="comma-separated, of jax and ipopt")
@@ -336,6 +344,8 @@ def main(argv=None) -> int:
             raise cli.UsageError(f"--starts {args.starts}: expected >= 1")
         if not 0 < args.duration <= 60:
             raise cli.UsageError(f"--duration {args.duration}: expected 0 < seconds <= 60")
+        if args.gap is not None and not 5.0 <= args.gap <= 500.0:
+            raise cli.UsageError(f"--gap {args.gap}: expected 5 <= metres <= 500")
         if args.solve_limit_ms <= 0:
             raise cli.UsageError(f"--solve-limit-ms {args.solve_limit_ms}: expected > 0")
         cli.check_out_file(args.out, "--out")
@@ -361,6 +371,9 @@ def main(argv=None) -> int:
         available = [int(g.id) for g in trackio.segments_for(args.track, track64)[0]]
         segments = eval_main.parse_segments(args.segments, available)  # the ids python -m eval would run
         with common.x64():
+            nominal = (
+                closed_loop.StartConfig() if args.gap is None else closed_loop.StartConfig(gap_m=args.gap)
+            )
             keys, xe, xo, cfgs = eval_starts(
                 track64,
                 args.track,
@@ -369,6 +382,7 @@ def main(argv=None) -> int:
                 args.seed,
                 env_cfg.ego_vehicle,
                 env_cfg.opp_vehicle,
+                nominal,
             )
         action = probe_action(env_cfg, args.probe_seed)
         jitcache.enable("")
@@ -378,6 +392,7 @@ def main(argv=None) -> int:
             "starts": args.starts,
             "runs_per_world": len(keys),
             "seed": args.seed,
+            "gap_m": closed_loop.StartConfig().gap_m if args.gap is None else args.gap,
             "duration_s": args.duration,
             "dt": sim.dt,
             "probe_seed": args.probe_seed,

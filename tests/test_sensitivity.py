@@ -105,6 +105,7 @@ def test_cli_help(help_text):
     [
         (["--worlds", "gpu"], "--worlds 'gpu': expected some of jax, ipopt"),
         (["--starts", "0"], "--starts 0: expected >= 1"),
+        (["--gap", "1"], "--gap 1.0: expected 5 <= metres <= 500"),
         (["--duration", "0"], "--duration 0.0: expected 0 < seconds"),
         (["--segments", "1-x"], "--segments '1-x': cannot read '1-x'"),
         (["--segments", "42"], "--segments '42': unknown segment\\(s\\) \\[42\\]"),
