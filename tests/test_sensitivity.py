@@ -4,6 +4,7 @@ the CLI's refusals, and (slow tier) the JAX world's rollout."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -118,8 +119,6 @@ def test_cli_refuses_bad_input_before_any_work(tmp_path, capsys, argv, words):
     assert sensitivity.main([*argv, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "python -m benchmarks.sensitivity: error:" in err
-    import re
-
     assert re.search(words, err), err
     assert not out.exists()
 
