@@ -97,7 +97,16 @@ def test_compare_refuses_mismatched_runs():
 
 def test_cli_help(help_text):
     text = help_text(sensitivity.main)
-    for flag in ("--env", "--worlds", "--starts", "--probe-seed", "--solve-limit-ms", "--out"):
+    for flag in (
+        "--env",
+        "--worlds",
+        "--starts",
+        "--probe",
+        "--start-offset-mm",
+        "--probe-seed",
+        "--solve-limit-ms",
+        "--out",
+    ):
         assert flag in text
 
 
@@ -112,6 +121,7 @@ def test_cli_help(help_text):
         (["--segments", "42"], "--segments '42': unknown segment\\(s\\) \\[42\\]"),
         (["--env", "opp_guard.nope=1"], "is not a field of EnvConfig"),
         (["--track", "no_such_track"], "--track 'no_such_track'"),
+        (["--start-offset-mm", "0"], "--start-offset-mm 0.0: expected 0 < mm <= 100"),
     ],
 )
 def test_cli_refuses_bad_input_before_any_work(tmp_path, capsys, argv, words):
@@ -146,3 +156,65 @@ def test_jax_world_with_the_gate_shut_is_the_benchmark():
         assert np.all(np.isfinite(runs[name]["xy"]))
     np.testing.assert_array_equal(runs["probe"]["xy"], runs["benchmark"]["xy"])
     np.testing.assert_array_equal(runs["probe"]["rel"], runs["benchmark"]["rel"])
+
+
+def test_divergence_split_along_and_across_the_track():
+    """On a straight track along x, a probe that runs 1 mm e^(t / 0.5 s) ahead and 2 cm to the left of the
+    benchmark: the along-track part is the exponential, the lateral part the constant 2 cm, never 1 m."""
+    from jaxrace import track as track_lib
+
+    n = 2001
+    straight = track_lib.from_curvature(np.zeros(n), 1.0, np.full(n, 6.0), np.full(n, 6.0))
+    tau, steps, starts = 0.5, 100, 3
+    t = np.arange(steps + 1) * DT
+    base = np.zeros((starts, steps + 1, 2))
+    base[..., 0] = 100.0 + 10.0 * t
+    probe = base.copy()
+    probe[..., 0] += 1e-3 * np.exp(t / tau)
+    probe[..., 1] = 0.02
+    rel = np.stack([lead(math.inf, steps)] * starts)
+    r = sensitivity.compare(runs_from(base, rel), runs_from(probe, rel), DT, 10.0, track=straight)
+    along, across = r["split"]["along"], r["split"]["across"]
+    assert along["median_m"]["2"] == pytest.approx(1e-3 * math.exp(2.0 / tau), rel=1e-3)
+    assert along["efold_time_s"] == pytest.approx(tau, abs=2 * DT / math.log(100.0))
+    assert across["median_m"]["5"] == pytest.approx(0.02, abs=1e-6)
+    assert across["efold_time_s"] is None
+    assert "| world | along the track" in sensitivity.table(
+        {
+            "track": "straight",
+            "starts": 1,
+            "duration_s": 10.0,
+            "worlds": {"jax": r},
+            "probe_gate": 0.003,
+            "probe_seed": 1,
+            "env_overrides": [],
+            "solve_limit_ms": 5000.0,
+        }
+    )
+
+
+def test_start_probe_moves_the_ego_left_by_the_offset():
+    """The start probe's starts: each ego a millimetre to the left of eval's (the track's normal), the same
+    speed and heading (to the local curvature's change); an offset the edge margin clips is refused."""
+    import dataclasses
+
+    from benchmarks import common
+    from jaxrace import env as env_lib
+    from jaxrace import track as track_lib
+    from jaxrace import trackio
+
+    cfg = env_lib.EnvConfig()
+    with common.x64():
+        track = trackio.load("thunderhill_west")
+        _, xe, _, cfgs = sensitivity.eval_starts(
+            track, "thunderhill_west", [1, 4], 1, 0, cfg.ego_vehicle, cfg.opp_vehicle
+        )
+        xp, moved = sensitivity.offset_starts(track, cfgs, xe, cfg.ego_vehicle, cfg.opp_vehicle, 1e-3)
+        _, d0 = track_lib.cartesian_to_frenet(track, xe[:, 0], xe[:, 1], None, None)
+        _, d1 = track_lib.cartesian_to_frenet(track, xp[:, 0], xp[:, 1], None, None)
+        np.testing.assert_allclose(np.asarray(d1) - np.asarray(d0), 1e-3, atol=1e-6)
+        np.testing.assert_allclose(xp[:, 2:], xe[:, 2:], rtol=1e-5, atol=1e-9)  # speed, heading, rates
+        assert [m[1].ego_offset_m for m in moved] == [c[1].ego_offset_m + 1e-3 for c in cfgs]
+        at_edge = [(s, dataclasses.replace(c, ego_offset_m=50.0)) for s, c in cfgs[:1]]
+        with pytest.raises(ValueError, match="the edge margin clips it"):
+            sensitivity.offset_starts(track, at_edge, xe[:1], cfg.ego_vehicle, cfg.opp_vehicle, 1e-3)
