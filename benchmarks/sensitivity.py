@@ -247,8 +247,8 @@ def jax_world(env_cfg, track64, x_ego, x_opp, action, steps: int, solve_fn=None,
 
 def ipopt_world(cars, start_cfgs, action, duration_s: float, progress=None, probe_cfgs=None) -> dict:
     """The same two duels from every start in the evaluation world (:func:`eval.closed_loop.run_duel`, the
-    probe through :class:`eval.controllers.FixedAction`, or, given ``probe_cfgs`` (one perturbed start
-    configuration per start), the benchmark from those)."""
+    probe through :class:`eval.controllers.FixedAction`, or, given ``probe_cfgs`` (the perturbed
+    ``(start_s, StartConfig)`` of every start, :func:`offset_starts`), the benchmark from those)."""
     from benchmarks import common
     from eval import closed_loop
     from eval import controllers as controllers_lib
@@ -267,7 +267,7 @@ def ipopt_world(cars, start_cfgs, action, duration_s: float, progress=None, prob
                         "probe", cars.track, cars.vp_ego, cars.cfg_ego, action=action
                     )
                 )
-                run_cfg = cfg if name == "benchmark" or cfg_probe is None else cfg_probe
+                run_cfg = cfg if name == "benchmark" or cfg_probe is None else cfg_probe[1]
                 rec = closed_loop.run_duel(cars, ctrl, start_s, sim, run_cfg)
                 contact = metrics.body_overlap(rec["x_ego"][1:], rec["x_opp"][1:], cars.vp_ego, cars.vp_opp)
             out[name]["xy"].append(np.asarray(rec["x_ego"])[:, :2])
