@@ -121,6 +121,11 @@ class SolverConfig:
         the plan did not have; the merit alone can, wherever a row's multiplier exceeds ``l1_weight``.
       filter_tol: the violation ``theta`` [-] (normalised row units, summed) below which ``"filter"`` lets a
         step raise the violation: the plan's linearisation error that a full step may leave.
+      step_blend: with ``method="sqp"``, the temperature ``T`` of a soft choice of the step length: instead
+        of the best candidate, the step ``alpha = sum_i w_i alpha_i`` with ``w = softmax(-(M_i - M_best) /
+        (T (M - M_best)))`` over the line-search candidates' merits ``M_i`` (``M`` the iterate's), rolled out
+        once more and taken if it lowers the merit (else the best candidate, as ``"merit"`` would). The step
+        then varies continuously with the problem where the best candidate jumps between lengths. 0: off.
     """
 
     iterations: int = 3
@@ -148,6 +153,7 @@ class SolverConfig:
     ipm_iterations: int = 20
     acceptance: str = "merit"
     filter_tol: float = 0.01
+    step_blend: float = 0.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -179,6 +185,13 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.filter_tol must be >= 0, got {self.filter_tol}")
         if self.ipm_iterations < 1:
             raise ValueError(f"SolverConfig.ipm_iterations must be >= 1, got {self.ipm_iterations}")
+        if self.step_blend < 0 or (
+            self.step_blend > 0 and (self.method != "sqp" or len(self.trust_scales) != 1)
+        ):
+            raise ValueError(
+                "SolverConfig.step_blend must be >= 0, and > 0 only with method='sqp' and one trust scale, got "
+                f"{self.step_blend} ({self.method!r}, trust_scales {self.trust_scales})"
+            )
         if self.qp_iterations < 1:
             raise ValueError(f"SolverConfig.qp_iterations must be >= 1, got {self.qp_iterations}")
         if not self.admm_rho > 0 or not 0.0 < self.admm_alpha < 2.0:

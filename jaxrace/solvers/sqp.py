@@ -327,6 +327,27 @@ def qp_ipm(H, g, Ca, c, lo, hi, solver):
     return D * x, z, (zh - zl) / D, gap
 
 
+def _blend(X, V, dv, alphas, Xc, Vc, Jc, Pc, Tc, M, best, accept, cand, merit_of, solver):
+    """:attr:`~jaxrace.solvers.core.SolverConfig.step_blend`'s soft choice of the step length among the
+    candidates ``(Xc, Vc, Jc, Pc, Tc)`` of the step ``dv`` at the lengths ``alphas``, the iterate's merit
+    ``M``, the hard choice ``(best, accept)``. The blended step is appended as one more candidate; returns
+    the candidates and ``(best, accept)`` among them: the blend if it lowers ``M``, else the hard choice."""
+    Mc = Jc + Pc
+    good = jnp.isfinite(Mc)
+    m_best = jnp.min(jnp.where(good, Mc, jnp.inf))
+    gain = jnp.maximum(M - m_best, 1e-12)
+    logits = jnp.where(good, -(Mc - m_best) / (solver.step_blend * gain), -jnp.inf)
+    w = jax.nn.softmax(logits)
+    a = jnp.sum(jnp.where(good, w * alphas, 0.0))
+    Xb, Vb = cand(dv, a)
+    Jb, Pb, Tb = merit_of(Xb, Vb)
+    take = jnp.isfinite(Jb + Pb) & (Jb + Pb < M) & jnp.all(jnp.isfinite(Vb))
+    cat = lambda c, b: jnp.concatenate([c, b[None]], axis=0)  # noqa: E731
+    Xc, Vc, Jc, Pc, Tc = cat(Xc, Xb), cat(Vc, Vb), cat(Jc, Jb), cat(Pc, Pb), cat(Tc, Tb)
+    n = alphas.shape[0]
+    return Xc, Vc, Jc, Pc, Tc, jnp.where(take, n, best), take | accept
+
+
 def solve(
     params: mpc.MPCParams, U_warm, vp, cfg: mpc.MPCConfig, solver: core.SolverConfig, lam=None
 ) -> core.JSolution:
@@ -381,12 +402,22 @@ def solve(
             na = alphas.shape[0]
             with jax.named_scope("sqp_line_search"):
                 Xc, Vc = jax.vmap(cand)(jnp.repeat(dvs, na, axis=0), jnp.tile(alphas, trust.shape[0]))
-                Jc, Pc, Tc = jax.vmap(lambda Xa, Va: merit_parts(Xa, Va, params, vp, cfg, solver))(Xc, Vc)
+
+                def merit_of(Xa, Va):
+                    return merit_parts(Xa, Va, params, vp, cfg, solver)
+
+                Jc, Pc, Tc = jax.vmap(merit_of)(Xc, Vc)
                 if solver.acceptance == "filter":
                     best, accept = core.filter_choose(Xc, Vc, Jc, Pc, Tc, J, P, T, solver)
                 else:
                     best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
-            q = best // na  # the winning candidate's QP
+                if solver.step_blend > 0:  # one QP (checked in SolverConfig): a soft choice of its step
+                    Xc, Vc, Jc, Pc, Tc, best, accept = _blend(
+                        X, V, dvs[0], alphas, Xc, Vc, Jc, Pc, Tc, J + P, best, accept, cand, merit_of, solver
+                    )
+            q = jnp.minimum(
+                best // na, trust.shape[0] - 1
+            )  # the winning candidate's QP (a blend: the one QP)
             dv, yr, yb = dvs[q], yrs[q], ybs[q]
             lam_new = jnp.concatenate([yr.reshape(N, ncon), yb.reshape(N, NU)], axis=1)
             Hq = H + trust[q] * reg
