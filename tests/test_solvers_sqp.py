@@ -360,6 +360,22 @@ def test_vmap_equals_unbatched(circle_loop):
         )
 
 
+@pytest.mark.slow  # ~45 s compiling a second solver; the soft step choice is opt-in (default 0)
+def test_soft_step_choice_keeps_the_invariants_and_moves_the_step_continuously(circle_loop):
+    """``step_blend`` from the circle loop's warm starts: the merit never rises, the inputs stay in their box;
+    and the step it takes moves by a small amount under a small change of the problem (a 1e-4 change of the
+    speed)."""
+    soft = dataclasses.replace(SOLVER, step_blend=0.5)
+    for p, U, lam in warm_starts(circle_loop, (1, 40, 80)):
+        s = solvers.solve_jit(p, U, VP, CFG, soft, lam)
+        assert np.all(np.diff(np.asarray(s.merit_history)) <= 0.0)
+        assert bool(s.finite)
+        assert np.all(np.abs(np.asarray(s.U)) <= np.array([VP.steer_rate_max, VP.jerk_max]) * (1 + 1e-6))
+        moved = p.replace(x0=p.x0.at[3].add(1e-4))
+        s2 = solvers.solve_jit(moved, U, VP, CFG, soft, lam)
+        assert float(jnp.max(jnp.abs(s2.U - s.U))) < 0.05 * float(jnp.max(jnp.abs(s.U - U)) + 1e-6)
+
+
 @pytest.mark.slow  # ~45 s compiling a second solver; trust scales are opt-in (default (1.0,))
 def test_more_trust_scales_never_end_at_a_higher_merit(circle_loop):
     """The QPs of trust scales (1, 30) hold the candidates of the single QP of scale 1, so from the same warm
@@ -423,6 +439,12 @@ def test_wrong_multiplier_shape_and_bad_config_are_refused():
         solvers.core.SolverConfig(qp_solver="qpoases")
     with pytest.raises(ValueError, match="ipm_iterations"):
         solvers.core.SolverConfig(ipm_iterations=0)
+    with pytest.raises(ValueError, match="step_blend must be >= 0"):
+        solvers.core.SolverConfig(method="sqp", step_blend=-1.0)
+    with pytest.raises(ValueError, match="only with method='sqp' and one trust scale"):
+        solvers.core.SolverConfig(step_blend=0.5)  # the iLQR
+    with pytest.raises(ValueError, match="only with method='sqp' and one trust scale"):
+        solvers.core.SolverConfig(method="sqp", step_blend=0.5, trust_scales=(1.0, 30.0))
 
 
 def test_env_carries_duals_of_the_sqp_width():
