@@ -16,6 +16,8 @@ def env():
     return env_lib.RaceEnv(standin.env_config(), solve_fn=standin.solve, track_fn=standin.track)
 
 
+@pytest.mark.slow  # ~60 s compiling the scorer's and the lookahead's programs; the lookahead's machinery stays in
+# the default tier through test_candidates_play_the_best_branch
 def test_benchmark_alone_is_the_benchmark_episode(env):
     base = score.Scorer(env, episodes=3, discounting=0.9).score("benchmark")
     la = lookahead.Lookahead(
