@@ -39,7 +39,9 @@ prices the constraints by a penalty, each SQP iteration here solves a QP that ho
   (inputs clipped to :func:`jaxrace.solvers.core.input_box`, :func:`jaxrace.solvers.core.clipped_rollout`);
   the candidate with the lowest merit ``J + sum phi(c)`` wins if it lowers the merit
   (:func:`jaxrace.solvers.core.choose`), otherwise the iterate stays; with ``acceptance="filter"`` only among
-  the candidates that do not raise the constraint violation (:func:`jaxrace.solvers.core.filter_choose`). With several
+  the candidates that do not raise the constraint violation (:func:`jaxrace.solvers.core.filter_choose`). With
+  :attr:`~jaxrace.solvers.core.SolverConfig.step_blend` the length is a softmin-weighted mean of the candidates'
+  lengths instead (:func:`_blend`), continuous in the problem where the best one jumps. With several
   :attr:`~jaxrace.solvers.core.SolverConfig.trust_scales` the QP is solved once per scale of the
   Levenberg-Marquardt term (``vmap``) and the candidates of all of them compete. ``iterations`` SQP
   iterations per call (1 is the classical real-time iteration).
@@ -327,7 +329,7 @@ def qp_ipm(H, g, Ca, c, lo, hi, solver):
     return D * x, z, (zh - zl) / D, gap
 
 
-def _blend(X, V, dv, alphas, Xc, Vc, Jc, Pc, Tc, M, best, accept, cand, merit_of, solver):
+def _blend(dv, alphas, Xc, Vc, Jc, Pc, Tc, M, best, accept, cand, merit_of, solver):
     """:attr:`~jaxrace.solvers.core.SolverConfig.step_blend`'s soft choice of the step length among the
     candidates ``(Xc, Vc, Jc, Pc, Tc)`` of the step ``dv`` at the lengths ``alphas``, the iterate's merit
     ``M``, the hard choice ``(best, accept)``. The blended step is appended as one more candidate; returns
@@ -413,7 +415,7 @@ def solve(
                     best, accept = core.choose(Xc, Vc, Jc, Pc, J, P)
                 if solver.step_blend > 0:  # one QP (checked in SolverConfig): a soft choice of its step
                     Xc, Vc, Jc, Pc, Tc, best, accept = _blend(
-                        X, V, dvs[0], alphas, Xc, Vc, Jc, Pc, Tc, J + P, best, accept, cand, merit_of, solver
+                        dvs[0], alphas, Xc, Vc, Jc, Pc, Tc, J + P, best, accept, cand, merit_of, solver
                     )
             q = jnp.minimum(
                 best // na, trust.shape[0] - 1
