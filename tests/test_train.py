@@ -571,10 +571,11 @@ def test_smoke_training_with_real_mpc(tmp_path):
     assert pol.act(np.zeros(pol.observation_size)).shape == (cfg.env.action_size,)
 
 
-def test_env_bench_refuses_a_negative_guided_solves_count(capsys):
+@pytest.mark.parametrize("flag", ["--guided_solves", "--step_blend"])
+def test_env_bench_refuses_a_negative_override(capsys, flag):
     from train import bench
 
     with pytest.raises(SystemExit) as e:
-        bench.main(["--guided_solves", "-1", "--num_envs", "1"])
+        bench.main([flag, "-1", "--num_envs", "1"])
     assert e.value.code == 2
-    assert "--guided_solves must be >= 0 (0: the preset's), got -1" in capsys.readouterr().err
+    assert f"{flag} must be >= 0 (0: the preset's), got -1" in capsys.readouterr().err

@@ -93,6 +93,7 @@ def measure(
         "ego_iterations": cfg.env.ego_solver.iterations,
         "opp_iterations": cfg.env.opp_solver.iterations,
         "qp_solver": cfg.env.ego_solver.qp_solver,
+        "step_blend": cfg.env.ego_solver.step_blend,
         "device": str(jax.devices()[0]),
     }
     if cost:
@@ -154,6 +155,12 @@ def main(argv=None) -> int:
         help="override both SQPs' QP solver ('': preset's)",
     )
     p.add_argument(
+        "--step_blend",
+        type=float,
+        default=0.0,
+        help="override both SQPs' SolverConfig.step_blend, the soft step choice's temperature (0: preset's)",
+    )
+    p.add_argument(
         "--guided_solves",
         type=int,
         default=0,
@@ -168,12 +175,16 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.guided_solves < 0:
         p.error(f"--guided_solves must be >= 0 (0: the preset's), got {a.guided_solves}")
+    if a.step_blend < 0:
+        p.error(f"--step_blend must be >= 0 (0: the preset's), got {a.step_blend}")
     cfg = config_lib.preset(a.preset)
     if a.guided_solves:
         cfg = config_lib.replace_dotted(cfg, {"env.ego_guided_solves": a.guided_solves})
     overrides = {"iterations": a.iterations} if a.iterations else {}
     if a.qp_solver:
         overrides["qp_solver"] = a.qp_solver
+    if a.step_blend:
+        overrides["step_blend"] = a.step_blend
     if overrides:
         s = dataclasses.replace(cfg.env.ego_solver, **overrides)
         cfg = config_lib.replace_dotted(cfg, {"env.ego_solver": s, "env.opp_solver": s})
