@@ -499,9 +499,17 @@ def main(argv=None) -> int:
         xe_probe = cfgs_probe = None
         if args.probe == "start":
             with common.x64():
-                xe_probe, cfgs_probe = offset_starts(
-                    track64, cfgs, xe, env_cfg.ego_vehicle, env_cfg.opp_vehicle, 1e-3 * args.start_offset_mm
-                )
+                try:
+                    xe_probe, cfgs_probe = offset_starts(
+                        track64,
+                        cfgs,
+                        xe,
+                        env_cfg.ego_vehicle,
+                        env_cfg.opp_vehicle,
+                        1e-3 * args.start_offset_mm,
+                    )
+                except ValueError as e:
+                    raise cli.UsageError(f"--start-offset-mm {args.start_offset_mm:g}: {e}") from None
         jitcache.enable("")
         result = {
             "track": args.track,
