@@ -44,15 +44,10 @@ def _f32(tree):
     )
 
 
-def _start(env, track, xe, xo):
-    """The env's state with the ego at ``xe`` and the opponent at ``xo`` (8,) on ``track``, both MPCs' warm
-    starts from :meth:`jaxrace.env.RaceEnv._car` (jit-traceable)."""
-    cfg = env.cfg
-    st = env.reset(jax.random.PRNGKey(0))
-    ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
-    opp, _ = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
-    race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
-    return st.replace(info={**st.info, "race": race})
+def _start(env, xe, xo):
+    """The env's state with the ego at ``xe`` and the opponent at ``xo`` (8,) on the env's one track
+    (:meth:`jaxrace.env.RaceEnv.place`; jit-traceable)."""
+    return env.place(env.reset(jax.random.PRNGKey(0)), xe, xo)
 
 
 def jax_runs(track64, x_ego, x_opp, actions, jref, steps: int, solve_fn=None, env_cfg=None) -> dict:
@@ -70,7 +65,7 @@ def jax_runs(track64, x_ego, x_opp, actions, jref, steps: int, solve_fn=None, en
     env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
 
     def rollout(xe, xo, action, jref):
-        st = _start(env, track, xe, xo)
+        st = _start(env, xe, xo)
         race = st.info["race"]
 
         def body(carry, _):
@@ -158,7 +153,7 @@ def _jax_plans(track64, starts: dict, steps: int, names, solve_fn=None, env_cfg=
 
     @jax.jit
     def rollout(xe, xo, action):
-        st = _start(env, track, xe, xo)
+        st = _start(env, xe, xo)
         st, _ = jax.lax.scan(lambda st, _: (env.step(st, action), None), st, None, length=steps)
         warm = st.info["race"].ego.X_warm[:, :2]  # the last solve's plan shifted by one node
         return jnp.concatenate([warm[:1], warm[:-1]])  # node k of that solve at index k (node 0 unused)

@@ -91,8 +91,8 @@ def run(
     """
     from eval import closed_loop
     from jaxrace import env as env_lib
-    from jaxrace import observation, trackio
     from jaxrace import policy as policy_lib
+    from jaxrace import trackio
 
     pol = policy_lib.load(policy_path)
     cfg = pol.env_cfg
@@ -107,14 +107,7 @@ def run(
     env = env_lib.RaceEnv(cfg, solve_fn=solve_fn, track_fn=lambda key: track)
     reset, step, act = jax.jit(env.reset), jax.jit(env.step), pol.act_jax
 
-    @jax.jit
-    def start(st, xe, xo):
-        """The reset state ``st`` with both cars placed at eval's start states (neutral warm starts)."""
-        ego, fr_e = env._car(track, xe, cfg.ego_mpc, cfg.ego_solver)
-        opp, fr_o = env._car(track, xo, cfg.opp_mpc, cfg.opp_solver)
-        race = st.info["race"].replace(ego=ego, opp=opp, s_origin=fr_e["s"])
-        obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
-        return st.replace(obs=obs, info={**st.info, "race": race})
+    start = jax.jit(env.place)  # both cars at eval's start states, the warm starts a reset makes for them
 
     steps = max_steps or cfg.episode_steps
     body_length = 0.5 * (cfg.ego_vehicle.length + cfg.opp_vehicle.length)

@@ -137,6 +137,12 @@ class EnvConfig:
         (``make bench``'s ``fidelity.details.jref_on.response``); more solves follow it further. With J_ref
         off (``jref_scale`` 0, or the gate at 0) they are further solves of the benchmark problem, so the
         benchmark and the gate-0 policy stay one controller.
+      opp_choice_blend: the temperature ``T`` of a soft choice among the opponent's candidates (0, the
+        default, is ``eval``'s hard choice: the plan of the lowest unbiased cost). Above 0 the opponent applies
+        the mean of its candidates' plans (inputs, rollouts and QP duals) weighted by
+        ``softmax(-(m_i - min m) / (T (1 + |min m|)))`` over their unbiased merits ``m_i``: a candidate clearly
+        worse (by much more than ``T`` of the merit) gets no weight, and where two cross the applied input moves
+        continuously from one to the other instead of jumping, which a millimetre could decide.
       ego_vehicle, opp_vehicle: the two cars (the paper's Table I).
     """
 
@@ -158,6 +164,7 @@ class EnvConfig:
     ego_solver: solvers.core.SolverConfig = solvers.core.training_config()
     opp_solver: solvers.core.SolverConfig = solvers.core.training_config()
     ego_guided_solves: int = 1
+    opp_choice_blend: float = 0.0
     ego_vehicle: vehicle.VehicleParams = vehicle.ego_params()
     opp_vehicle: vehicle.VehicleParams = vehicle.opponent_params()
 
@@ -172,6 +179,11 @@ class EnvConfig:
         if not isinstance(self.ego_guided_solves, int) or self.ego_guided_solves < 1:
             raise ValueError(
                 f"EnvConfig.ego_guided_solves must be an integer >= 1, got {self.ego_guided_solves!r}"
+            )
+        if not (isinstance(self.opp_choice_blend, (int, float)) and self.opp_choice_blend >= 0):
+            raise ValueError(
+                f"EnvConfig.opp_choice_blend must be a temperature >= 0 (0: the hard choice), got "
+                f"{self.opp_choice_blend!r}"
             )
         dt = self.ego_mpc.dt
         if not math.isclose(self.opp_mpc.dt, dt):
@@ -521,6 +533,27 @@ class RaceEnv(brax_base.Env):
             info={"race": race},
         )
 
+    def place(self, state: brax_base.State, x_ego, x_opp) -> brax_base.State:
+        """``state`` (a reset state; its track stays) with the ego at ``x_ego`` and the opponent at ``x_opp``
+        (8,), every warm start as :meth:`reset` makes it for those states (the opponent's passing chains,
+        :attr:`RaceState.opp_alt`, included), the clock and the overtake counter at 0, the arc-length origin
+        at the ego and the observation rebuilt: an episode from given start states (jit-traceable)."""
+        cfg = self.cfg
+        race: RaceState = state.info["race"]
+        track = race.track
+        ego, fr_e = self._car(track, jnp.asarray(x_ego, jnp.float32), cfg.ego_mpc, cfg.ego_solver)
+        opp, fr_o = self._car(track, jnp.asarray(x_opp, jnp.float32), cfg.opp_mpc, cfg.opp_solver)
+        race = race.replace(
+            ego=ego,
+            opp=opp,
+            opp_alt=self._alt_chains(opp),
+            t=jnp.zeros((), jnp.int32),
+            s_origin=fr_e["s"],
+            behind_steps=jnp.zeros((), jnp.int32),
+        )
+        obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
+        return state.replace(obs=obs, info={**state.info, "race": race})
+
     # -- planning -------------------------------------------------------------------------------------------
     def _passing_slots(self) -> int:
         """The opponent's passing candidates (its non-follow slots of :meth:`jaxrace.duel.OpponentConfig.sides`)."""
@@ -738,7 +771,26 @@ class RaceEnv(brax_base.Env):
         with jax.named_scope("opponent_choice"):
             merits = jnp.stack([unbiased(c, lam) for c, lam in zip(cands, lams)])
         best = jnp.argmin(merits)  # ties (outside the attack window both solves are one problem): follow
-        return jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
+        chosen = jax.tree_util.tree_map(lambda *v: jnp.stack(v)[best], *cands)
+        T = self.cfg.opp_choice_blend
+        if T == 0:
+            return chosen
+        with jax.named_scope("opponent_choice"):
+            m_best = merits[best]
+            good = jnp.isfinite(merits)
+            logits = jnp.where(good, -(merits - m_best) / (T * (1.0 + jnp.abs(m_best))), -jnp.inf)
+            w = jnp.where(jnp.any(good), jax.nn.softmax(logits), jnp.arange(len(cands)) == best)
+
+            def mix(*v):  # a weighted mean; a weightless candidate's entries (maybe non-finite) drop out
+                v = jnp.stack(v)
+                wv = w.astype(v.dtype).reshape((-1,) + (1,) * (v.ndim - 1))
+                return jnp.sum(jnp.where(wv > 0, wv * v, 0.0), axis=0)
+
+            U = mix(*[c[2] for c in cands])
+            X = mix(*[c[3] for c in cands])
+            lam = mix(*[c[1].multipliers for c in cands])
+        params, sol, _, _ = chosen
+        return params, sol.replace(U=U, X=X, multipliers=lam), U, X
 
     # -- step -----------------------------------------------------------------------------------------------
     def step(

@@ -811,6 +811,52 @@ def test_opponent_applies_the_candidate_with_the_lower_unbiased_cost(env, attack
     np.testing.assert_array_equal(np.asarray(choose([follow, broken])[2]), np.asarray(U_bad))
 
 
+def test_opponent_soft_choice_weights_its_candidates_by_their_unbiased_merits(env, attack_only):
+    """``opp_choice_blend`` T: the applied plan is the softmax(-(m - min m) / (T (1 + |min m|)))-weighted mean of
+    the candidates' plans; a tiny T is the hard choice, a non-finite candidate gets no weight, and as the merits
+    cross the applied input moves continuously between the candidates."""
+    cfg = env.cfg
+    race = handmade_state(env, 100.0, 1.0, 92.0, -1.5, v_o=24.0).info["race"]
+    tr = race.track
+    fr_e, fr_o = track_lib.frenet_state(tr, race.ego.x), track_lib.frenet_state(tr, race.opp.x)
+    attack = attack_only[1](tr, race.ego, race.opp, fr_e, fr_o, jnp.zeros(env.action_size))[1]
+    vp, mcfg = cfg.opp_vehicle, cfg.opp_mpc
+    p0 = attack[0].replace(ref=attack[0].ref.at[:, 4].set(0.0))
+
+    def cand(brake):  # the same problem, a plan braking at ``brake`` of the jerk bound
+        U = jnp.broadcast_to(jnp.array([0.0, -brake * vp.jerk_max]), attack[2].shape)
+        return (p0, attack[1], U, solvers.core.rollout(p0.x0, U, vp, mcfg))
+
+    def merit(c):
+        J, P = solvers.merit_terms(c[3], c[2] / solvers.core.input_scale(vp), p0, vp, mcfg, cfg.opp_solver)
+        return float(J + P)
+
+    def chooser(T):
+        e = env_lib.RaceEnv(dataclasses.replace(cfg, opp_choice_blend=T), solve_fn=standin_solve,
+                            track_fn=standin_track)  # fmt: skip
+        return jax.jit(lambda c: e._choose(c, vp, mcfg, cfg.opp_solver))
+
+    a, b = cand(0.0), cand(0.2)
+    ma, mb = merit(a), merit(b)
+    assert ma != mb
+    T = 0.5 * abs(ma - mb) / (1 + abs(min(ma, mb)))  # the two candidates' gap is two temperatures
+    picked = chooser(T)([a, b])
+    w = np.exp(-(np.array([ma, mb]) - min(ma, mb)) / (T * (1 + abs(min(ma, mb)))))
+    w /= w.sum()
+    np.testing.assert_allclose(np.asarray(picked[2]), w[0] * np.asarray(a[2]) + w[1] * np.asarray(b[2]), rtol=1e-4,
+                               atol=1e-4)  # fmt: skip
+    assert 0.05 < w.min() < 0.2  # a real mixture, not one of the two
+    best = a if ma < mb else b
+    np.testing.assert_allclose(np.asarray(chooser(1e-9)([a, b])[2]), np.asarray(best[2]))
+    # A non-finite candidate gets no weight, whatever its (non-finite) duals.
+    broken = (b[0], b[1].replace(finite=jnp.asarray(False), multipliers=b[1].multipliers * jnp.nan), *b[2:])
+    out = chooser(T)([a, broken])
+    np.testing.assert_allclose(np.asarray(out[2]), np.asarray(a[2]))
+    assert np.all(np.isfinite(np.asarray(out[1].multipliers)))
+    with pytest.raises(ValueError, match="opp_choice_blend"):
+        dataclasses.replace(cfg, opp_choice_blend=-0.1)
+
+
 def test_opponent_attacks_only_within_the_window(attack_only):
     """Out of the attack window (60 m behind) the opponent's reference block is inactive; with
     ``candidates="follow"`` it is inactive everywhere."""
@@ -874,6 +920,35 @@ def test_passing_candidates_keep_their_own_warm_start_chains():
     _, far = stepped(60.0)  # outside the window: the chain is the applied plan again
     np.testing.assert_array_equal(np.asarray(far.opp_alt.U_warm[0]), np.asarray(far.opp.U_warm))
     np.testing.assert_array_equal(np.asarray(far.opp_alt.lam_warm[0]), np.asarray(far.opp.lam_warm))
+
+
+def test_place_starts_every_chain_from_the_placed_cars():
+    """``RaceEnv.place``: both cars at the given states with the warm starts a reset makes for them, the
+    opponent's passing chains included (a chain left from the reset's cars would start the passing candidate
+    from another car's plan on another part of the track); clock, overtake counter and origin reset."""
+    e = env_lib.RaceEnv(dataclasses.replace(small_config(), opp_own_chains=True), solve_fn=standin_solve,
+                        track_fn=standin_track)  # fmt: skip
+    st = jax.jit(e.reset)(jax.random.PRNGKey(0))
+    st = st.replace(
+        info={**st.info, "race": st.info["race"].replace(t=jnp.int32(7), behind_steps=jnp.int32(3))}
+    )
+    ref = handmade_state(e, 300.0, 1.0, 285.0, -1.0, v_o=24.0).info["race"]
+    placed = jax.jit(e.place)(st, ref.ego.x, ref.opp.x)
+    race = placed.info["race"]
+    np.testing.assert_array_equal(np.asarray(race.ego.x), np.asarray(ref.ego.x))
+    np.testing.assert_array_equal(np.asarray(race.opp.x), np.asarray(ref.opp.x))
+    assert int(race.t) == 0 and int(race.behind_steps) == 0
+    np.testing.assert_allclose(float(race.s_origin), float(race.ego.s))
+    for field in ("U_warm", "X_warm", "s_warm", "lam_warm"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(race.opp_alt, field)[0]), np.asarray(getattr(race.opp, field))
+        )
+    # The reset's own chains were for the reset's opponent, elsewhere on the track.
+    assert not np.allclose(np.asarray(st.info["race"].opp_alt.X_warm[0]), np.asarray(race.opp.X_warm))
+    fr_e = track_lib.frenet_state(race.track, race.ego.x)
+    fr_o = track_lib.frenet_state(race.track, race.opp.x)
+    expect = observation.build(race.track, fr_e, fr_o, e.cfg.obs, race.s_origin)
+    np.testing.assert_allclose(np.asarray(placed.obs), np.asarray(expect), rtol=1e-5, atol=1e-5)
 
 
 def test_passing_side_rule():
