@@ -69,6 +69,10 @@ class BenchConfig:
         ``ipm`` (the same with ``qp_solver="ipm"``: its QPs solved by the interior point method) or ``ilqr``
         (:func:`jaxrace.solvers.core.ilqr_training_config`, the training solver before it). The JAX-world
         duels always run in the policy's own training world.
+      jax_env: ``FIELD=VALUE`` replacements of the training env config (dotted, as ``python -m train.score
+        --env``: ``ego_solver.step_blend=0.5``, ``ego_guided_solves=3``) that make the JAX MPC of the fidelity
+        section's per-state comparison, solo lap and solo runs (its solver and chained solves per step) and the
+        JAX world of its J_ref-on duels; empty: the training default. ``--jax_solver`` then varies that solver.
       lap_distance_m: distance of the solo "lap" of each controller [m]; 0 for one full lap.
       lap_max_time_s: a solo run that has not covered the distance by then is stopped [s].
       solo_runs: solo runs of each MPC from evenly spaced starts (:func:`benchmarks.fidelity.solo_runs`);
@@ -125,6 +129,7 @@ class BenchConfig:
     cost_rtol: float = 1e-3
     fidelity_states: int = 500
     jax_solver: str = "training"
+    jax_env: tuple[str, ...] = ()
     lap_distance_m: float = 0.0
     lap_max_time_s: float = 300.0
     solo_runs: int = 9
@@ -377,6 +382,21 @@ def _shipped_tracks() -> list[str]:
     return sorted(p.stem for p in folder.glob("*.csv") if not p.stem.endswith("_segments"))
 
 
+def jax_env_config(cfg: BenchConfig):
+    """The training env config with ``--jax_env``'s replacements (:attr:`BenchConfig.jax_env`; loads JAX).
+
+    Raises:
+      ValueError: naming ``--jax_env``, the item and what was expected.
+    """
+    from jaxrace import env as env_lib
+    from train import score
+
+    try:
+        return score.env_overrides(env_lib.EnvConfig(), cfg.jax_env)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"--jax_env: {e}".replace("--jax_env: --env ", "--jax_env ")) from None
+
+
 def check_inputs(cfg: BenchConfig) -> None:
     """Everything the run could fail on for its input, checked before the work: the output folder, the track
     and its segments (solve_time, fidelity, reliability: the closed loops on that track), the policy file
@@ -406,6 +426,8 @@ def check_inputs(cfg: BenchConfig) -> None:
             raise ValueError(f"--segment {cfg.segment}: {cfg.track} has segments {ids}")
         if "reliability" in cfg.sections and cfg.fault_segment and cfg.fault_segment not in ids:
             raise ValueError(f"--fault_segment {cfg.fault_segment}: {cfg.track} has segments {ids}")
+        if "fidelity" in cfg.sections and cfg.jax_env:
+            jax_env_config(cfg)
         for flag in ("jax_duel_segments", "jref_on_segments"):
             bad = [g for g in getattr(cfg, flag) if g not in ids]
             if "fidelity" in cfg.sections and bad:

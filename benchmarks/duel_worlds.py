@@ -96,13 +96,13 @@ def jax_runs(track64, x_ego, x_opp, actions, jref, steps: int, solve_fn=None, en
     }
 
 
-def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
+def _jax_world(track64, starts: dict, steps: int, solve_fn=None, env_cfg=None):
     """``{segment: {controller: {"xy" (T+1, 2), "rel" (T+1,), "contact" (T,)}}}`` from the JAX env
     (``EnvConfig()``): :data:`CONTROLLERS` from every start (:func:`jax_runs`)."""
     from jaxrace import env as env_lib
     from jaxrace import references
 
-    cfg = env_lib.EnvConfig()
+    cfg = env_cfg or env_lib.EnvConfig()
     n = references.action_dim(cfg.ego_mpc, cfg.refs)
     zero = np.zeros(n, np.float32)
     if cfg.refs.gated:
@@ -117,6 +117,7 @@ def _jax_world(track64, starts: dict, steps: int, solve_fn=None):
         np.array([0.0 if name == "benchmark" else 1.0 for _, name in lanes], np.float32),
         steps,
         solve_fn=solve_fn,
+        env_cfg=cfg,
     )
     out = {g: {} for g in gids}
     for i, (g, name) in enumerate(lanes):
@@ -242,7 +243,9 @@ def response(th, track_name: str, segments=None, steps: int = 2, solve_fn=None, 
     }
 
 
-def run(th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=None, progress=None) -> dict:
+def run(
+    th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=None, progress=None, env_cfg=None
+) -> dict:
     """The ``jref_on`` block of the fidelity section (module docstring).
 
     Args:
@@ -252,6 +255,7 @@ def run(th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=N
       duration_s: simulated time of each duel in each world [s].
       solve_fn: the JAX world's MPC solver (None: the training default; the smoke mode's stand-in).
       progress: optional callable after each IPOPT duel.
+      env_cfg: the JAX world's env config (None: ``EnvConfig()``, the training default).
     """
     from benchmarks import common
     from eval import closed_loop
@@ -266,7 +270,7 @@ def run(th, track_name: str, segments=None, duration_s: float = 10.0, solve_fn=N
     sim = closed_loop.SimConfig(duration_s=duration_s)
     steps = sim.steps
     t0 = time.time()
-    jax_runs = _jax_world(track, starts, steps, solve_fn)
+    jax_runs = _jax_world(track, starts, steps, solve_fn, env_cfg)
     jax_s = time.time() - t0
     per, t1 = {}, time.time()
     for g in segs:

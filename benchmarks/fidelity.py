@@ -60,7 +60,7 @@ import numpy as np
 from scipy import spatial
 from tqdm import tqdm
 
-from benchmarks import common, standin
+from benchmarks import common, config, standin
 from benchmarks.config import BenchConfig
 from benchmarks.solve_time import Thunderhill
 from eval import closed_loop
@@ -351,13 +351,14 @@ def compare_states(ctrl: JaxController, records, cfg: BenchConfig) -> dict:
 
 
 def jax_solver_config(cfg: BenchConfig) -> solvers.core.SolverConfig:
-    """The JAX MPC solver that ``--jax_solver`` names: the training env's, the same with the interior point
-    QP, or the earlier iLQR."""
+    """The JAX MPC solver that ``--jax_solver`` names: the training env's (with ``--jax_env``'s
+    replacements), the same with the interior point QP, or the earlier iLQR."""
     if cfg.jax_solver == "ilqr":
         return solvers.core.ilqr_training_config()
+    solver = config.jax_env_config(cfg).ego_solver
     if cfg.jax_solver == "ipm":
-        return dataclasses.replace(env_lib.EnvConfig().ego_solver, qp_solver="ipm")
-    return env_lib.EnvConfig().ego_solver
+        return dataclasses.replace(solver, qp_solver="ipm")
+    return solver
 
 
 def run(cfg: BenchConfig, th: Thunderhill) -> dict:
@@ -390,7 +391,8 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
     solve_fn = standin.solve if cfg.standin else None
     jax_solver = jax_solver_config(cfg)
     # As the training env's ego answers with J_ref off: its benchmark and guided solves, chained.
-    solves = env_lib.EnvConfig().ego_solves_per_step
+    env_cfg = config.jax_env_config(cfg)
+    solves = env_cfg.ego_solves_per_step
     ctrl = JaxController(track, cars.vp_ego, mcfg, jax_solver, solve_fn, solves)
     pool = duel_records + lap_records
     rng = np.random.default_rng(cfg.seed)
@@ -432,6 +434,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             segments=set(cfg.jref_on_segments) or None,
             duration_s=cfg.jref_on_duration_s,
             solve_fn=solve_fn,
+            env_cfg=env_cfg,
         )
         jref_on["response"] = duel_worlds.response(
             th,
@@ -439,6 +442,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             segments=set(cfg.jref_on_segments) or None,
             steps=max(1, min(2, round(cfg.jref_on_duration_s / closed_loop.SimConfig().dt))),
             solve_fn=solve_fn,
+            env_cfg=env_cfg,
         )
 
     # ---- solo runs from evenly spaced starts (after the laps: they reset both controllers) ----
@@ -486,6 +490,7 @@ def run(cfg: BenchConfig, th: Thunderhill) -> dict:
             "solo_runs": runs,
             "jax_duels": duels,
             "jax_duel_world": cfg.jax_duel_world,
+            "jax_env": list(cfg.jax_env),
             "jref_on": jref_on,
         },
     }

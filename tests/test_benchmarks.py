@@ -55,6 +55,26 @@ def test_modes_and_overrides():
     assert config.parse_args(["--fault_rates", "0", "0.2"]).fault_rates == (0.0, 0.2)
 
 
+def test_jax_env_makes_the_fidelity_sections_jax_mpc():
+    """``--jax_env``: the fidelity section's JAX MPC is the training env's with those replacements (its solver,
+    also under ``--jax_solver ipm``, and its chained solves per step)."""
+    from benchmarks import fidelity
+
+    argv = ["--jax_env", "ego_solver.step_blend=0.5", "ego_guided_solves=3"]
+    cfg = config.parse_args(argv)
+    assert cfg.jax_env == ("ego_solver.step_blend=0.5", "ego_guided_solves=3")
+    assert fidelity.jax_solver_config(cfg).step_blend == 0.5
+    ipm = fidelity.jax_solver_config(config.parse_args([*argv, "--jax_solver", "ipm"]))
+    assert ipm.step_blend == 0.5 and ipm.qp_solver == "ipm"
+    env_cfg = config.jax_env_config(cfg)
+    assert (
+        env_cfg.ego_guided_solves == 3
+        and env_cfg.ego_solves_per_step
+        == config.jax_env_config(config.parse_args([])).ego_solves_per_step + 2
+    )
+    assert fidelity.jax_solver_config(config.parse_args([])).step_blend == 0.0
+
+
 @pytest.mark.parametrize(
     "argv, flag",
     [
@@ -73,6 +93,12 @@ def test_modes_and_overrides():
         (["--fault_segment", "42"], "--fault_segment 42: thunderhill_west has segments [1,"),
         (["--sections", "reliability", "--segment", "42"], "--segment 42: thunderhill_west has segments"),
         (["--soak_envs", "0"], "--soak_envs must be >= 1"),
+        (
+            ["--jax_env", "ego_solver.bogus=1"],
+            "--jax_env 'ego_solver.bogus=1': 'ego_solver.bogus' is not a field",
+        ),
+        (["--jax_env", "ego_guided_solves"], "--jax_env 'ego_guided_solves': expected FIELD=VALUE"),
+        (["--jax_env", "ego_solver.step_blend=-1"], "--jax_env: SolverConfig.step_blend must be >= 0"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--num_envs", "x"], "argument --num_envs: invalid int value: 'x'"),
     ],
