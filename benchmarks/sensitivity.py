@@ -40,6 +40,8 @@ import time
 
 import numpy as np
 
+from eval.stats import wilson
+
 PROG = "python -m benchmarks.sensitivity"
 WORLDS = ("jax", "ipopt")
 PROBES = ("reference", "start")
@@ -47,17 +49,6 @@ PROBES = ("reference", "start")
 TIMES_S = (1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0)
 #: The two divergence levels between which the e-folding time is measured [m].
 LEVELS_M = (0.01, 1.0)
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a share ``k / n`` (95 % for ``z = 1.96``)."""
-    if n <= 0:
-        return (math.nan, math.nan)
-    p = k / n
-    d = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / d
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def _first_crossing(curve: np.ndarray, level: float, dt: float) -> float:

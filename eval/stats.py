@@ -32,6 +32,17 @@ BOOTSTRAP_SAMPLES = 10_000
 PAPER_SEGMENTS = (5, 6, 7, 8, 9)
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a share ``k / n`` (95 % for ``z = 1.96``)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = k / n
+    d = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
 def _finite(v) -> list[float]:
     out = []
     for x in v:

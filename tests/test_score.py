@@ -57,6 +57,23 @@ def test_rank_agreement_and_advantage():
     adv = score.advantage(pol, base)
     assert adv["ot_ratio"] == pytest.approx(2.0) and adv["ot_diff_s"] == pytest.approx(7.5)
     assert adv["ot_ratio_ci95"] == [pytest.approx(2.0), pytest.approx(2.0)]
+    assert adv["ot_abs_diff_s"] == pytest.approx(7.5) and adv["changed_over_2s"] == 1.0
+    near = score.advantage({"overtake_time_s": np.array([5.5, 13.0, 10.0, 4.0]), "return": np.zeros(4)},
+                           {"overtake_time_s": np.array([5.0, 10.0, 10.0, 7.0]), "return": np.zeros(4)})  # fmt: skip
+    assert near["changed_over_2s"] == 0.5 and near["ot_abs_diff_s"] == pytest.approx(1.625)
+    lo, hi = near["changed_over_2s_ci95"]
+    assert 0.0 < lo < 0.5 < hi < 1.0
+
+
+def test_jitter_is_a_constant_reference_at_a_few_thousandths_of_j_ref(scorer):
+    """``jitter``, the chaos control: the lookahead's jitter candidate of seed ``JITTER_SEED``, its gate
+    ``LookaheadConfig().jitter_gate`` on every step of every episode."""
+    from train import lookahead
+
+    d = scorer.score("jitter")
+    gate = lookahead.LookaheadConfig().jitter_gate
+    np.testing.assert_allclose(d["gate_steps"], gate * d["steps"], rtol=1e-4)
+    np.testing.assert_allclose(d["gate_open_steps"], d["steps"])
 
 
 def test_env_overrides_replace_world_fields_and_refuse_action_fields():

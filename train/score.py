@@ -17,6 +17,11 @@ The controllers (:data:`CONTROLLERS`), all through the env's one step and the co
   ``eval``'s ``block`` and ``yield`` controllers run): the inside line of the next corner; the opponent's line
   while it is close behind (the benchmark otherwise); moving aside. A reward whose optimum is the metric ranks
   ``yield`` last.
+* ``jitter`` — the chaos control: one constant random residual action at a gate of a few thousandths (the
+  lookahead's ``jitter`` candidate of seed 1, :func:`train.lookahead.fixed_actions`; J_ref at 0.003 of its
+  weight, which moves the ego by about a millimetre in a second). Paired with ``benchmark``, the share of
+  episodes whose overtake time it changes by more than 2 s (:func:`advantage`'s ``changed_over_2s``) is how far
+  single episodes of this world can tell what an action does.
 * ``policy`` — the deterministic policy (needs policy parameters).
 
 One compiled program scores every controller (the controller is a runtime index), so a table costs one
@@ -37,8 +42,11 @@ from jaxrace import references, scripted
 from jaxrace import track as track_lib
 from jaxrace.scripted import ScriptConfig
 
-CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "block", "yield", "policy")
-SCRIPTED = CONTROLLERS[:-1]
+CONTROLLERS = ("benchmark", "gate0", "zero", "hold_inside", "block", "yield", "jitter", "policy")
+SCRIPTED = CONTROLLERS[:6]
+JITTER_SEED = (
+    1  # the seed of the ``jitter`` controller's action (train.lookahead.LookaheadConfig.jitter_seed)
+)
 HELD_OUT_SEED = 20_261_218
 ENDS = ("overtaken", "collision", "collision_ego_fault", "off_track", "opp_off_track", "nan")
 
@@ -155,8 +163,18 @@ class Scorer:
             pol = policy()
             return pol.at[:, -1].set(0.0) if cfg.refs.gated else pol
 
+        def jitter():
+            if not (cfg.refs.gated and cfg.refs.mapping == "residual"):
+                return jnp.zeros((self.episodes, n), jnp.float32)
+            from train import lookahead
+
+            a = lookahead.fixed_actions(cfg, ("jitter",), lookahead.LookaheadConfig(jitter_seed=JITTER_SEED))[
+                0
+            ]
+            return jnp.broadcast_to(jnp.asarray(a, jnp.float32), (self.episodes, n))
+
         branches = {name: scripted(name) for name in SCRIPTED}
-        branches.update(gate0=gate0, policy=policy)
+        branches.update(gate0=gate0, jitter=jitter, policy=policy)
         return jax.lax.switch(ctrl, [branches[c] for c in CONTROLLERS])
 
     def _rollout(self, ctrl, params):
@@ -216,16 +234,22 @@ def summarize(per_episode: dict) -> dict:
 
 def advantage(policy: dict, base: dict, seed: int = 0) -> dict:
     """The paired comparison of two :meth:`Scorer.score` results over the same episodes: the ratio of mean
-    overtake times with its 95 % bootstrap interval, the mean difference [s], and the return difference."""
+    overtake times with its 95 % bootstrap interval, the mean difference [s], the return difference, the mean
+    absolute difference per episode [s] and the share of episodes whose overtake time differs by more than
+    2 s (``changed_over_2s``) with its 95 % Wilson interval."""
     from eval import stats
 
     num, den = policy["overtake_time_s"], base["overtake_time_s"]
     lo, hi = stats.bootstrap_ratio_ci(num, np.maximum(den, 1e-9), seed=seed)
+    changed = int(np.sum(np.abs(num - den) > 2.0))
     return {
         "ot_ratio": float(num.sum() / max(den.sum(), 1e-9)),
         "ot_ratio_ci95": [lo, hi],
         "ot_diff_s": float(np.mean(num - den)),
         "return_diff": float(np.mean(policy["return"] - base["return"])),
+        "ot_abs_diff_s": float(np.mean(np.abs(num - den))),
+        "changed_over_2s": changed / len(num),
+        "changed_over_2s_ci95": list(stats.wilson(changed, len(num))),
     }
 
 
@@ -277,6 +301,27 @@ def table(rows: dict, agreement: dict, gamma: float) -> str:
         f"- by discounted return: {', '.join(agreement['by_discounted_return'])}",
         f"- Kendall's tau between the two orders: {agreement['kendall_tau']:.2f}",
     ]
+    return "\n".join(lines) + "\n"
+
+
+def paired_table(paired: dict) -> str:
+    """The markdown table of each controller paired with ``benchmark`` over the same episodes (:func:`advantage`);
+    empty without pairs."""
+    if not paired:
+        return ""
+    lines = [
+        "",
+        "| paired with benchmark | overtake-time ratio [95 % CI] | mean diff. [s] | mean abs. diff. [s] | "
+        "episodes changed > 2 s [95 % CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for name, a in paired.items():
+        lo, hi = a["ot_ratio_ci95"]
+        clo, chi = a["changed_over_2s_ci95"]
+        lines.append(
+            f"| {name} | {a['ot_ratio']:.2f}x [{lo:.2f}, {hi:.2f}] | {a['ot_diff_s']:+.2f} | {a['ot_abs_diff_s']:.2f} | "
+            f"{100 * a['changed_over_2s']:.0f} % [{100 * clo:.0f}, {100 * chi:.0f}] |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -412,8 +457,14 @@ def main(argv=None) -> int:
             rows[n] = summarize(per[n])
             print(f"{n}: {json.dumps(rows[n])} ({time.time() - t1:.0f} s)", file=sys.stderr, flush=True)
         agreement = rank_agreement(rows)
+        paired = (
+            {n: advantage(per[n], per["benchmark"]) for n in names if n != "benchmark"}
+            if "benchmark" in per
+            else {}
+        )
         result = {
             "controllers": rows,
+            "paired_with_benchmark": paired,
             "per_episode": {n: {k: v.tolist() for k, v in d.items()} for n, d in per.items()},
             "rank_agreement": agreement,
             "episodes": args.episodes,
@@ -426,7 +477,7 @@ def main(argv=None) -> int:
             "env_overrides": list(args.env),
             "wall_s": round(time.time() - t0, 1),
         }
-        md = table(rows, agreement, args.discounting)
+        md = table(rows, agreement, args.discounting) + paired_table(paired)
         cli.atomic_write(args.out, json.dumps(result, indent=1) + "\n")
         cli.atomic_write(os.path.splitext(args.out)[0] + ".md", md)
         print(md)
