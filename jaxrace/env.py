@@ -511,6 +511,31 @@ class RaceEnv(brax_base.Env):
         x_e = self._place(track, k_pe, s_e, jnp.maximum(v_e, v_floor), cfg.ego_vehicle)
         x_o = self._place(track, k_po, s_o, jnp.maximum(v_o, v_floor), cfg.opp_vehicle)
 
+        race, obs = self._race_at(track, x_e, x_o)
+        zero = jnp.zeros((), jnp.float32)
+        return brax_base.State(
+            pipeline_state=None,
+            obs=obs,
+            reward=zero,
+            done=zero,
+            metrics={name: zero for name in METRIC_NAMES},
+            info={"race": race},
+        )
+
+    def place(self, state: brax_base.State, x_ego, x_opp) -> brax_base.State:
+        """``state`` (a reset state; its track stays) with the ego at ``x_ego`` and the opponent at ``x_opp``
+        (8,), every warm start as :meth:`reset` makes it for those states (the opponent's passing chains,
+        :attr:`RaceState.opp_alt`, included), the clock and the overtake counter at 0, the arc-length origin
+        at the ego and the observation rebuilt: an episode from given start states (jit-traceable)."""
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        race, obs = self._race_at(state.info["race"].track, f32(x_ego), f32(x_opp))
+        return state.replace(obs=obs, info={**state.info, "race": race})
+
+    def _race_at(self, track, x_e, x_o):
+        """The :class:`RaceState` of a fresh episode on ``track`` with the ego at ``x_e`` and the opponent at
+        ``x_o`` (every warm start, the opponent's passing chains included) and its observation (non-finite
+        entries zeroed)."""
+        cfg = self.cfg
         ego, fr_e = self._car(track, x_e, cfg.ego_mpc, cfg.ego_solver)
         opp, fr_o = self._car(track, x_o, cfg.opp_mpc, cfg.opp_solver)
         race = RaceState(
@@ -523,36 +548,7 @@ class RaceEnv(brax_base.Env):
             behind_steps=jnp.zeros((), jnp.int32),
         )
         obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
-        zero = jnp.zeros((), jnp.float32)
-        return brax_base.State(
-            pipeline_state=None,
-            obs=jnp.where(jnp.isfinite(obs), obs, 0.0),
-            reward=zero,
-            done=zero,
-            metrics={name: zero for name in METRIC_NAMES},
-            info={"race": race},
-        )
-
-    def place(self, state: brax_base.State, x_ego, x_opp) -> brax_base.State:
-        """``state`` (a reset state; its track stays) with the ego at ``x_ego`` and the opponent at ``x_opp``
-        (8,), every warm start as :meth:`reset` makes it for those states (the opponent's passing chains,
-        :attr:`RaceState.opp_alt`, included), the clock and the overtake counter at 0, the arc-length origin
-        at the ego and the observation rebuilt: an episode from given start states (jit-traceable)."""
-        cfg = self.cfg
-        race: RaceState = state.info["race"]
-        track = race.track
-        ego, fr_e = self._car(track, jnp.asarray(x_ego, jnp.float32), cfg.ego_mpc, cfg.ego_solver)
-        opp, fr_o = self._car(track, jnp.asarray(x_opp, jnp.float32), cfg.opp_mpc, cfg.opp_solver)
-        race = race.replace(
-            ego=ego,
-            opp=opp,
-            opp_alt=self._alt_chains(opp),
-            t=jnp.zeros((), jnp.int32),
-            s_origin=fr_e["s"],
-            behind_steps=jnp.zeros((), jnp.int32),
-        )
-        obs = observation.build(track, fr_e, fr_o, cfg.obs, race.s_origin)
-        return state.replace(obs=obs, info={**state.info, "race": race})
+        return race, jnp.where(jnp.isfinite(obs), obs, 0.0)
 
     # -- planning -------------------------------------------------------------------------------------------
     def _passing_slots(self) -> int:
