@@ -103,6 +103,9 @@ class MPCConfig:
         edge [m] (:func:`path_constraints`; 0: the body may touch the edge).
       edge_scale: length by which the boundary constraint is normalised [m]: its value is the violation in
         units of ``edge_scale`` (this sets its weight in the JAX solver's penalty and in the slacks' penalty).
+      avoid_smoothing: half-width ``delta`` of the band around the avoidance ellipse's edge over which
+        ``J_avoid``'s hinge ``max(0, z)^2`` (``z = 1 - e``) is replaced by its C2 blend :func:`smooth_hinge_sq`
+        (in units of ``e``; 0: the plain hinge).
     """
 
     horizon: int = 30
@@ -132,6 +135,7 @@ class MPCConfig:
     frame_step_factor: float = 1.5
     edge_clearance: float = 0.0
     edge_scale: float = 0.1
+    avoid_smoothing: float = 0.05
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -159,6 +163,8 @@ class MPCConfig:
                 f"MPCConfig.edge_clearance must be >= 0 m and edge_scale > 0 m, got {self.edge_clearance}, "
                 f"{self.edge_scale}"
             )
+        if not self.avoid_smoothing >= 0:
+            raise ValueError(f"MPCConfig.avoid_smoothing must be >= 0, got {self.avoid_smoothing}")
         for name in ("w_progress", "w_tube", "w_avoid", "w_smooth", "lambda_ref", "q_s", "q_d", "w_terminal"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MPCConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -239,18 +245,49 @@ def tube_violation(d, lin_k, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):
     return left, right
 
 
-def avoidance_residual(px, py, other_k, cfg: MPCConfig, xp):
-    """``max(0, 1 - e)`` with ``e = (a/A)^2 + (b/B)^2`` the elliptic distance in the other car's frame."""
+def smooth_hinge_sq(z, delta: float, xp):
+    """``h(z)``, the C2 blend of the squared hinge ``max(0, z)^2`` over ``|z| < delta``:
+
+    ``0`` for ``z <= -delta``, ``(z + delta)^3 / (6 delta)`` for ``|z| < delta``, ``z^2 + delta^2 / 3`` for
+    ``z >= delta``; ``delta = 0`` is the hinge itself. Its slope is the hinge's ``2 z`` beyond the band and
+    its curvature rises linearly from 0 to 2 across it, so a Newton model of the penalty changes
+    continuously where a plan crosses the edge instead of jumping by ``2`` (the hinge's is 0 outside, 2 inside).
+    """
+    if delta == 0:
+        r = xp.fmax(z, 0.0)
+        return r * r
+    t = xp.fmin(xp.fmax(z + delta, 0.0), 2.0 * delta)
+    return xp.where(z < delta, t * t * t / (6.0 * delta), z * z + delta * delta / 3.0)
+
+
+def smooth_hinge(z, delta: float, xp):
+    """The residual ``r >= 0`` with ``r^2 = smooth_hinge_sq(z, delta)`` (continuously differentiable):
+    ``max(0, z)`` for ``delta = 0``."""
+    if delta == 0:
+        return xp.fmax(z, 0.0)
+    t = xp.fmin(xp.fmax(z + delta, 0.0), 2.0 * delta)
+    return xp.where(z < delta, t**1.5 / math.sqrt(6.0 * delta), xp.sqrt(z * z + delta * delta / 3.0))
+
+
+def _ellipse_distance(px, py, other_k, cfg: MPCConfig, xp):
     ex, ey = px - other_k[0], py - other_k[1]
     c, s = xp.cos(other_k[2]), xp.sin(other_k[2])
     a = (ex * c + ey * s) / cfg.avoid_long
     b = (-ex * s + ey * c) / cfg.avoid_lat
-    return xp.fmax(1.0 - a * a - b * b, 0.0)
+    return a * a + b * b
+
+
+def avoidance_residual(px, py, other_k, cfg: MPCConfig, xp):
+    """``max(0, 1 - e)`` with ``e = (a/A)^2 + (b/B)^2`` the elliptic distance in the other car's frame
+    (:func:`smooth_hinge` of ``1 - e`` with ``cfg.avoid_smoothing``)."""
+    return smooth_hinge(1.0 - _ellipse_distance(px, py, other_k, cfg, xp), cfg.avoid_smoothing, xp)
 
 
 def avoidance_penalty(px, py, other_k, cfg: MPCConfig, xp):
-    """``a max(0, 1 - e)^2`` (:func:`avoidance_residual`) with ``a = other_k[3]`` the other car's activity."""
-    return other_k[3] * avoidance_residual(px, py, other_k, cfg, xp) ** 2
+    """``a max(0, 1 - e)^2`` (:func:`avoidance_residual` squared; :func:`smooth_hinge_sq` with
+    ``cfg.avoid_smoothing``) with ``a = other_k[3]`` the other car's activity."""
+    z = 1.0 - _ellipse_distance(px, py, other_k, cfg, xp)
+    return other_k[3] * smooth_hinge_sq(z, cfg.avoid_smoothing, xp)
 
 
 def input_cost(u_k, u_prev, vp: vehicle.VehicleParams, cfg: MPCConfig, xp):

@@ -218,9 +218,12 @@ def save(path: str, params, env_cfg, hidden_layer_sizes, training: dict | None =
 
 
 # Fields of MPCConfig that do not change what an action means: the search numerics of the track-frame
-# projection (the frames found are the same while the window covers the car). Every other field shapes the
-# problem that the reference points enter, so it is compared on load.
-MPC_NUMERICS = ("frame_window", "frame_step_factor")
+# projection (the frames found are the same while the window covers the car) and the smoothing of the
+# avoidance hinge (a C2 blend within a band of 0.05 of the ellipse's edge, about 7 cm across the other car and
+# 17 cm along it, that changes the penalty by at most w_avoid delta^2 / 3 so that the Newton solvers do not
+# cycle across the edge). Every other field shapes the problem that the reference points enter, so it is
+# compared on load.
+MPC_NUMERICS = ("frame_window", "frame_step_factor", "avoid_smoothing")
 # What a field added since a file was written meant when it was written: files without
 # ``refs.mapping`` were trained with the paper's mapping, files without ``reward.kind`` with its reward, files
 # without ``reward.opp_contact_penalty`` blamed the ego for every contact, files without
