@@ -32,7 +32,8 @@ coordinates by the osculating-circle approximation of :func:`local_frenet` (seco
 offset), smooth and cheap on every backend. ``J_prog = -w_progress (s_N - s_0)`` rewards arc-length progress;
 ``J_safe`` is the soft tube ``w_tube * max(0, |d| - d_lim)^2`` with ``d_lim`` the half-width less the body's
 half width and a margin; ``J_avoid`` is ``w_avoid * max(0, 1 - e)^2`` with ``e`` the normalised elliptic
-distance to the other car's predicted pose. ``J_input`` is ``u^T R u`` on inputs normalised by their bounds
+distance to the other car's predicted pose, its kink at the ellipse's edge blended to C2 over a band of
+``avoid_smoothing`` (:func:`smooth_hinge_sq`). ``J_input`` is ``u^T R u`` on inputs normalised by their bounds
 (Table I's R = diag(0.01, 0.01)), ``J_smooth`` penalises input changes.
 
 **J_ref (eq. (15)).** Reference points ``(X_i, Y_i)`` with tangent heading ``psi_i`` and weight ``w_i`` are
