@@ -136,6 +136,9 @@ LEGACY_VALUES = {
     ("refs", "gate_threshold"): 0.0,
     ("refs", "nominal"): "plan",
     ("refs", "decision_steps"): 1,
+    # records written before MPCConfig.avoid_smoothing existed had the plain hinge
+    ("ego_mpc", "avoid_smoothing"): 0.0,
+    ("opp_mpc", "avoid_smoothing"): 0.0,
 }
 
 

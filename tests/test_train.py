@@ -252,6 +252,25 @@ def test_out_dir_refusals_name_the_way_on(tmp_path, capsys):
     layout.check_resume_config(legacy, {**plan.record["config"], "init_from": ""}, run)
     with pytest.raises(cli.UsageError, match="--init_from '' vs 'x.npz'"):
         layout.check_resume_config(legacy, {**plan.record["config"], "init_from": "x.npz"}, run)
+    # A run recorded before the avoidance hinge's blend trained with the plain hinge: resumed with the blend it
+    # is refused, naming the field; with the plain hinge it resumes.
+    cfg = plan.record["config"]
+    old_env = {
+        **cfg["env"],
+        "ego_mpc": {k: v for k, v in cfg["env"]["ego_mpc"].items() if k != "avoid_smoothing"},
+    }
+    old_env["opp_mpc"] = {k: v for k, v in cfg["env"]["opp_mpc"].items() if k != "avoid_smoothing"}
+    before_blend = {**plan.record, "config": {**cfg, "env": old_env}}
+    with pytest.raises(cli.UsageError, match="--env.ego_mpc.avoid_smoothing 0.0 vs 0.05"):
+        layout.check_resume_config(before_blend, cfg, run)
+    plain = {
+        **cfg,
+        "env": {
+            **cfg["env"],
+            **{m: {**cfg["env"][m], "avoid_smoothing": 0.0} for m in ("ego_mpc", "opp_mpc")},
+        },
+    }
+    layout.check_resume_config(before_blend, plain, run)
     assert plan.mode == "resume" and plan.record["step"] == 256
     assert sorted(p.name for p in run.rglob("*")) == before  # nothing touched by any of it
     assert (foreign / "thesis.tex").read_text() == "precious"

@@ -250,7 +250,8 @@ def run(
 INIT_FROM_FIELDS = ("hidden_layer_sizes", "normalize_observations", "env.obs", "env.refs", "env.ego_mpc")
 # ... but for how long an action is held: the same offsets from the same observations, decided less often, so a
 # run may start a policy that decides every k steps from one that decided every step.
-INIT_FROM_FREE = ("env.refs.decision_steps",)
+# Nor do the ego MPC's numerics fields (jaxrace.policy.MPC_NUMERICS: the frame search, the avoidance hinge's blend).
+INIT_FROM_FREE = ("env.refs.decision_steps", *(f"env.ego_mpc.{f}" for f in policy_lib.MPC_NUMERICS))
 
 
 def check_init_from(cfg: config_lib.TrainConfig) -> None:
