@@ -746,7 +746,16 @@ def build_ocp(vp: vehicle.VehicleParams, cfg: mpc.MPCConfig, solver_opts: Solver
             for key in [k for k in o if k.startswith("warm_start")]:
                 del o[key]
             del o["mu_init"]  # a cold start: IPOPT's default barrier start
-        common = {"print_time": False, "error_on_fail": False, "ipopt": o, **solver_extra}
+        # calc_lam_p off: the multipliers of the parameters are never used, and their gradient (the Lagrangian's
+        # with respect to p) would be one more evaluation per solve, NaN where the other car is inactive (the
+        # avoidance residual's sqrt(w_avoid a) has an infinite slope at a = 0)
+        common = {
+            "print_time": False,
+            "error_on_fail": False,
+            "calc_lam_p": False,
+            "ipopt": o,
+            **solver_extra,
+        }
         if lib is not None:
             return ca.nlpsol(name, "ipopt", lib, {k: v for k, v in common.items() if k not in solver_extra})
         return ca.nlpsol(name, "ipopt", nlp, {**common, "expand": True})
