@@ -257,7 +257,7 @@ def smooth_hinge_sq(z, delta: float, xp):
     if delta == 0:
         r = xp.fmax(z, 0.0)
         return r * r
-    t = xp.fmin(xp.fmax(z + delta, 0.0), 2.0 * delta)
+    t = _into_band(z, delta, xp)
     return xp.where(z < delta, t * t * t / (6.0 * delta), z * z + delta * delta / 3.0)
 
 
@@ -266,8 +266,13 @@ def smooth_hinge(z, delta: float, xp):
     ``max(0, z)`` for ``delta = 0``."""
     if delta == 0:
         return xp.fmax(z, 0.0)
-    t = xp.fmin(xp.fmax(z + delta, 0.0), 2.0 * delta)
+    t = _into_band(z, delta, xp)
     return xp.where(z < delta, t**1.5 / math.sqrt(6.0 * delta), xp.sqrt(z * z + delta * delta / 3.0))
+
+
+def _into_band(z, delta: float, xp):
+    """``z + delta`` clamped to the blend's band ``[0, 2 delta]``."""
+    return xp.fmin(xp.fmax(z + delta, 0.0), 2.0 * delta)
 
 
 def _ellipse_distance(px, py, other_k, cfg: MPCConfig, xp):
