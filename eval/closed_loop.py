@@ -24,6 +24,7 @@ Progress ``s`` is unwrapped arc length measured from the ego's start (the oppone
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import math
 import time
@@ -232,6 +233,177 @@ def _unwrap_step(track, s_new, s_old):
     return float(track_lib.delta_s(track, jnp.asarray(s_new), jnp.asarray(s_old)))
 
 
+#: The per-state fields of a duel's record (T + 1 entries each).
+STATE_FIELDS = ("x_ego", "x_opp", "s_ego", "s_opp", "d_ego", "d_opp", "wl_ego", "wr_ego", "wl_opp", "wr_opp")
+
+#: The per-step fields of a duel's record (T entries each).
+STEP_FIELDS = (
+    "u_ego",
+    "u_opp",
+    "plan_ego",
+    "plan_opp",
+    "ref_xy",
+    "ref_sd",
+    "solve_ms_ego",
+    "solve_ms_opp",
+    "cpu_ms_ego",
+    "cpu_ms_opp",
+    "iters_ego",
+    "iters_opp",
+    "fallback_ego",
+    "fallback_opp",
+    "success_ego",
+    "success_opp",
+    "partial_ego",
+    "partial_opp",
+    "guided_failed_ego",
+    "status_ego",
+    "status_opp",
+    "opp_choice",
+)
+
+
+class Duel:
+    """One duel as a stepper: both cars, their MPC loops and the record so far.
+
+    :func:`run_duel` steps it ``SimConfig.steps`` times with one controller; a rollout search steps copies of it
+    (:meth:`fork`) with different controllers. Every step is the same sequence: the ego's controller gives its
+    points (from the ego MPC's shifted previous plan), the ego MPC solves against the opponent's constant-speed
+    prediction, the opponent's MPC solves against the ego's latest plan (1.0 s preview), both inputs drive the
+    plant for one interval.
+
+    Args:
+      cars: solvers and parameters (:func:`build_cars`).
+      start_s: the segment's start [m] (the ego's arc length; the opponent ``start.gap_m`` behind).
+    """
+
+    def __init__(
+        self, cars: Cars, start_s: float, sim: SimConfig = SimConfig(), start: StartConfig = StartConfig()
+    ):
+        sim.check(cars.cfg_ego, cars.cfg_opp)
+        self.cars, self.sim = cars, sim
+        track = cars.track
+        self.x_e, self.x_o = start_states(track, start_s, cars.vp_ego, cars.vp_opp, start)
+        self.ego = planner_lib.Planner(cars.ocp_ego, track)
+        self.opp = opponent_lib.Opponent(cars.ocp_opp, track, cars.opp_cfg)
+        self.u_e, self.u_o = np.zeros(2), np.zeros(2)
+        self.fr_e = frenet(track, self.x_e, start_s)
+        self.fr_o = frenet(track, self.x_o, start_s - start.gap_m)
+        self.s_e, self.s_o = 0.0, _unwrap_step(track, self.fr_o["s"], self.fr_e["s"])
+        self.t = 0
+        self.rec = {k: [] for k in STATE_FIELDS}
+        self.steprec = {k: [] for k in STEP_FIELDS}
+        self._record_state()
+
+    @property
+    def lead_m(self) -> float:
+        """The ego's lead ``s_ego - s_opp`` now [m] (unwrapped progress)."""
+        return self.s_e - self.s_o
+
+    def fork(self) -> Duel:
+        """An independent copy (positions, plans, warm starts, multipliers, the opponent's chains, the record)
+        that shares only what never changes: the compiled solvers, the track and the parameters."""
+        shared = (self.cars, self.cars.track, self.cars.ocp_ego, self.cars.ocp_opp, self.opp._passing_refs)
+        memo = {id(o): o for o in shared}
+        memo[id(self.opp._frenet)] = self.opp._frenet
+        return copy.deepcopy(self, memo)
+
+    def _record_state(self):
+        rec = self.rec
+        rec["x_ego"].append(self.x_e.copy())
+        rec["x_opp"].append(self.x_o.copy())
+        rec["s_ego"].append(self.s_e)
+        rec["s_opp"].append(self.s_o)
+        for tag, fr in (("ego", self.fr_e), ("opp", self.fr_o)):
+            rec[f"d_{tag}"].append(fr["d"])
+            rec[f"wl_{tag}"].append(fr["w_left"])
+            rec[f"wr_{tag}"].append(fr["w_right"])
+
+    def step(self, controller) -> None:
+        """One control interval with the ego's ``controller`` (an :mod:`eval.controllers` object)."""
+        cars, track, t = self.cars, self.cars.track, self.t
+        N = cars.cfg_ego.horizon
+        npts = cars.cfg_ego.num_refs
+        x_e, fr_e, fr_o, s_e = self.x_e, self.fr_e, self.fr_o, self.s_e
+        ref_cfg = getattr(controller, "ref_cfg", None)
+        two_stage = bool(ref_cfg is not None and ref_cfg.two_stage)
+        # --- ego: references, then its MPC against the opponent's constant-speed prediction ---
+        fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
+        other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
+        shown = {"ref_xy": np.full((npts, 2), np.nan), "ref_sd": np.full((npts, 2), np.nan)}
+        if hasattr(controller, "begin_step"):  # a policy that holds its action between decisions
+            controller.begin_step(t, fr_e, fr_o)
+
+        def points(plan):
+            refs = controller.references(x_e, fr_e, fr_o, plan)
+            if refs is None:
+                return None
+            shown["ref_xy"] = refs["ref"][:, :2]
+            shown["ref_sd"] = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
+            return refs["ref"], controller.lambda_ref
+
+        ego = self.ego
+        if two_stage:
+            # The benchmark first; the points are offsets from its solution (ReferenceConfig.nominal).
+            sol_e = ego.step(
+                x_e, self.u_e, other_e, np.zeros((npts, mpc.REF_DIM)), 0.0, guide=lambda X, s: points((X, s))
+            )
+        else:
+            g = points(ego.warm_plan(x_e))
+            ref, lambda_ref = g if g is not None else (np.zeros((npts, mpc.REF_DIM)), 0.0)
+            sol_e = ego.step(x_e, self.u_e, other_e, ref, lambda_ref)
+        # --- opponent: its MPC against the ego's latest plan (1.0 s preview) ---
+        other_o = np.asarray(
+            mpc.with_activity(
+                _preview(
+                    track,
+                    jnp.asarray(sol_e.X),
+                    horizon=cars.cfg_opp.horizon,
+                    dt=cars.cfg_opp.dt,
+                    preview_steps=self.opp.preview_steps,
+                )
+            )
+        )
+        sol_o, info = self.opp.step(self.x_o, self.u_o, other_o, s_e - self.s_o)
+        # --- plant ---
+        steprec = self.steprec
+        self.u_e, self.u_o = np.array(sol_e.U[0]), np.array(sol_o.U[0])
+        for tag, sol, u in (("ego", sol_e, self.u_e), ("opp", sol_o, self.u_o)):
+            steprec[f"u_{tag}"].append(u)
+            steprec[f"plan_{tag}"].append(np.array(sol.X[:, :2]))
+            steprec[f"solve_ms_{tag}"].append(sol.solve_ms)
+            steprec[f"cpu_ms_{tag}"].append(sol.cpu_ms)
+            steprec[f"iters_{tag}"].append(sol.iters)
+            steprec[f"fallback_{tag}"].append(sol.fallback)
+            steprec[f"success_{tag}"].append(sol.success)
+            steprec[f"partial_{tag}"].append(sol.partial)
+            steprec[f"status_{tag}"].append(sol.status)
+        steprec["guided_failed_ego"].append(sol_e.guided_failed)
+        steprec["ref_xy"].append(shown["ref_xy"])
+        steprec["ref_sd"].append(shown["ref_sd"])
+        steprec["opp_choice"].append(info["choice"])
+        self.x_e = plant_step(x_e, self.u_e, cars.vp_ego, self.sim)
+        self.x_o = plant_step(self.x_o, self.u_o, cars.vp_opp, self.sim)
+        fr_e_new = frenet(track, self.x_e, fr_e["s"])
+        fr_o_new = frenet(track, self.x_o, fr_o["s"])
+        self.s_e += _unwrap_step(track, fr_e_new["s"], fr_e["s"])
+        self.s_o += _unwrap_step(track, fr_o_new["s"], fr_o["s"])
+        self.fr_e, self.fr_o = fr_e_new, fr_o_new
+        self.t += 1
+        self._record_state()
+
+    def record(self) -> dict:
+        """The record so far, as :func:`run_duel` returns it (``T`` = the steps made)."""
+        T = self.t
+        out = {k: np.asarray(v) for k, v in self.rec.items()}
+        for k, v in self.steprec.items():
+            out[k] = list(v) if k.startswith("status") else np.asarray(v)
+        out["t"] = np.arange(T + 1) * self.sim.dt
+        out["init_ego"] = np.arange(T) == 0
+        out["init_opp"] = np.arange(T) == 0
+        return out
+
+
 def run_duel(
     cars: Cars,
     controller,
@@ -240,7 +412,7 @@ def run_duel(
     start: StartConfig = StartConfig(),
     progress=None,
 ) -> dict:
-    """Simulate one duel from segment start ``start_s`` [m].
+    """Simulate one duel from segment start ``start_s`` [m] (:class:`Duel`, ``sim.steps`` steps).
 
     Args:
       cars: solvers and parameters (:func:`build_cars`).
@@ -254,148 +426,12 @@ def run_duel(
       ``iters_*`` (T,), ``fallback_*``, ``success_*``, ``partial_*``, ``guided_failed_ego`` (T,) bool, ``init_*`` (T,) bool (the
       initialisation solve of step 0), ``opp_choice`` (T,) (0 follow, +-1 passing side), ``status_*`` lists.
     """
-    sim.check(cars.cfg_ego, cars.cfg_opp)
-    track = cars.track
-    T = sim.steps
-    N = cars.cfg_ego.horizon
-    npts = cars.cfg_ego.num_refs
-    x_e, x_o = start_states(track, start_s, cars.vp_ego, cars.vp_opp, start)
-    ego = planner_lib.Planner(cars.ocp_ego, track)
-    ref_cfg = getattr(controller, "ref_cfg", None)
-    two_stage = bool(ref_cfg is not None and ref_cfg.two_stage)
-    opp = opponent_lib.Opponent(cars.ocp_opp, track, cars.opp_cfg)
-    preview = opp.preview_steps
-    u_e, u_o = np.zeros(2), np.zeros(2)
-    fr_e, fr_o = frenet(track, x_e, start_s), frenet(track, x_o, start_s - start.gap_m)
-    s_e, s_o = 0.0, _unwrap_step(track, fr_o["s"], fr_e["s"])
-
-    rec = {
-        k: []
-        for k in (
-            "x_ego",
-            "x_opp",
-            "s_ego",
-            "s_opp",
-            "d_ego",
-            "d_opp",
-            "wl_ego",
-            "wr_ego",
-            "wl_opp",
-            "wr_opp",
-        )
-    }
-    steprec = {
-        k: []
-        for k in (
-            "u_ego",
-            "u_opp",
-            "plan_ego",
-            "plan_opp",
-            "ref_xy",
-            "ref_sd",
-            "solve_ms_ego",
-            "solve_ms_opp",
-            "cpu_ms_ego",
-            "cpu_ms_opp",
-            "iters_ego",
-            "iters_opp",
-            "fallback_ego",
-            "fallback_opp",
-            "success_ego",
-            "success_opp",
-            "partial_ego",
-            "partial_opp",
-            "guided_failed_ego",
-            "status_ego",
-            "status_opp",
-            "opp_choice",
-        )
-    }
-
-    def record_state():
-        rec["x_ego"].append(x_e.copy())
-        rec["x_opp"].append(x_o.copy())
-        rec["s_ego"].append(s_e)
-        rec["s_opp"].append(s_o)
-        for tag, fr in (("ego", fr_e), ("opp", fr_o)):
-            rec[f"d_{tag}"].append(fr["d"])
-            rec[f"wl_{tag}"].append(fr["w_left"])
-            rec[f"wr_{tag}"].append(fr["w_right"])
-
-    record_state()
-    for t in range(T):
-        # --- ego: references, then its MPC against the opponent's constant-speed prediction ---
-        fr_o_j = {k: jnp.asarray(v) for k, v in fr_o.items()}
-        other_e = np.asarray(mpc.with_activity(_predict(track, fr_o_j, horizon=N, dt=cars.cfg_ego.dt)))
-        shown = {"ref_xy": np.full((npts, 2), np.nan), "ref_sd": np.full((npts, 2), np.nan)}
-        if hasattr(controller, "begin_step"):  # a policy that holds its action between decisions
-            controller.begin_step(t, fr_e, fr_o)
-
-        def points(plan, x_e=x_e, fr_e=fr_e, fr_o=fr_o, s_e=s_e, shown=shown):
-            refs = controller.references(x_e, fr_e, fr_o, plan)
-            if refs is None:
-                return None
-            shown["ref_xy"] = refs["ref"][:, :2]
-            shown["ref_sd"] = np.stack([refs["s"] - fr_e["s"] + s_e, refs["d"]], axis=-1)
-            return refs["ref"], controller.lambda_ref
-
-        if two_stage:
-            # The benchmark first; the points are offsets from its solution (ReferenceConfig.nominal).
-            sol_e = ego.step(
-                x_e, u_e, other_e, np.zeros((npts, mpc.REF_DIM)), 0.0, guide=lambda X, s: points((X, s))
-            )
-        else:
-            g = points(ego.warm_plan(x_e))
-            ref, lambda_ref = g if g is not None else (np.zeros((npts, mpc.REF_DIM)), 0.0)
-            sol_e = ego.step(x_e, u_e, other_e, ref, lambda_ref)
-        ref_xy, ref_sd = shown["ref_xy"], shown["ref_sd"]
-        # --- opponent: its MPC against the ego's latest plan (1.0 s preview) ---
-        other_o = np.asarray(
-            mpc.with_activity(
-                _preview(
-                    track,
-                    jnp.asarray(sol_e.X),
-                    horizon=cars.cfg_opp.horizon,
-                    dt=cars.cfg_opp.dt,
-                    preview_steps=preview,
-                )
-            )
-        )
-        sol_o, info = opp.step(x_o, u_o, other_o, s_e - s_o)
-        # --- plant ---
-        u_e, u_o = np.array(sol_e.U[0]), np.array(sol_o.U[0])
-        for tag, sol, u in (("ego", sol_e, u_e), ("opp", sol_o, u_o)):
-            steprec[f"u_{tag}"].append(u)
-            steprec[f"plan_{tag}"].append(np.array(sol.X[:, :2]))
-            steprec[f"solve_ms_{tag}"].append(sol.solve_ms)
-            steprec[f"cpu_ms_{tag}"].append(sol.cpu_ms)
-            steprec[f"iters_{tag}"].append(sol.iters)
-            steprec[f"fallback_{tag}"].append(sol.fallback)
-            steprec[f"success_{tag}"].append(sol.success)
-            steprec[f"partial_{tag}"].append(sol.partial)
-            steprec[f"status_{tag}"].append(sol.status)
-        steprec["guided_failed_ego"].append(sol_e.guided_failed)
-        steprec["ref_xy"].append(ref_xy)
-        steprec["ref_sd"].append(ref_sd)
-        steprec["opp_choice"].append(info["choice"])
-        x_e = plant_step(x_e, u_e, cars.vp_ego, sim)
-        x_o = plant_step(x_o, u_o, cars.vp_opp, sim)
-        fr_e_new = frenet(track, x_e, fr_e["s"])
-        fr_o_new = frenet(track, x_o, fr_o["s"])
-        s_e += _unwrap_step(track, fr_e_new["s"], fr_e["s"])
-        s_o += _unwrap_step(track, fr_o_new["s"], fr_o["s"])
-        fr_e, fr_o = fr_e_new, fr_o_new
-        record_state()
+    duel = Duel(cars, start_s, sim, start)
+    for t in range(sim.steps):
+        duel.step(controller)
         if progress is not None:
             progress(t)
-
-    out = {k: np.asarray(v) for k, v in rec.items()}
-    for k, v in steprec.items():
-        out[k] = list(v) if k.startswith("status") else np.asarray(v)
-    out["t"] = np.arange(T + 1) * sim.dt
-    out["init_ego"] = np.arange(T) == 0
-    out["init_opp"] = np.arange(T) == 0
-    return out
+    return duel.record()
 
 
 def summarize(record: dict, cars: Cars, sim: SimConfig, mcfg: metrics.MetricConfig | None = None) -> dict:

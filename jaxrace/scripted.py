@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrace import mpc, references, vehicle
 from jaxrace import track as track_lib
@@ -111,3 +112,68 @@ def actions(
         "yield": jnp.concatenate([jnp.full(npts, scfg.yield_brake), lateral(aside), jnp.ones(1)]),
     }
     return {k: v.astype(jnp.float32) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------------------------------------
+# The candidates of a rollout lookahead (:mod:`train.lookahead` in the training world, :mod:`eval.lookahead`
+# with the exact MPC): constant actions, scripted strategies, random "jitter" offsets at a tiny gate, and the
+# policy's own action.
+# --------------------------------------------------------------------------------------------------------
+
+# Candidate kinds: a constant residual action, or a scripted strategy recomputed every step.
+FIXED = {
+    # name: (ds, dd, g_raw) of every point; ds, dd in [-1, 1] (ReferenceConfig.accel_max / dd_max units)
+    "benchmark": (0.0, 0.0, 0.0),
+    "zero": (0.0, 0.0, 1.0),
+    "left": (0.0, 0.5, 1.0),
+    "right": (0.0, -0.5, 1.0),
+    "brake": (-0.3, 0.0, 1.0),
+    "push": (0.3, 0.0, 1.0),
+}
+LOOKAHEAD_SCRIPTED = ("block", "hold_inside")
+CANDIDATES = (*FIXED, *LOOKAHEAD_SCRIPTED, "jitter", "policy")
+DEFAULT_SET = ("benchmark", "block", "hold_inside", "left", "right", "brake", "push", "zero")
+
+
+def candidate_names(spec: str) -> tuple[str, ...]:
+    """The candidate list of ``spec``: comma-separated names of :data:`CANDIDATES`, ``default``
+    (:data:`DEFAULT_SET`) or ``jitterN`` (the benchmark and N jitter candidates); ``benchmark`` is put first.
+    Raises ``ValueError`` naming the unknown entry."""
+    spec = spec.strip()
+    if spec == "default":
+        return DEFAULT_SET
+    if spec.startswith("jitter") and spec[6:].isdigit():
+        n = int(spec[6:])
+        if n < 1:
+            raise ValueError(f"candidates {spec!r}: expected jitterN with N >= 1")
+        return ("benchmark",) + ("jitter",) * n
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    bad = [n for n in names if n not in CANDIDATES]
+    if bad or not names:
+        raise ValueError(
+            f"candidates {spec!r}: unknown {bad}; expected 'default', 'jitterN' or names of {', '.join(CANDIDATES)}"
+        )
+    rest = [n for n in names if n != "benchmark"]
+    return ("benchmark", *rest)
+
+
+def candidate_actions(mcfg, rcfg, names, jitter_gate: float = 0.003, jitter_seed: int = 0) -> np.ndarray:
+    """The constant actions (K, A) of candidate ``names`` for the ego MPC ``mcfg`` and the mapping ``rcfg``
+    (zeros for the scripted ones and the policy, filled per step): :data:`FIXED`'s offsets, and for every
+    ``jitter`` entry its own random offsets (drawn in order from ``jitter_seed``) at gate ``jitter_gate`` (J_ref
+    at that fraction of its weight). Needs the gated residual mapping (``ValueError`` otherwise)."""
+    if not (rcfg.mapping == "residual" and rcfg.gated):
+        raise ValueError(f"the lookahead needs the gated residual mapping, got mapping={rcfg.mapping!r}")
+    npts = mcfg.num_refs
+    n = references.action_dim(mcfg, rcfg)
+    rng = np.random.default_rng(jitter_seed)
+    tau = rcfg.gate_threshold
+    out = np.zeros((len(names), n), np.float32)
+    for i, name in enumerate(names):
+        if name in FIXED:
+            ds, dd, g = FIXED[name]
+            out[i, :npts], out[i, npts : 2 * npts], out[i, -1] = ds, dd, g
+        elif name == "jitter":
+            out[i, : 2 * npts] = rng.uniform(-1.0, 1.0, 2 * npts)
+            out[i, -1] = tau + jitter_gate * (1.0 - tau)
+    return out

@@ -44,45 +44,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace import references
+from jaxrace import references, scripted
 from jaxrace import track as track_lib
 from train import score as score_lib
 
-# Candidate kinds: a constant residual action, or a scripted strategy recomputed every step.
-FIXED = {
-    # name: (ds, dd, g_raw) of every point; ds, dd in [-1, 1] (ReferenceConfig.accel_max / dd_max units)
-    "benchmark": (0.0, 0.0, 0.0),
-    "zero": (0.0, 0.0, 1.0),
-    "left": (0.0, 0.5, 1.0),
-    "right": (0.0, -0.5, 1.0),
-    "brake": (-0.3, 0.0, 1.0),
-    "push": (0.3, 0.0, 1.0),
-}
-SCRIPTED = ("block", "hold_inside")
-CANDIDATES = (*FIXED, *SCRIPTED, "jitter", "policy")
-DEFAULT_SET = ("benchmark", "block", "hold_inside", "left", "right", "brake", "push", "zero")
-
-
-def candidate_names(spec: str) -> tuple[str, ...]:
-    """The candidate list of ``spec``: comma-separated names of :data:`CANDIDATES`, ``default``
-    (:data:`DEFAULT_SET`) or ``jitterN`` (the benchmark and N jitter candidates); ``benchmark`` is put first.
-    Raises ``ValueError`` naming the unknown entry."""
-    spec = spec.strip()
-    if spec == "default":
-        return DEFAULT_SET
-    if spec.startswith("jitter") and spec[6:].isdigit():
-        n = int(spec[6:])
-        if n < 1:
-            raise ValueError(f"candidates {spec!r}: expected jitterN with N >= 1")
-        return ("benchmark",) + ("jitter",) * n
-    names = [n.strip() for n in spec.split(",") if n.strip()]
-    bad = [n for n in names if n not in CANDIDATES]
-    if bad or not names:
-        raise ValueError(
-            f"candidates {spec!r}: unknown {bad}; expected 'default', 'jitterN' or names of {', '.join(CANDIDATES)}"
-        )
-    rest = [n for n in names if n != "benchmark"]
-    return ("benchmark", *rest)
+# The candidates (one definition with eval's lookahead, :mod:`eval.lookahead`).
+FIXED = scripted.FIXED
+SCRIPTED = scripted.LOOKAHEAD_SCRIPTED
+CANDIDATES = scripted.CANDIDATES
+DEFAULT_SET = scripted.DEFAULT_SET
+candidate_names = scripted.candidate_names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,24 +89,14 @@ class LookaheadConfig:
 
 
 def fixed_actions(env_cfg, names, cfg: LookaheadConfig) -> np.ndarray:
-    """The constant actions (K, A) of ``names`` (zeros for the scripted ones, filled per step). Needs the gated
-    residual mapping (``ValueError`` otherwise)."""
-    rcfg, mcfg = env_cfg.refs, env_cfg.ego_mpc
-    if not (rcfg.mapping == "residual" and rcfg.gated):
-        raise ValueError(f"the lookahead needs the gated residual mapping, got mapping={rcfg.mapping!r}")
-    npts = mcfg.num_refs
-    n = references.action_dim(mcfg, rcfg)
-    rng = np.random.default_rng(cfg.jitter_seed)
-    tau = rcfg.gate_threshold
-    out = np.zeros((len(names), n), np.float32)
-    for i, name in enumerate(names):
-        if name in FIXED:
-            ds, dd, g = FIXED[name]
-            out[i, :npts], out[i, npts : 2 * npts], out[i, -1] = ds, dd, g
-        elif name == "jitter":
-            out[i, : 2 * npts] = rng.uniform(-1.0, 1.0, 2 * npts)
-            out[i, -1] = tau + cfg.jitter_gate * (1.0 - tau)
-    return out
+    """The constant actions (K, A) of ``names`` (zeros for the scripted ones, filled per step) in the training
+    env ``env_cfg``'s mapping (:func:`candidate_actions`)."""
+    return candidate_actions(env_cfg.ego_mpc, env_cfg.refs, names, cfg)
+
+
+def candidate_actions(mcfg, rcfg, names, cfg: LookaheadConfig) -> np.ndarray:
+    """:func:`jaxrace.scripted.candidate_actions` with ``cfg``'s jitter gate and seed."""
+    return scripted.candidate_actions(mcfg, rcfg, names, cfg.jitter_gate, cfg.jitter_seed)
 
 
 class Lookahead:
