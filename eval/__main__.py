@@ -41,9 +41,9 @@ class EvalArgs:
     Attributes:
       segments: segment ids to run, e.g. ``1-9`` or ``5,6,7`` or ``1-3,8``, or ``all`` (every segment of
         the track).
-      controllers: comma-separated controllers (benchmark, proposed, zero, hold_inside, gate0, block, yield),
-        or ``all``: benchmark, proposed, zero and hold_inside where available (proposed and gate0 need a
-        policy file).
+      controllers: comma-separated controllers (benchmark, proposed, zero, hold_inside, gate0, block,
+        slow_inside, yield), or ``all``: benchmark, proposed, zero and hold_inside where available (proposed
+        and gate0 need a policy file).
       duration: simulated seconds per run [s].
       track: a shipped circuit's name (tracks/<name>.csv) or the path of a TUMFTM CSV; its segments come
         from <name>_segments.csv beside it or, without one, from the curvature rule of jaxrace.segments.

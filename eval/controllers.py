@@ -12,9 +12,10 @@
 * ``hold_inside`` — a hand-written heuristic policy (not learned): every reference point sits on the inside
   line of the next corner at the nominal pace, mapped through the paper's mapping. It shows what J_ref does
   with a plausible but naive strategy; it is never reported as ``proposed``.
-* ``block``, ``yield`` — the scripted strategies of :mod:`jaxrace.scripted` (the same functions the training
-  world scores them with, :mod:`train.score`) through the residual mapping: cover the opponent's line while it
-  is close behind, or move aside. They show what a hand-written defence achieves against eval's opponent.
+* ``block``, ``slow_inside``, ``yield`` — the scripted strategies of :mod:`jaxrace.scripted` (the same
+  functions the training world scores them with, :mod:`train.score`) through the residual mapping: cover the
+  opponent's line while it is close behind, hold the inside and brake early while it is close behind, or move
+  aside. They show what a hand-written defence achieves against eval's opponent.
 
 Each controller has ``references(x_ego, fr_ego, fr_opp, plan) -> dict(ref (N_p, 5), s (N_p,), d (N_p,)) or
 None`` (``plan``: the ego MPC's shifted previous plan ``(X (N+1, 8), s (N+1,))``) and a ``lambda_ref``;
@@ -286,6 +287,6 @@ def make(name: str, track, vp, cfg: mpc.MPCConfig, policy_path: str = DEFAULT_PO
         return Proposed(track, vp, cfg, policy_path, s_origin)
     if name == "gate0":
         return Proposed(track, vp, cfg, policy_path, s_origin, force_gate=0.0)
-    if name in ("block", "yield"):
+    if name in ("block", "slow_inside", "yield"):
         return Scripted(name, track, vp, cfg)
     raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")

@@ -252,6 +252,15 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--every", type=int, default=LookaheadConfig.every, help="steps a candidate is played")
     p.add_argument("--horizon", type=int, default=LookaheadConfig.horizon, help="steps of a branch")
+    p.add_argument(
+        "--lead-value", type=float, default=LookaheadConfig.lead_value, help="value of a metre of lead [s/m]"
+    )
+    p.add_argument(
+        "--contact-penalty-s",
+        type=float,
+        default=LookaheadConfig.contact_penalty_s,
+        help="value lost per contact state [s]",
+    )
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run [s]")
     p.add_argument("--track", default="thunderhill_west", help="a shipped circuit's name")
     p.add_argument("--policy", default=None, help="policy file (its mapping; the 'policy' candidate)")
@@ -289,7 +298,12 @@ def main(argv=None) -> int:
     ns = parser().parse_args(argv)
     try:
         sets = _sets(ns.sets)
-        lcfg = LookaheadConfig(every=ns.every, horizon=ns.horizon)
+        lcfg = LookaheadConfig(
+            every=ns.every,
+            horizon=ns.horizon,
+            lead_value=ns.lead_value,
+            contact_penalty_s=ns.contact_penalty_s,
+        )
         if ns.starts < 1 or ns.workers < 1 or ns.duration <= 0 or ns.solve_limit_ms <= 0:
             raise cli.UsageError(
                 f"--starts {ns.starts}, --workers {ns.workers}, --duration {ns.duration}, --solve-limit-ms "
@@ -396,7 +410,8 @@ def _table(summary: dict) -> str:
     lines = [
         f"# Rollout lookahead with the exact MPC ({summary['track']}, segments {summary['segments']}, "
         f"{summary['starts']} start(s), every {summary['lookahead']['every']} / horizon "
-        f"{summary['lookahead']['horizon']} steps, solve bound {summary['solve_limit_ms']:g} ms)",
+        f"{summary['lookahead']['horizon']} steps, lead value {summary['lookahead']['lead_value']:g} s/m, solve bound "
+        f"{summary['solve_limit_ms']:g} ms)",
         "",
         "| set | runs | overtake time [s] | benchmark [s] | ratio, all runs [95 %] | ratio, benchmark overtaken "
         "| runs with contact | off-track states | chosen |",

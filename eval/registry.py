@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 #: The ego's controllers (:mod:`eval.controllers`), in report order.
-CONTROLLERS = ("benchmark", "proposed", "zero", "hold_inside", "gate0", "block", "yield")
+CONTROLLERS = ("benchmark", "proposed", "zero", "hold_inside", "gate0", "block", "slow_inside", "yield")
 
 #: What ``--controllers all`` runs: every controller but ``gate0``, which repeats ``benchmark`` by design, and
-#: the scripted ``block`` and ``yield`` (run them by name).
+#: the scripted ``block``, ``slow_inside`` and ``yield`` (run them by name).
 DEFAULT_CONTROLLERS = ("benchmark", "proposed", "zero", "hold_inside")
 
 #: Controllers that run the policy file.

@@ -10,6 +10,10 @@ states, vmappable over lanes.
 * ``block`` — while the opponent is behind and within ``block_range_m``, every point on the opponent's lateral
   offset (inside the usable width) and ``block_brake`` of the longitudinal range behind the plan; otherwise the
   gate is closed (the benchmark's problem).
+* ``slow_inside`` — while the opponent is behind and within ``block_range_m``, every point on ``hold_inside``'s
+  inside line and ``entry_brake`` of the longitudinal range behind the plan: the paper's qualitative finding
+  (Sec. V-C: the policy "holds the inside" and "reduces entry speed ... forcing the opponent to decelerate");
+  otherwise the gate is closed.
 * ``yield`` — the points move to the side away from the opponent, ``yield_brake`` behind the plan: a car that
   lets the attacker by. A reward whose optimum is the metric ranks it last.
 """
@@ -24,7 +28,7 @@ import numpy as np
 from jaxrace import mpc, references, vehicle
 from jaxrace import track as track_lib
 
-STRATEGIES = ("zero", "hold_inside", "block", "yield")
+STRATEGIES = ("zero", "hold_inside", "block", "slow_inside", "yield")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +42,7 @@ class ScriptConfig:
       block_range_m: ``block`` covers the opponent's line while it is behind by less than this [m].
       block_brake: ``block``'s longitudinal action while it covers (a fraction of
         ``ReferenceConfig.accel_max`` behind the plan; 0 keeps the plan's pace) [-].
+      entry_brake: ``slow_inside``'s longitudinal action [-].
       yield_brake: ``yield``'s longitudinal action [-].
     """
 
@@ -46,6 +51,7 @@ class ScriptConfig:
     inside_fraction: float = 0.8
     block_range_m: float = 30.0
     block_brake: float = 0.0
+    entry_brake: float = -0.3
     yield_brake: float = -0.25
 
     def __post_init__(self):
@@ -54,7 +60,7 @@ class ScriptConfig:
                 raise ValueError(f"ScriptConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.inside_fraction <= 1.0:
             raise ValueError(f"ScriptConfig.inside_fraction must be in [0, 1], got {self.inside_fraction}")
-        for name in ("block_brake", "yield_brake"):
+        for name in ("block_brake", "entry_brake", "yield_brake"):
             if not -1.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ScriptConfig.{name} must be in [-1, 1], got {getattr(self, name)}")
 
@@ -109,6 +115,7 @@ def actions(
         "zero": jnp.concatenate([zeros, zeros, jnp.ones(1)]),
         "hold_inside": jnp.concatenate([zeros, lateral(inside), jnp.ones(1)]),
         "block": jnp.concatenate([jnp.full(npts, scfg.block_brake), lateral(cover), near[None]]),
+        "slow_inside": jnp.concatenate([jnp.full(npts, scfg.entry_brake), lateral(inside), near[None]]),
         "yield": jnp.concatenate([jnp.full(npts, scfg.yield_brake), lateral(aside), jnp.ones(1)]),
     }
     return {k: v.astype(jnp.float32) for k, v in out.items()}
@@ -130,7 +137,7 @@ FIXED = {
     "brake": (-0.3, 0.0, 1.0),
     "push": (0.3, 0.0, 1.0),
 }
-LOOKAHEAD_SCRIPTED = ("block", "hold_inside")
+LOOKAHEAD_SCRIPTED = ("block", "hold_inside", "slow_inside")
 CANDIDATES = (*FIXED, *LOOKAHEAD_SCRIPTED, "jitter", "policy")
 DEFAULT_SET = ("benchmark", "block", "hold_inside", "left", "right", "brake", "push", "zero")
 

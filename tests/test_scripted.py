@@ -104,3 +104,19 @@ def test_eval_block_controller_gives_the_same_points_or_the_benchmark():
     np.testing.assert_allclose(out["ref"], want["ref"], atol=1e-6)
     assert ctrl.lambda_ref == CFG.lambda_ref
     assert ctrl.references(None, fe, {"s": 60.0, "d": -2.5, "v_s": 20.0}, (X, s_plan)) is None
+
+
+def test_slow_inside_brakes_on_the_inside_line_only_while_the_opponent_is_close_behind():
+    # On a straight the inside line is the plan's own offset; the points lie entry_brake behind its pace.
+    a, out = _points("slow_inside", s_o=90.0, d_o=-2.0, d_e=1.0)
+    assert float(out["g"]) == 1.0
+    np.testing.assert_allclose(out["d"], 1.0, atol=1e-4)
+    brake = scripted.ScriptConfig().entry_brake
+    np.testing.assert_allclose(
+        out["s"] - (100.0 + 20.0 * T), brake * 0.5 * RESIDUAL.accel_max * T**2, atol=1e-3
+    )
+    for s_o in (60.0, 110.0):  # 40 m behind, or ahead: the benchmark's problem
+        a, out = _points("slow_inside", s_o=s_o, d_o=-2.0)
+        assert float(out["g"]) == 0.0 and a[-1] == 0.0
+    with pytest.raises(ValueError, match="entry_brake"):
+        scripted.ScriptConfig(entry_brake=1.5)
