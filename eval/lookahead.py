@@ -57,40 +57,26 @@ TOOL = "eval.lookahead"
 
 
 @dataclasses.dataclass(frozen=True)
-class LookaheadConfig:
-    """The search's constants.
+class LookaheadConfig(scripted.LookaheadConfig):
+    """The search's constants: :class:`jaxrace.scripted.LookaheadConfig`'s (``every``, ``horizon``,
+    ``lead_value``, ``jitter_gate``, ``jitter_seed``; a shorter default horizon, eval's steps being costly) and the
+    penalties of a branch's value.
 
     Attributes:
-      every: control steps between decisions; a candidate is played this long [steps].
-      horizon: control steps of a branch (the candidate, then the benchmark) [steps]; >= ``every``.
-      lead_value: value of a metre of the ego's lead at a branch's end [s/m].
       contact_penalty_s: value lost per state of a branch with the two bodies in contact
         (:func:`jaxrace.metrics.body_overlap`) [s].
       off_track_penalty_s: value lost per state of a branch with the ego off the track [s].
-      jitter_gate: the gate of the ``jitter`` candidates (J_ref's weight, a fraction of its full value).
-      jitter_seed: seed of the ``jitter`` candidates' random offsets.
     """
 
-    every: int = 10
     horizon: int = 20
-    lead_value: float = 0.5
     contact_penalty_s: float = 20.0
     off_track_penalty_s: float = 1.0
-    jitter_gate: float = 0.003
-    jitter_seed: int = 0
 
     def __post_init__(self):
-        if self.every < 1:
-            raise ValueError(f"LookaheadConfig.every must be >= 1 step, got {self.every}")
-        if self.horizon < self.every:
-            raise ValueError(
-                f"LookaheadConfig.horizon ({self.horizon}) must be >= every ({self.every}) steps"
-            )
-        for name in ("lead_value", "contact_penalty_s", "off_track_penalty_s"):
+        super().__post_init__()
+        for name in ("contact_penalty_s", "off_track_penalty_s"):
             if getattr(self, name) < 0:
-                raise ValueError(f"LookaheadConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 < self.jitter_gate <= 1.0:
-            raise ValueError(f"LookaheadConfig.jitter_gate must be in (0, 1], got {self.jitter_gate}")
+                raise ValueError(f"LookaheadConfig.{name} must be >= 0 s, got {getattr(self, name)}")
 
 
 def make_candidates(

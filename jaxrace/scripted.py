@@ -142,6 +142,38 @@ CANDIDATES = (*FIXED, *LOOKAHEAD_SCRIPTED, "jitter", "policy")
 DEFAULT_SET = ("benchmark", "block", "hold_inside", "left", "right", "brake", "push", "zero")
 
 
+@dataclasses.dataclass(frozen=True)
+class LookaheadConfig:
+    """A rollout lookahead's constants (:mod:`train.lookahead`; :mod:`eval.lookahead` adds its penalties).
+
+    Attributes:
+      every: control steps between decisions; a candidate is played this long [steps].
+      horizon: control steps of a branch (the candidate, then the benchmark) [steps]; >= ``every``.
+      lead_value: value of a metre of the ego's lead at a branch's end [s/m] (0.5: a metre is worth the half
+        second it buys at a closing speed of 2 m/s).
+      jitter_gate: the gate of the ``jitter`` candidates (J_ref's weight, a fraction of its full value).
+      jitter_seed: seed of the ``jitter`` candidates' random offsets.
+    """
+
+    every: int = 10
+    horizon: int = 30
+    lead_value: float = 0.5
+    jitter_gate: float = 0.003
+    jitter_seed: int = 0
+
+    def __post_init__(self):
+        if self.every < 1:
+            raise ValueError(f"LookaheadConfig.every must be >= 1 step, got {self.every}")
+        if self.horizon < self.every:
+            raise ValueError(
+                f"LookaheadConfig.horizon ({self.horizon}) must be >= every ({self.every}) steps"
+            )
+        if self.lead_value < 0:
+            raise ValueError(f"LookaheadConfig.lead_value must be >= 0 s/m, got {self.lead_value}")
+        if not 0.0 < self.jitter_gate <= 1.0:
+            raise ValueError(f"LookaheadConfig.jitter_gate must be in (0, 1], got {self.jitter_gate}")
+
+
 def candidate_names(spec: str) -> tuple[str, ...]:
     """The candidate list of ``spec``: comma-separated names of :data:`CANDIDATES`, ``default``
     (:data:`DEFAULT_SET`) or ``jitterN`` (the benchmark and N jitter candidates); ``benchmark`` is put first.

@@ -31,6 +31,7 @@ def _same(a: dict, b: dict, keys=("x_ego", "x_opp", "s_ego", "s_opp", "u_ego", "
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_one_candidate_is_the_benchmarks_duel_and_forks_share_nothing(world):
     cars, start_s = world
     sim = closed_loop.SimConfig(duration_s=0.4)

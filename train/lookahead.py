@@ -56,36 +56,8 @@ DEFAULT_SET = scripted.DEFAULT_SET
 candidate_names = scripted.candidate_names
 
 
-@dataclasses.dataclass(frozen=True)
-class LookaheadConfig:
-    """The lookahead's constants.
-
-    Attributes:
-      every: control steps between decisions; a candidate is played this long [steps].
-      horizon: control steps of a branch (the candidate, then the benchmark) [steps]; >= ``every``.
-      lead_value: value of a metre of the ego's lead at a branch's end [s/m] (0.5: a metre is worth the half
-        second it buys at a closing speed of 2 m/s).
-      jitter_gate: the gate of the ``jitter`` candidates (J_ref's weight, a fraction of its full value).
-      jitter_seed: seed of the ``jitter`` candidates' random offsets.
-    """
-
-    every: int = 10
-    horizon: int = 30
-    lead_value: float = 0.5
-    jitter_gate: float = 0.003
-    jitter_seed: int = 0
-
-    def __post_init__(self):
-        if self.every < 1:
-            raise ValueError(f"LookaheadConfig.every must be >= 1 step, got {self.every}")
-        if self.horizon < self.every:
-            raise ValueError(
-                f"LookaheadConfig.horizon ({self.horizon}) must be >= every ({self.every}) steps"
-            )
-        if self.lead_value < 0:
-            raise ValueError(f"LookaheadConfig.lead_value must be >= 0 s/m, got {self.lead_value}")
-        if not 0.0 < self.jitter_gate <= 1.0:
-            raise ValueError(f"LookaheadConfig.jitter_gate must be in (0, 1], got {self.jitter_gate}")
+#: The search's constants (one definition with eval's lookahead, which adds its penalties).
+LookaheadConfig = scripted.LookaheadConfig
 
 
 def fixed_actions(env_cfg, names, cfg: LookaheadConfig) -> np.ndarray:
@@ -115,13 +87,14 @@ class Lookahead:
         self,
         env,
         names,
-        cfg: LookaheadConfig = LookaheadConfig(),
+        cfg: LookaheadConfig | None = None,
         episodes: int = 32,
         discounting: float = 0.995,
         seed=score_lib.HELD_OUT_SEED,
         policy_act=None,
     ):
         names = tuple(names)
+        cfg = cfg or LookaheadConfig()
         if not names or names[0] != "benchmark":
             raise ValueError(f"the candidates must start with 'benchmark', got {names}")
         if "policy" in names and policy_act is None:
