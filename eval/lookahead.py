@@ -31,7 +31,8 @@ mapping's references do not defend against eval's opponent whatever the learner.
 
 Outputs (``--out``): ``results.json`` (every run: overtake time, contacts, off-track states, the candidates
 chosen, every decision's branch values), ``decisions.csv``, ``table.md`` (per set: mean overtake time, the
-ratio to the benchmark over the same starts with its 95 % bootstrap interval, contacts, choices).
+ratio to the benchmark over the same starts with its 95 % bootstrap interval, contacts, choices) and
+``overtake_times.png`` (every run's overtake time by segment, the benchmark's beside each set's).
 """
 
 from __future__ import annotations
@@ -370,6 +371,7 @@ def _main(ns, sets: dict, lcfg: LookaheadConfig, out: Path) -> int:
         "segments": seg_ids,
         "starts": ns.starts,
         "solve_limit_ms": ns.solve_limit_ms,
+        "duration_s": ns.duration,
         "lookahead": dataclasses.asdict(lcfg),
         "sets": {k: list(v) for k, v in sets.items()},
         "policy": policy,
@@ -443,6 +445,8 @@ def _write(out: Path, summary: dict) -> None:
         (tmp / "results.json").write_text(json.dumps(summary, indent=1, default=float))
         (tmp / "decisions.csv").write_text(buf.getvalue())
         (tmp / "table.md").write_text(_table(summary))
+        kinds = list(dict.fromkeys(r["controller"] for r in summary["runs"]))
+        report.plot_overtake_scatter(tmp / "overtake_times.png", summary["runs"], kinds, summary["duration_s"])
 
 
 if __name__ == "__main__":
