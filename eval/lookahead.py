@@ -446,7 +446,9 @@ def _write(out: Path, summary: dict) -> None:
         (tmp / "decisions.csv").write_text(buf.getvalue())
         (tmp / "table.md").write_text(_table(summary))
         kinds = list(dict.fromkeys(r["controller"] for r in summary["runs"]))
-        report.plot_overtake_scatter(tmp / "overtake_times.png", summary["runs"], kinds, summary["duration_s"])
+        report.plot_overtake_scatter(
+            tmp / "overtake_times.png", summary["runs"], kinds, summary["duration_s"]
+        )
 
 
 if __name__ == "__main__":
