@@ -330,6 +330,7 @@ def _main(ns, sets: dict, lcfg: LookaheadConfig, out: Path) -> int:
     except (trackio.TrackFileError, FileNotFoundError, OSError) as e:
         raise cli.UsageError(f"--track {ns.track!r}: {e}") from None
     seg_ids = eval_main.parse_segments(ns.segments, [g.id for g in segs])
+    eval_main._check_policy_file(policy)  # its mapping is the candidates' (before any solver is built)
     runs_of = {"benchmark": ("benchmark",), **sets}
     tasks = [
         {
